@@ -12,13 +12,21 @@ So `episode_start = terminated | truncated` for the next `act`. Each env cycles 
 episode list in order; an evaluation loop counts finished episodes per env and stops there.
 Pass autoreset_mode="next_step" for gymnasium's default (the step after the end resets instead).
 Workers start with `spawn` (no pybullet or torch state inherited from the parent).
+
+Workers poll their pipe for `spin_s` seconds (yielding the core) before blocking on it: on this
+project's VMs waking a process blocked on a pipe costs 0.3-0.5 ms, a fifth of an env step, and a
+caller that steps in a tight loop sends the next command well within the spin. `spin_s=0` blocks
+at once (use it when the caller thinks for long between steps, e.g. a big policy on few cores).
 """
 from __future__ import annotations
 
+import os
+import time
 from functools import partial
 
 import gymnasium as gym
 from gymnasium.vector import AutoresetMode
+from gymnasium.vector.async_vector_env import _async_worker
 
 from navllm.sim.episodes import Episode
 
@@ -27,6 +35,29 @@ def _make_env(**kwargs):
     from navllm.sim.env import ObjectNavEnv
 
     return ObjectNavEnv(**kwargs)
+
+
+class SpinningConnection:
+    """A pipe end whose recv() busy-polls up to `spin_s` seconds (yielding the core) before blocking."""
+
+    def __init__(self, conn, spin_s: float):
+        self._conn, self.spin_s = conn, float(spin_s)
+
+    def recv(self):
+        deadline = time.perf_counter() + self.spin_s
+        while not self._conn.poll() and time.perf_counter() < deadline:
+            os.sched_yield()
+        return self._conn.recv()
+
+    def __getattr__(self, name):  # send, poll, close, ... as the wrapped connection
+        return getattr(self._conn, name)
+
+
+def _spinning_worker(index, env_fn, pipe, parent_pipe, shared_memory, error_queue, autoreset_mode, *rest,
+                     spin_s: float = 0.0):
+    """gymnasium's own AsyncVectorEnv worker, reading its commands through a SpinningConnection."""
+    _async_worker(index, env_fn, SpinningConnection(pipe, spin_s), parent_pipe, shared_memory, error_queue,
+                  autoreset_mode, *rest)
 
 
 def split_episodes(episodes: list[Episode], n: int) -> list[list[Episode]]:
@@ -39,9 +70,12 @@ def split_episodes(episodes: list[Episode], n: int) -> list[list[Episode]]:
 
 
 def make_vector_env(num_envs: int, episodes_per_env: list[list[Episode]] | None = None,
-                    autoreset_mode: str = "same_step", context: str = "spawn", **env_kwargs) -> gym.vector.AsyncVectorEnv:
+                    autoreset_mode: str = "same_step", context: str = "spawn", spin_s: float = 0.002,
+                    **env_kwargs) -> gym.vector.AsyncVectorEnv:
     """`num_envs` ObjectNavEnv(**env_kwargs) in worker processes; `episodes_per_env[i]` (optional)
-    becomes env i's `episodes`."""
+    becomes env i's `episodes`; `spin_s`: how long an idle worker polls before it blocks."""
+    if spin_s < 0:
+        raise ValueError(f"spin_s={spin_s}: must be >= 0 seconds (0 blocks at once)")
     if num_envs < 1:
         raise ValueError(f"num_envs={num_envs}: need at least 1")
     if episodes_per_env is not None:
@@ -61,4 +95,5 @@ def make_vector_env(num_envs: int, episodes_per_env: list[list[Episode]] | None 
         if episodes_per_env is not None:
             kw["episodes"] = list(episodes_per_env[i])
         fns.append(partial(_make_env, **kw))
-    return gym.vector.AsyncVectorEnv(fns, shared_memory=True, context=context, autoreset_mode=modes[autoreset_mode])
+    return gym.vector.AsyncVectorEnv(fns, shared_memory=True, context=context, autoreset_mode=modes[autoreset_mode],
+                                     worker=partial(_spinning_worker, spin_s=spin_s))
