@@ -17,7 +17,7 @@ from typing import Callable
 from omegaconf import DictConfig, OmegaConf
 
 from navllm.pipeline import (
-    IL_CHECKPOINT, _log_metric, _setup, demos_stage, eval_metrics, eval_stage, il_stage,
+    IL_CHECKPOINT, _log_metric, setup_run, demos_stage, eval_metrics, eval_stage, il_stage,
     load_episodes_of, policy_agent_factory, world_stage,
 )
 from navllm.tracking.stages import RunContext, StageOutput, run_stage
@@ -54,7 +54,7 @@ def train_rl_stage(ctx: RunContext, world: StageOutput) -> StageOutput:
 
 
 def run_rl(cfg: DictConfig) -> dict:
-    ctx = _setup(cfg)
+    ctx = setup_run(cfg)
     world = world_stage(ctx)
     rl = train_rl_stage(ctx, world)
     deterministic = bool(cfg.eval.deterministic)
@@ -84,7 +84,7 @@ def train_rl_ft_stage(ctx: RunContext, world: StageOutput, il: StageOutput) -> S
 
 
 def run_rl_ft(cfg: DictConfig) -> dict:
-    ctx = _setup(cfg)
+    ctx = setup_run(cfg)
     world = world_stage(ctx)
     demos = demos_stage(ctx, world)
     il = il_stage(ctx, world, demos)
@@ -114,7 +114,7 @@ def run_semexp(cfg: DictConfig) -> dict:
     """No training stage: the frontier goal policy and the planner are deterministic."""
     from navllm.models.semexp import SemExpConfig
 
-    ctx = _setup(cfg)
+    ctx = setup_run(cfg)
     agent = OmegaConf.to_container(_training(cfg, "semexp").agent, resolve=True)
     SemExpConfig.from_dict(agent)  # fail on a bad key before any stage runs
     world = world_stage(ctx)

@@ -35,7 +35,8 @@ def _log_metric(name: str, value: float, step: int | None = None) -> None:
     mlflow.log_metric(name, float(value), step=step)
 
 
-def _setup(cfg: DictConfig) -> RunContext:
+def setup_run(cfg: DictConfig) -> RunContext:
+    """Threads and seeds from the config, and the run context (cache, MLflow) every stage takes."""
     torch.set_num_threads(int(cfg.threads))
     torch.manual_seed(int(cfg.seed))
     np.random.seed(int(cfg.seed))
@@ -365,7 +366,7 @@ def navllm_agent_factory(cfg: DictConfig, llm, obs_enc, il, finetuned: StageOutp
 
 
 def run_navllm(cfg: DictConfig) -> dict:
-    ctx = _setup(cfg)
+    ctx = setup_run(cfg)
     world = world_stage(ctx)
     demos = demos_stage(ctx, world)
     il = il_stage(ctx, world, demos)
@@ -392,7 +393,7 @@ def run_navllm(cfg: DictConfig) -> dict:
 
 
 def run_il(cfg: DictConfig) -> dict:
-    ctx = _setup(cfg)
+    ctx = setup_run(cfg)
     world = world_stage(ctx)
     demos = demos_stage(ctx, world)
     il = il_stage(ctx, world, demos)

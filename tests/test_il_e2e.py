@@ -26,11 +26,17 @@ def _loss_history(tracking_uri: str) -> list[float]:
     return [m.value for m in sorted(history, key=lambda m: m.step)]
 
 
+# 8 val episodes (the tiny profile's) cannot tell a weak policy from a random one; both agents
+# play the same 40 val episodes of the tiny val homes here (about 30 s).
+COMPARE_EPISODES = 40
+
+
 def test_tiny_il_pipeline_beats_random(tiny_store):
     from navllm.config import load_config
     from navllm.eval.agent import RandomAgent
     from navllm.eval.evaluate import evaluate, summarize
-    from navllm.pipeline import env_factory
+    from navllm.models.il_policy import ILAgent, load_policy
+    from navllm.pipeline import IL_CHECKPOINT, demos_stage, env_factory, il_stage, setup_run, world_stage
     from navllm.run import run
     from navllm.sim.episodes import make_episodes
 
@@ -38,21 +44,20 @@ def test_tiny_il_pipeline_beats_random(tiny_store):
     uri = f"sqlite:///{tiny_store}/mlflow.db"
     cfg = load_config(["+variant=il", *store_overrides(tiny_store)])
     il = run(cfg)
-
-    episodes = make_episodes(cfg.eval.split, cfg.sim, seed=int(cfg.seed))[: int(cfg.eval.episodes)]
-    assert il["episodes"] == len(episodes)
-    random_records = evaluate(RandomAgent(seed=0), episodes, env_factory(cfg, cfg.eval.split),
-                              num_envs=int(cfg.eval.num_envs), progress=False)
-    random_success = summarize(random_records)["success"]
+    assert il["episodes"] == int(cfg.eval.episodes)
 
     loss = _loss_history(uri)
     k = max(1, len(loss) // 10)
     assert np.mean(loss[-k:]) < 0.8 * np.mean(loss[:k]), (loss[:k], loss[-k:])
 
-    if il["success"] <= random_success:
-        # KNOWN PROBLEM (Dec 2026): on the tiny profile IL overfits its 128 train demos (train
-        # loss 1.4 -> 0.3) and reaches 0-1 of the 8 val episodes depending on the run (random: 0).
-        # Remove this xfail once tiny IL beats random reliably; the loss check above still binds.
-        pytest.xfail(f"IL val success {il['success']:.3f} <= random {random_success:.3f} on tiny "
-                     f"(soft_spl {il['soft_spl']:.3f}, collisions {il['collisions']:.1f})")
-    assert il["success"] > random_success, (il, random_success)
+    ctx = setup_run(cfg)
+    world = world_stage(ctx)
+    policy = load_policy(il_stage(ctx, world, demos_stage(ctx, world)).path(IL_CHECKPOINT))  # reused
+    episodes = make_episodes("val", cfg.sim, seed=int(cfg.seed), count=COMPARE_EPISODES)
+    success = {}
+    for name, agent in (("il", ILAgent(policy, deterministic=bool(cfg.eval.deterministic))),
+                        ("random", RandomAgent(seed=0))):
+        records = evaluate(agent, episodes, env_factory(cfg, "val"), num_envs=int(cfg.eval.num_envs),
+                           progress=False)
+        success[name] = summarize(records)["success"]
+    assert success["il"] > success["random"], success

@@ -228,6 +228,20 @@ def test_sweep_default_storage_resume_and_mlflow_children(work):
     assert_parent_and_children(uri, n_parents=3, n_children=3)
 
 
+def test_enqueued_points_run_first_and_once(work):
+    run_sweep(work, "hydra.sweeper.n_trials=2", "hydra.sweeper.enqueue=[{x:0.25}]")
+    storage = f"sqlite:///{work / 'quad.optuna.db'}"
+    trials = load(storage).trials
+    assert trials[0].params["x"] == 0.25 and trials[1].params["x"] != 0.25
+    # Relaunched with the same point: the study holds it already, so it is not added again.
+    run_sweep(work, "hydra.sweeper.n_trials=3", "hydra.sweeper.enqueue=[{x:0.25}]", "hydra.sweep.dir=multirun2")
+    xs = [t.params["x"] for t in load(storage).trials]
+    assert len(xs) == 3 and xs.count(0.25) == 1
+
+    proc = run_sweep(work, "hydra.sweeper.enqueue=[{nosuch:1}]", "hydra.sweep.dir=multirun3", ok=False)
+    assert proc.returncode != 0 and "hydra.sweeper.enqueue[0]" in proc.stdout + proc.stderr
+
+
 def test_failed_trial_is_recorded_and_the_sweep_goes_on(work, mlflow_template):
     shutil.copy(mlflow_template, work / "mlflow.db")
     run_sweep(work, "hydra.sweeper.n_trials=3", "fail_trial=1")

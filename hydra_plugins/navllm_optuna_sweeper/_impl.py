@@ -32,10 +32,10 @@ from hydra.core.plugins import Plugins
 from hydra.core.utils import JobReturn, JobStatus
 from hydra.plugins.sweeper import Sweeper
 from hydra.types import HydraContext, TaskFunction
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, ListConfig, OmegaConf
 from optuna.trial import TrialState
 
-from navllm.sweep.space import Dimension, parse_space, quote
+from navllm.sweep.space import Dimension, flatten, parse_space, quote
 from navllm.sweep.study import (
     make_pruner,
     make_sampler,
@@ -68,6 +68,7 @@ class OptunaSweeperImpl(Sweeper):
         sampler: Any,
         pruner: Any,
         params: Any,
+        enqueue: Any = (),
         mlflow: bool = True,
     ) -> None:
         def plain(node: Any) -> Dict[str, Any]:
@@ -97,6 +98,7 @@ class OptunaSweeperImpl(Sweeper):
         self.sampler_spec = plain(sampler)
         self.pruner_spec = plain(pruner)
         self.dims: List[Dimension] = parse_space(plain(params))
+        self.enqueue = self._parse_enqueue(enqueue)
         make_sampler(self.sampler_spec)  # fail now on a bad sampler / pruner name
         make_pruner(self.pruner_spec)
         self.use_mlflow = bool(mlflow)
@@ -105,6 +107,24 @@ class OptunaSweeperImpl(Sweeper):
         self.hydra_context: Optional[HydraContext] = None
         self.config: Optional[DictConfig] = None
         self.launcher = None
+
+    def _parse_enqueue(self, points: Any) -> List[Dict[str, Any]]:
+        """hydra.sweeper.enqueue as flat {param name: value} dicts, checked against the space."""
+        if isinstance(points, (DictConfig, ListConfig)):
+            points = OmegaConf.to_container(points, resolve=True)
+        names = [d.name for d in self.dims]
+        out = []
+        for i, point in enumerate(points or []):
+            if not isinstance(point, Mapping):
+                raise ValueError(f"hydra.sweeper.enqueue[{i}]={point!r}: each point is a mapping of searched "
+                                 "parameters, e.g. {model: {mix_weight: 0.8}}")
+            flat = flatten(point)
+            unknown = sorted(set(flat) - set(names))
+            if unknown:
+                raise ValueError(f"hydra.sweeper.enqueue[{i}] names {unknown}, which are not searched; "
+                                 f"the searched parameters are {names}")
+            out.append(flat)
+        return out
 
     # --- Hydra API -----------------------------------------------------------------
 
@@ -199,6 +219,8 @@ class OptunaSweeperImpl(Sweeper):
                 pruner=make_pruner(self.pruner_spec),
                 load_if_exists=True,
             )
+            for point in self.enqueue:  # under the lock: two workers add a point once
+                study.enqueue_trial(point, skip_if_exists=True)
         found = study.direction.name.lower()
         if found != self.direction:
             raise ValueError(

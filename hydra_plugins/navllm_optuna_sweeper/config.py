@@ -1,7 +1,7 @@
 """The sweeper's config schema, registered as `hydra/sweeper=navllm_optuna`."""
 
 from dataclasses import dataclass, field
-from typing import Any, Dict, Optional
+from typing import Any, Dict, List, Optional
 
 from hydra.core.config_store import ConfigStore
 
@@ -56,6 +56,9 @@ class NavllmOptunaSweeperConf:
     # Search space: {override key: "float(0, 1)" | "log_float(a, b)" | "int(a, b)" |
     # "log_int(a, b)" | "choice(a, b, ...)"} (see navllm.sweep.space)
     params: Dict[str, Any] = field(default_factory=dict)
+    # Points to try first, each a mapping of searched parameters (nested like params), e.g.
+    # [{model: {mix_weight: 0.8}}]; a point the study already holds is not added again.
+    enqueue: List[Any] = field(default_factory=list)
     # Log a parent run per launch to MLflow (tracking.uri / tracking.experiment of the
     # composed config) and pass ++tracking.parent_run_id to every job.
     mlflow: bool = True
