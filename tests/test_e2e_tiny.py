@@ -67,3 +67,7 @@ def test_navllm_variant_end_to_end(tiny_store, variant):
         finetune = client.get_run(tags["navllm.upstream.finetune"])
         losses = [m.value for m in client.get_metric_history(finetune.info.run_id, "finetune/loss")]
         assert len(losses) >= 2 and all(v == v for v in losses)  # logged and finite
+        assert losses[-1] < losses[0], losses
+        # A fine-tuned model writes answers the parser reads: the fallback (the collector's
+        # suggestion) must not be what acts.
+        assert metrics["parse_failure_rate"] < 0.5, metrics

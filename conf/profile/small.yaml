@@ -14,11 +14,17 @@ policy:                       # PIRLNav IL policy, shrunk for 64x64 frames and 2
   visual: {backbone: resnet10, base_planes: 16, groups: 8, stem_kernel: 3,
            compression_flat_size: 512, output_size: 256}
 training:
-  finetune: {episodes: 120, iterations: 800, batch_size: 6, lr: 3.0e-4, warmup: 50, checkpoint_every: 200}
+  finetune: {episodes: 120, iterations: 800, batch_size: 6, lr: 3.0e-3, warmup: 50, checkpoint_every: 200}
   il: {updates: 600, batch_episodes: 8}
   ppo: {updates: 12, num_workers: 2, envs_per_worker: 2, rollout_steps: 64}      # ~3k frames, a few minutes
   rl_ft: {updates: 12, num_workers: 2, envs_per_worker: 2, rollout_steps: 64,
           actor_frozen_updates: 4, actor_warmup_updates: 4}
+llm:
+  # The tiny backbone has no language pretraining worth the name (300 LM steps on the
+  # prompt corpus): frozen, it cannot learn to write the answer from soft tokens (every
+  # answer parsed as all zeros, so the collector's fallback acted). So tiny/small train it
+  # all; the paper profile keeps the paper's regime (projections only, LLaMA frozen).
+  trainable: all
 obs_encoder:
   pretrain: {episodes: 120, steps: 600}
 ablate:

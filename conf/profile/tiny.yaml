@@ -16,11 +16,17 @@ policy:                       # PIRLNav IL policy, shrunk for 32x32 frames and 2
   visual: {backbone: resnet10, layers: [1, 1, 1], base_planes: 16, groups: 8, stem_kernel: 3,
            stem_pool: false, compression_flat_size: 256, output_size: 128}
 training:
-  finetune: {episodes: 16, iterations: 60, batch_size: 6, warmup: 10, checkpoint_every: 30, log_every: 10}
+  finetune: {episodes: 16, iterations: 150, batch_size: 6, lr: 3.0e-3, warmup: 15, checkpoint_every: 30, log_every: 10}
   il: {updates: 300, batch_episodes: 8}
   ppo: {updates: 3, num_workers: 2, envs_per_worker: 1, rollout_steps: 16, checkpoint_every: 2}
   rl_ft: {updates: 3, num_workers: 1, envs_per_worker: 2, rollout_steps: 16, checkpoint_every: 2,
           actor_frozen_updates: 1, actor_warmup_updates: 1}
+llm:
+  # The tiny backbone has no language pretraining worth the name (300 LM steps on the
+  # prompt corpus): frozen, it cannot learn to write the answer from soft tokens (every
+  # answer parsed as all zeros, so the collector's fallback acted). So tiny/small train it
+  # all; the paper profile keeps the paper's regime (projections only, LLaMA frozen).
+  trainable: all
 obs_encoder:
   pretrain: {episodes: 16, steps: 60, checkpoint_every: 30, log_every: 10}
 ablate:
