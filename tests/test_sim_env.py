@@ -162,12 +162,15 @@ def test_topdown_png(tiny, tmp_path):
     assert (tmp_path / "pair.png").stat().st_size > 2000
 
 
-def test_vector_env_with_own_episode_lists(tiny):
+@pytest.mark.parametrize("spin_s", [0.0, 0.002])  # workers that block at once, or poll first
+def test_vector_env_with_own_episode_lists(tiny, spin_s):
     from navllm.sim.vector import make_vector_env, split_episodes
 
     eps = make_episodes("val", tiny)
     per_env = split_episodes(eps, 2)
-    venv = make_vector_env(2, sim_cfg=tiny, episodes_per_env=per_env)
+    with pytest.raises(ValueError, match="spin_s"):
+        make_vector_env(2, sim_cfg=tiny, spin_s=-1)
+    venv = make_vector_env(2, sim_cfg=tiny, episodes_per_env=per_env, spin_s=spin_s)
     try:
         obs, infos = venv.reset()
         assert obs["rgb"].shape == (2, 32, 32, 3)
