@@ -167,20 +167,48 @@ def test_vector_env_with_own_episode_lists(tiny, spin_s):
     from navllm.sim.vector import make_vector_env, split_episodes
 
     eps = make_episodes("val", tiny)
-    per_env = split_episodes(eps, 2)
+    per_env = split_episodes(eps, 3)
     with pytest.raises(ValueError, match="spin_s"):
         make_vector_env(2, sim_cfg=tiny, spin_s=-1)
-    venv = make_vector_env(2, sim_cfg=tiny, episodes_per_env=per_env, spin_s=spin_s)
+    with pytest.raises(ValueError, match="num_workers"):
+        make_vector_env(2, num_workers=3, sim_cfg=tiny)
+    # 3 envs in 2 workers: one worker steps two envs, the other one
+    venv = make_vector_env(3, num_workers=2, sim_cfg=tiny, episodes_per_env=per_env, spin_s=spin_s)
     try:
         obs, infos = venv.reset()
-        assert obs["rgb"].shape == (2, 32, 32, 3)
-        assert list(infos["episode_id"]) == [per_env[0][0].episode_id, per_env[1][0].episode_id]
-        obs, rewards, terminated, truncated, infos = venv.step(np.array([MOVE_FORWARD, STOP]))
-        assert not terminated[0] and terminated[1]
+        assert obs["rgb"].shape == (3, 32, 32, 3) and venv.observation_space.contains(obs)
+        assert list(infos["episode_id"]) == [e[0].episode_id for e in per_env]
+        single = ObjectNavEnv(sim_cfg=tiny, episodes=per_env[1])  # env 1 shares its worker with env 0
+        single_obs, _ = single.reset()
+        np.testing.assert_array_equal(obs["rgb"][1], single_obs["rgb"])
+        obs, rewards, terminated, truncated, infos = venv.step(np.array([MOVE_FORWARD, STOP, TURN_LEFT]))
+        single_obs, *_ = single.step(STOP)
+        single.close()
+        assert list(terminated) == [False, True, False]
         # same-step autoreset: env 1 already shows its next episode; the finished one is in final_info
         assert infos["episode_id"][1] == per_env[1][1].episode_id
-        assert infos["_final_info"][1] and infos["final_info"]["episode_id"][1] == per_env[1][0].episode_id
-        obs, *_ = venv.step(np.array([TURN_LEFT, TURN_LEFT]))
-        assert obs["semantic"].shape == (2, 32, 32, 1)
+        assert infos["_final_info"][1] and not infos["_final_info"][0]
+        assert infos["final_info"]["episode_id"][1] == per_env[1][0].episode_id
+        np.testing.assert_array_equal(infos["final_obs"][1]["rgb"], single_obs["rgb"])
+        obs, *_ = venv.step(np.array([TURN_LEFT, TURN_LEFT, TURN_LEFT]))
+        assert obs["semantic"].shape == (3, 32, 32, 1)
+        with pytest.raises(ValueError, match="one action per env"):
+            venv.step(np.array([TURN_LEFT]))
+    finally:
+        venv.close()
+
+
+def test_vector_env_next_step_autoreset_and_worker_errors(tiny):
+    from navllm.sim.vector import make_vector_env
+
+    venv = make_vector_env(2, num_workers=1, sim_cfg=tiny, autoreset_mode="next_step")
+    try:
+        venv.reset(seed=0)
+        _, _, terminated, *_ = venv.step(np.array([STOP, TURN_LEFT]))
+        assert list(terminated) == [True, False]
+        _, rewards, terminated, _, infos = venv.step(np.array([TURN_LEFT, TURN_LEFT]))  # env 0 resets here
+        assert not terminated.any() and rewards[0] == 0.0 and infos["steps"][0] == 0 and infos["steps"][1] == 2
+        with pytest.raises(RuntimeError, match="worker 0 failed"):
+            venv.step(np.array([9, 0]))  # not an action: the worker's traceback reaches the caller
     finally:
         venv.close()

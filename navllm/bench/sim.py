@@ -3,7 +3,8 @@
 Prints one JSON line:
 - raw_render_per_s: bare pybullet getCameraImage calls (same home, resolution and poses as the env);
 - env_steps_per_s: ObjectNavEnv via gymnasium.make, random non-stop actions, one process;
-- vector_steps_per_s: make_vector_env(num_envs) in worker processes (env steps summed over envs).
+- vector_steps_per_s: make_vector_env(num_envs, num_workers): num_envs envs in num_workers processes
+  (default 8 envs, as eval.num_envs, in 2 processes; env steps summed over envs).
 The three are timed in alternating chunks of 100 steps so that background load hits them alike.
 """
 from __future__ import annotations
@@ -24,7 +25,9 @@ def main(argv=None) -> int:
     ap.add_argument("--profile", default="small", help="sizes the image and homes (default small: 64x64)")
     ap.add_argument("--split", default="val")
     ap.add_argument("--steps", type=int, default=1000, help="timed steps per measurement")
-    ap.add_argument("--num-envs", type=int, default=2)
+    ap.add_argument("--num-envs", type=int, default=8, help="envs in the vector env (eval.num_envs is 8)")
+    ap.add_argument("--num-workers", type=int, default=2, help="its worker processes")
+    ap.add_argument("--spin-s", type=float, default=0.002, help="make_vector_env(spin_s=...)")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     cfg = load_sim_config(args.profile)
@@ -35,7 +38,8 @@ def main(argv=None) -> int:
     env = gymnasium.make(navllm.sim.ENV_ID, split=args.split, sim_cfg=cfg, seed=args.seed)
     env.reset(seed=0)
     inner = env.unwrapped
-    venv = make_vector_env(args.num_envs, split=args.split, sim_cfg=cfg, seed=args.seed)
+    venv = make_vector_env(args.num_envs, num_workers=args.num_workers, spin_s=args.spin_s, split=args.split,
+                           sim_cfg=cfg, seed=args.seed)
     venv.reset(seed=0)
     for _ in range(20):  # warm-up
         env.step(int(rng.integers(1, 6)))
@@ -73,6 +77,6 @@ def main(argv=None) -> int:
     print(json.dumps({
         "env_steps_per_s": round(env_sps, 1), "raw_render_per_s": round(raw_sps, 1),
         "vector_steps_per_s": round(vec_sps, 1), "env_over_raw": round(env_sps / raw_sps, 3),
-        "vector_over_env": round(vec_sps / env_sps, 3), "num_envs": args.num_envs, "profile": args.profile,
+        "vector_over_env": round(vec_sps / env_sps, 3), "num_envs": args.num_envs, "num_workers": args.num_workers, "profile": args.profile,
         "image_size": [h, w], "steps": args.steps}))
     return 0

@@ -1,63 +1,219 @@
-"""Several ObjectNavEnvs stepped in parallel processes (gymnasium AsyncVectorEnv, shared memory).
+"""Several ObjectNavEnvs stepped in parallel worker processes, several envs per worker.
 
-    venv = make_vector_env(2, split="val", profile="small")                       # same kwargs for all
-    venv = make_vector_env(2, sim_cfg=cfg, episodes_per_env=split_episodes(eps, 2))  # own list per env
+    venv = make_vector_env(8, num_workers=2, split="val", profile="small")            # same kwargs for all
+    venv = make_vector_env(4, sim_cfg=cfg, episodes_per_env=split_episodes(eps, 4))  # own list per env
     obs, infos = venv.reset()
     obs, rewards, terminated, truncated, infos = venv.step(actions)
 
-Autoreset (default "same_step"): when env i finishes, the same `step` call resets it and returns the
-*new* episode's first observation in obs[i]; the finished episode's last observation and info are in
-`infos["final_obs"][i]` / `infos["final_info"][...][i]` (valid where `infos["_final_info"][i]`).
-So `episode_start = terminated | truncated` for the next `act`. Each env cycles through its own
-episode list in order; an evaluation loop counts finished episodes per env and stops there.
-Pass autoreset_mode="next_step" for gymnasium's default (the step after the end resets instead).
+A `gymnasium.vector.VectorEnv` with gymnasium's batching of observations and infos. Why not
+gymnasium's AsyncVectorEnv: it runs one env per process, so every env step pays a round trip
+(pipe, wake-up, pickling) that on this project's VMs costs 0.3-0.5 ms, a fifth of a 64x64 step,
+and 2 envs on 2 cores reach only ~1.3x one env. Here each of `num_workers` processes steps its
+contiguous share of the envs in a loop and writes their observations straight into shared
+memory; one small message per worker per step carries rewards, flags and infos. With several
+envs per worker the round trip is paid once per worker, not once per env.
+
+Autoreset (default "same_step"): when env i finishes, the same `step` call resets it and returns
+the *new* episode's first observation in obs[i]; the finished episode's last observation and
+info are in `infos["final_obs"][i]` / `infos["final_info"][...][i]` (valid where
+`infos["_final_info"][i]`). So `episode_start = terminated | truncated` for the next `act`.
+"next_step" is gymnasium's default (the step after the end resets instead); "disabled" never
+resets (the caller does). Each env cycles through its own episode list in order.
 Workers start with `spawn` (no pybullet or torch state inherited from the parent).
 
-Workers poll their pipe for `spin_s` seconds (yielding the core) before blocking on it: on this
-project's VMs waking a process blocked on a pipe costs 0.3-0.5 ms, a fifth of an env step, and a
-caller that steps in a tight loop sends the next command well within the spin. `spin_s=0` blocks
-at once (use it when the caller thinks for long between steps, e.g. a big policy on few cores).
+Workers poll their pipe for `spin_s` seconds (yielding the core) before blocking on it: a caller
+that steps in a tight loop sends the next command within the spin, so the workers pay no
+wake-up. `spin_s=0` blocks at once (use it when the caller thinks for long between steps, e.g. a
+big policy on few cores). The caller blocks while it waits (spinning there was no faster: it
+takes a core from the workers).
 """
 from __future__ import annotations
 
+import ctypes
+import multiprocessing as mp
 import os
 import time
-from functools import partial
+import traceback
 
 import gymnasium as gym
+import numpy as np
 from gymnasium.vector import AutoresetMode
-from gymnasium.vector.async_vector_env import _async_worker
+from gymnasium.vector.utils import batch_space
 
 from navllm.sim.episodes import Episode
 
+AUTORESET_MODES = {"same_step": AutoresetMode.SAME_STEP, "next_step": AutoresetMode.NEXT_STEP,
+                   "disabled": AutoresetMode.DISABLED}
 
-def _make_env(**kwargs):
+
+def _make_env(kwargs: dict):
     from navllm.sim.env import ObjectNavEnv
 
     return ObjectNavEnv(**kwargs)
 
 
-class SpinningConnection:
-    """A pipe end whose recv() busy-polls up to `spin_s` seconds (yielding the core) before blocking."""
-
-    def __init__(self, conn, spin_s: float):
-        self._conn, self.spin_s = conn, float(spin_s)
-
-    def recv(self):
-        deadline = time.perf_counter() + self.spin_s
-        while not self._conn.poll() and time.perf_counter() < deadline:
-            os.sched_yield()
-        return self._conn.recv()
-
-    def __getattr__(self, name):  # send, poll, close, ... as the wrapped connection
-        return getattr(self._conn, name)
+def _recv(conn, spin_s: float):
+    """conn.recv(), after busy-polling up to `spin_s` seconds (yielding the core)."""
+    deadline = time.perf_counter() + spin_s
+    while not conn.poll() and time.perf_counter() < deadline:
+        os.sched_yield()
+    return conn.recv()
 
 
-def _spinning_worker(index, env_fn, pipe, parent_pipe, shared_memory, error_queue, autoreset_mode, *rest,
-                     spin_s: float = 0.0):
-    """gymnasium's own AsyncVectorEnv worker, reading its commands through a SpinningConnection."""
-    _async_worker(index, env_fn, SpinningConnection(pipe, spin_s), parent_pipe, shared_memory, error_queue,
-                  autoreset_mode, *rest)
+def _obs_views(buffers: dict, space: gym.spaces.Dict, num_envs: int) -> dict[str, np.ndarray]:
+    """(num_envs, *shape) numpy views of the shared observation buffers."""
+    return {k: np.frombuffer(buffers[k], dtype=s.dtype).reshape(num_envs, *s.shape) for k, s in space.items()}
+
+
+def _worker(conn, env_kwargs: list[dict], first: int, buffers: dict, num_envs: int, autoreset_mode: str,
+            spin_s: float) -> None:
+    """Steps envs first .. first+len(env_kwargs)-1; observations go to the shared buffers, the rest to `conn`."""
+    import torch
+
+    torch.set_num_threads(1)  # rendering is the work here; leave the cores to the caller
+    envs = []
+    try:
+        envs = [_make_env(kw) for kw in env_kwargs]
+        obs_buf = _obs_views(buffers, envs[0].observation_space, num_envs)
+        needs_reset = [False] * len(envs)
+
+        def write(j, obs):
+            for key, value in obs.items():
+                obs_buf[key][first + j] = value
+
+        while True:
+            cmd, arg = _recv(conn, spin_s)
+            if cmd == "reset":  # arg: (seeds, options)
+                seeds, options = arg
+                infos = []
+                for j, env in enumerate(envs):
+                    obs, info = env.reset(seed=seeds[j], options=options)
+                    write(j, obs)
+                    infos.append(info)
+                    needs_reset[j] = False
+                conn.send(("ok", infos))
+            elif cmd == "step":  # arg: this worker's actions
+                results = []
+                for j, (env, action) in enumerate(zip(envs, arg)):
+                    final = None
+                    if autoreset_mode == "next_step" and needs_reset[j]:
+                        obs, info = env.reset()
+                        reward, terminated, truncated = 0.0, False, False
+                    else:
+                        obs, reward, terminated, truncated, info = env.step(action)
+                        if autoreset_mode == "same_step" and (terminated or truncated):
+                            final = {"final_obs": obs, "final_info": info}
+                            obs, info = env.reset()
+                    needs_reset[j] = terminated or truncated
+                    write(j, obs)
+                    results.append((reward, terminated, truncated, info, final))
+                conn.send(("ok", results))
+            elif cmd == "close":
+                break
+    except (EOFError, KeyboardInterrupt):
+        pass
+    except Exception:  # the parent raises it with this worker's traceback
+        conn.send(("error", traceback.format_exc()))
+    finally:
+        for env in envs:
+            env.close()
+        conn.close()
+
+
+class ObjectNavVectorEnv(gym.vector.VectorEnv):
+    """`len(env_kwargs)` ObjectNavEnvs in `num_workers` processes (see the module docstring)."""
+
+    def __init__(self, env_kwargs: list[dict], num_workers: int, autoreset_mode: str = "same_step",
+                 spin_s: float = 0.002, context: str = "spawn"):
+        probe = _make_env(env_kwargs[0])  # builds no pybullet world until its first reset
+        self.num_envs = len(env_kwargs)
+        self.single_observation_space, self.single_action_space = probe.observation_space, probe.action_space
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.metadata = {**probe.metadata, "autoreset_mode": AUTORESET_MODES[autoreset_mode]}
+        self.render_mode, self.spin_s, self.closed = None, float(spin_s), False
+
+        ctx = mp.get_context(context)
+        # RawArray: plain shared memory handed to the workers at start (no locks, no resource tracker)
+        self._buffers = {k: ctx.RawArray(ctypes.c_uint8, self.num_envs * int(np.prod(s.shape)) * s.dtype.itemsize)
+                         for k, s in self.single_observation_space.items()}
+        self._obs = _obs_views(self._buffers, self.single_observation_space, self.num_envs)
+        bounds = np.linspace(0, self.num_envs, num_workers + 1).round().astype(int)
+        self._slices = [slice(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]
+        self._conns, self._procs = [], []
+        for part in self._slices:
+            parent, child = ctx.Pipe()
+            proc = ctx.Process(target=_worker, daemon=True, name=f"navllm-env-{part.start}-{part.stop - 1}",
+                               args=(child, env_kwargs[part], part.start, self._buffers, self.num_envs,
+                                     autoreset_mode, self.spin_s))
+            proc.start()
+            child.close()
+            self._conns.append(parent)
+            self._procs.append(proc)
+
+    def _gather(self) -> list:
+        """Each worker's reply, in worker order; a failed worker's traceback is raised here."""
+        replies = []
+        for w, conn in enumerate(self._conns):
+            try:
+                status, payload = conn.recv()  # blocking: the caller leaves the cores to the workers
+            except EOFError:
+                raise RuntimeError(f"environment worker {w} (envs {self._slices[w].start}.."
+                                   f"{self._slices[w].stop - 1}) died without a word") from None
+            if status == "error":
+                raise RuntimeError(f"environment worker {w} failed:\n{payload}")
+            replies.append(payload)
+        return replies
+
+    def _observations(self) -> dict[str, np.ndarray]:
+        return {k: v.copy() for k, v in self._obs.items()}  # the buffers are overwritten by the next step
+
+    def reset(self, *, seed: int | list[int | None] | None = None, options: dict | None = None):
+        if seed is None or isinstance(seed, int):
+            seeds = [None if seed is None else seed + i for i in range(self.num_envs)]
+        else:
+            seeds = list(seed)
+        if len(seeds) != self.num_envs:
+            raise ValueError(f"reset(seed=...) got {len(seeds)} seeds for {self.num_envs} envs")
+        for conn, part in zip(self._conns, self._slices):
+            conn.send(("reset", (seeds[part], options)))
+        infos = {}
+        for part, env_infos in zip(self._slices, self._gather()):
+            for j, info in enumerate(env_infos):
+                infos = self._add_info(infos, info, part.start + j)
+        return self._observations(), infos
+
+    def step(self, actions):
+        actions = np.asarray(actions)
+        if actions.shape != (self.num_envs,):
+            raise ValueError(f"step() needs one action per env: shape ({self.num_envs},), got {actions.shape}")
+        for conn, part in zip(self._conns, self._slices):
+            conn.send(("step", actions[part].tolist()))
+        rewards = np.zeros(self.num_envs)
+        terminated = np.zeros(self.num_envs, bool)
+        truncated = np.zeros(self.num_envs, bool)
+        infos = {}
+        for part, results in zip(self._slices, self._gather()):
+            for j, (reward, term, trunc, info, final) in enumerate(results):
+                i = part.start + j
+                rewards[i], terminated[i], truncated[i] = reward, term, trunc
+                if final is not None:
+                    infos = self._add_info(infos, final, i)
+                infos = self._add_info(infos, info, i)
+        return self._observations(), rewards, terminated, truncated, infos
+
+    def close_extras(self, **kwargs):
+        for conn in self._conns:
+            try:
+                conn.send(("close", None))
+            except (BrokenPipeError, OSError):
+                pass
+        for proc in self._procs:
+            proc.join(timeout=5)
+            if proc.is_alive():
+                proc.terminate()
+        for conn in self._conns:
+            conn.close()
 
 
 def split_episodes(episodes: list[Episode], n: int) -> list[list[Episode]]:
@@ -70,14 +226,20 @@ def split_episodes(episodes: list[Episode], n: int) -> list[list[Episode]]:
 
 
 def make_vector_env(num_envs: int, episodes_per_env: list[list[Episode]] | None = None,
-                    autoreset_mode: str = "same_step", context: str = "spawn", spin_s: float = 0.002,
-                    **env_kwargs) -> gym.vector.AsyncVectorEnv:
-    """`num_envs` ObjectNavEnv(**env_kwargs) in worker processes; `episodes_per_env[i]` (optional)
-    becomes env i's `episodes`; `spin_s`: how long an idle worker polls before it blocks."""
-    if spin_s < 0:
-        raise ValueError(f"spin_s={spin_s}: must be >= 0 seconds (0 blocks at once)")
+                    num_workers: int | None = None, autoreset_mode: str = "same_step", context: str = "spawn",
+                    spin_s: float = 0.002, **env_kwargs) -> ObjectNavVectorEnv:
+    """`num_envs` ObjectNavEnv(**env_kwargs) in `num_workers` processes (default: one per core, at
+    most one per env); `episodes_per_env[i]` (optional) becomes env i's `episodes`; `spin_s`: how
+    long an idle worker polls before it blocks."""
     if num_envs < 1:
         raise ValueError(f"num_envs={num_envs}: need at least 1")
+    num_workers = min(num_envs, os.cpu_count() or 1) if num_workers is None else int(num_workers)
+    if not 1 <= num_workers <= num_envs:
+        raise ValueError(f"num_workers={num_workers}: need 1 <= num_workers <= num_envs={num_envs}")
+    if spin_s < 0:
+        raise ValueError(f"spin_s={spin_s}: must be >= 0 seconds (0 blocks at once)")
+    if autoreset_mode not in AUTORESET_MODES:
+        raise ValueError(f"autoreset_mode={autoreset_mode!r}: expected one of {list(AUTORESET_MODES)}")
     if episodes_per_env is not None:
         if len(episodes_per_env) != num_envs or any(not e for e in episodes_per_env):
             raise ValueError(f"episodes_per_env has {len(episodes_per_env)} lists (sizes "
@@ -85,15 +247,8 @@ def make_vector_env(num_envs: int, episodes_per_env: list[list[Episode]] | None 
                              "(split_episodes(episodes, num_envs) makes them)")
         if "episodes" in env_kwargs:
             raise ValueError("pass either episodes= (shared) or episodes_per_env=, not both")
-    modes = {"same_step": AutoresetMode.SAME_STEP, "next_step": AutoresetMode.NEXT_STEP,
-             "disabled": AutoresetMode.DISABLED}
-    if autoreset_mode not in modes:
-        raise ValueError(f"autoreset_mode={autoreset_mode!r}: expected one of {list(modes)}")
-    fns = []
-    for i in range(num_envs):
-        kw = dict(env_kwargs)
-        if episodes_per_env is not None:
-            kw["episodes"] = list(episodes_per_env[i])
-        fns.append(partial(_make_env, **kw))
-    return gym.vector.AsyncVectorEnv(fns, shared_memory=True, context=context, autoreset_mode=modes[autoreset_mode],
-                                     worker=partial(_spinning_worker, spin_s=spin_s))
+    kwargs = [dict(env_kwargs) for _ in range(num_envs)]
+    if episodes_per_env is not None:
+        for kw, eps in zip(kwargs, episodes_per_env):
+            kw["episodes"] = list(eps)
+    return ObjectNavVectorEnv(kwargs, num_workers, autoreset_mode=autoreset_mode, spin_s=spin_s, context=context)
