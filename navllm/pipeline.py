@@ -185,9 +185,8 @@ def eval_stage(
             num_envs=int(cfg.eval.num_envs), on_block=on_block,
             block_size=int(cfg.eval.block_size), progress=True,
         )
-        metrics = summarize(records)
-        _save_eval_artifacts(records, workdir)
-        return metrics
+        _save_eval_artifacts(records, workdir)  # first: a failing summary keeps the records
+        return summarize(records)
 
     config = {"eval": cfg.eval, "agent": agent_config}
     return run_stage(

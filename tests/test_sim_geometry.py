@@ -50,6 +50,20 @@ def test_detour_around_obstacle_is_longer_than_straight_line():
     assert d > (4.6 - 1.0) + 0.5  # has to go up through the gap and back down
 
 
+def test_distance_from_a_pocket_cut_off_by_the_grid_snaps_to_the_reachable_part():
+    # A wall across the room: the left half is free space with no grid path to the chair (as when
+    # an agent squeezed through a gap narrower than the inflated grid allows). Its distance is the
+    # nearest reachable cell's plus the straight hop, finite, so the eval's means stay finite.
+    bounds = (0.0, 0.0, 6.0, 3.0)
+    goal = box_object(CHAIR, (5.6, 1.3, 6.0, 1.7), 0.9)
+    wall = box_object(OTHER, (2.9, 0.0, 3.1, 3.0), 1.0)
+    grid = NavGrid(Home([Room(0, "room", bounds)], walls_around(bounds), [goal, wall]), 0.05, 0.18, 1.0)
+    d = grid.distance_to_goal(1.0, 1.5, CHAIR)
+    right = grid.distance_to_goal(3.3, 1.5, CHAIR)
+    assert math.isfinite(d) and d == pytest.approx(right + 2.3, abs=0.1)
+    assert math.isinf(grid.distance_to_goal(1.0, 1.5, SOFA))  # no sofa at all: still inf
+
+
 def test_navigable_matches_continuous_collision(tiny):
     home = generate_home(3, tiny.home)
     grid = NavGrid(home, 0.05, 0.18)

@@ -131,5 +131,10 @@ def summarize(records: list[dict]) -> dict[str, float]:
     for cat in sorted({r["goal_category"] for r in records}):
         vals = [r["success"] for r in records if r["goal_category"] == cat]
         out[f"success_{cat}"] = float(np.mean(vals))
-    assert all(math.isfinite(v) for v in out.values()), out
+    bad = {k: v for k, v in out.items() if not math.isfinite(v)}
+    if bad:
+        worst = [r["episode_id"] for r in records if not all(math.isfinite(r[n]) for n in MEAN_METRICS)]
+        raise ValueError(f"non-finite eval metrics {bad} from episodes {worst[:10]}: a measure returned "
+                         "inf/nan (navllm.sim.measures / navgrid.distance_to_goal); the per-episode records "
+                         "are saved in the stage's work dir")
     return out

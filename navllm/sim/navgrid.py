@@ -184,7 +184,8 @@ class NavGrid:
     def distance_to_goal(self, x: float, y: float, category: int) -> float:
         """Geodesic distance (m) from the continuous position (x, y) to the nearest view point.
         Uses the containing cell; if that cell is not navigable (the agent stands free but its cell
-        centre is too close to an obstacle) it takes the best neighbour plus the straight hop to it."""
+        centre is too close to an obstacle) it takes the best neighbour plus the straight hop to it,
+        and failing that the best reachable cell anywhere plus the hop."""
         field = self.geodesic_to_goal(category)
         iy, ix = self.world_to_cell(x, y)
         d = field[iy, ix]
@@ -196,7 +197,14 @@ class NavGrid:
             if np.isfinite(patch).any():
                 hop = np.hypot(self.xs[x0:x1][None, :] - x, self.ys[y0:y1][:, None] - y)
                 return float((patch + hop).min())
-        return math.inf
+        # Still nothing: the agent stands in a pocket the inflated grid does not connect to the goal
+        # (it squeezed through a gap narrower than the grid allows). Snap to the nearest reachable
+        # cell, as Habitat snaps to its navmesh; inf only when the goal is unreachable everywhere.
+        finite = np.isfinite(field)
+        if not finite.any():
+            return math.inf
+        cy, cx = np.nonzero(finite)
+        return float((field[cy, cx] + np.hypot(self.xs[cx] - x, self.ys[cy] - y)).min())
 
     def distance(self, pos, category: int) -> float:
         return self.distance_to_goal(float(pos[0]), float(pos[1]), category)
