@@ -22,8 +22,11 @@ variant: null
 seed: 0
 # Content-addressed stage cache; relative paths are resolved against the launch directory.
 cache_dir: .navllm_cache
-# Torch intra-op threads for training and evaluation (the target laptop has 2 cores).
-threads: 2
+# Torch intra-op threads for training and evaluation. 1: on the 2-core laptop the second core
+# serves the simulator workers and the ablation's second job (a second torch thread buys only
+# ~1.3x in training and slows small-op decoding down). Results can differ in the last digits
+# between thread counts, and stage keys do not include it: keep one value per cache.
+threads: 1
 # Worker processes for CPU-parallel work (replaying demonstrations).
 workers: 2
 

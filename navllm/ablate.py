@@ -1,10 +1,17 @@
-"""`python -m navllm.ablate [profile=small] [overrides]`: the paper's whole ablation.
+"""`python -m navllm.ablate [profile=small] [ablate.jobs=2] [overrides]`: the paper's whole ablation.
 
-Runs every variant and baseline in `ablate.variants` (one `navllm.run` pipeline each, in
-this process), the mixing-weight sweep (`python -m navllm.run -m +sweep=...`, in a child
-process, since Hydra's sweeper owns the launch), and the report. Every stage is cached, so
-re-running after it finished recomputes nothing; a variant that fails is logged and the
-rest go on (its report cell says "not run" with the command that fills it).
+Runs every job in `ablate.jobs_order` (a variant or baseline from conf/variant, or
+`sweep:NAME` for a sweep in sweeps/), each as its own `python -m navllm.run` process,
+`ablate.jobs` of them at once, then builds the report. Jobs share upstream stages (homes,
+demonstrations, the IL collector, the LLM, the observation encoder) through the stage cache,
+whose per-stage lock makes a job that needs a stage another job is computing wait for it and
+reuse it: nothing is computed twice. Every stage is cached, so re-running after it finished
+recomputes nothing. A job that fails is reported with the tail of its log and the rest go on
+(its report cell says "not run" with the command that fills it).
+
+Each job's output goes to `<ablate.log_dir>/<job>.log`; the console shows one line per job.
+With `jobs` > 1 each job gets `threads // jobs` torch threads (at least 1; the default `threads`
+is 1 already), so the jobs share the cores instead of fighting over them.
 """
 from __future__ import annotations
 
@@ -12,6 +19,8 @@ import logging
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from pathlib import Path
 
 from omegaconf import DictConfig
 from tqdm import tqdm
@@ -19,35 +28,63 @@ from tqdm import tqdm
 from navllm.config import load_config
 
 log = logging.getLogger("navllm.ablate")
+SWEEP_PREFIX = "sweep:"
 
 
-def run_sweep(cfg: DictConfig, overrides: list[str]) -> bool:
-    command = [sys.executable, "-m", "navllm.run", "-m", f"+sweep={cfg.ablate.sweep}", *overrides,
-               f"hydra.sweeper.n_trials={int(cfg.ablate.sweep_trials)}"]
-    log.info("sweep: %s", " ".join(command[1:]))
-    return subprocess.run(command).returncode == 0
+def job_command(cfg: DictConfig, job: str, overrides: list[str], threads: int | None) -> list[str]:
+    """The `python -m navllm.run` command line of one ablation job."""
+    extra = [f"threads={threads}"] if threads is not None else []
+    if job.startswith(SWEEP_PREFIX):
+        return [sys.executable, "-m", "navllm.run", "-m", f"+sweep={job[len(SWEEP_PREFIX):]}", *overrides, *extra,
+                f"hydra.sweeper.n_trials={int(cfg.ablate.sweep_trials)}"]
+    return [sys.executable, "-m", "navllm.run", f"+variant={job}", *overrides, *extra]
+
+
+def run_job(command: list[str], log_path: Path) -> tuple[int, float]:
+    """Run one job with its output in `log_path`; returns (exit code, minutes)."""
+    started = time.time()
+    with open(log_path, "w") as out:
+        out.write("$ " + " ".join(command[1:]) + "\n")
+        out.flush()
+        code = subprocess.run(command, stdout=out, stderr=subprocess.STDOUT).returncode
+    return code, (time.time() - started) / 60
+
+
+def _tail(path: Path, lines: int = 15) -> str:
+    text = path.read_text(errors="replace").replace("\r", "\n").splitlines()
+    return "\n".join("    " + line for line in text[-lines:])
 
 
 def main(overrides: list[str]) -> int:
-    from navllm.run import run
-
     logging.basicConfig(level=logging.INFO, format="[%(asctime)s][%(name)s] %(message)s")
     cfg = load_config(overrides)
-    jobs = [("variant", v) for v in cfg.ablate.variants]
-    if cfg.ablate.sweep:
-        jobs.append(("sweep", cfg.ablate.sweep))
+    jobs_order = [str(j) for j in cfg.ablate.jobs_order]
+    n_jobs = int(cfg.ablate.jobs)
+    if n_jobs < 1:
+        raise ValueError(f"ablate.jobs={n_jobs}: run at least 1 job at a time")
+    threads = max(1, int(cfg.threads) // n_jobs) if n_jobs > 1 and int(cfg.threads) > 1 else None
+    log_dir = Path(str(cfg.ablate.log_dir)).expanduser().resolve()
+    log_dir.mkdir(parents=True, exist_ok=True)
+    log.info("ablation: %d jobs, %d at a time%s; logs in %s", len(jobs_order), n_jobs,
+             f" ({threads} torch thread(s) each)" if threads else "", log_dir)
+
     failed, started = [], time.time()
-    for kind, name in tqdm(jobs, desc="ablation", unit="job"):
-        t0 = time.time()
-        if kind == "variant":
-            try:
-                run(load_config([f"+variant={name}", *overrides]))
-            except Exception:
-                log.exception("variant %s failed; continuing with the others", name)
-                failed.append(name)
-        elif not run_sweep(cfg, overrides):
-            failed.append(f"sweep {name}")
-        log.info("%s %s finished in %.1f min", kind, name, (time.time() - t0) / 60)
+    with ThreadPoolExecutor(max_workers=n_jobs) as pool, tqdm(total=len(jobs_order), desc="ablation",
+                                                                unit="job") as bar:
+        futures = {}
+        for job in jobs_order:  # the pool starts them in this order as workers free up
+            log_path = log_dir / f"{job.replace(':', '_')}.log"
+            futures[pool.submit(run_job, job_command(cfg, job, overrides, threads), log_path)] = (job, log_path)
+        for future in as_completed(futures):
+            job, log_path = futures[future]
+            code, minutes = future.result()
+            if code == 0:
+                tqdm.write(f"{job}: done in {minutes:.1f} min ({log_path})")
+            else:
+                failed.append(job)
+                tqdm.write(f"{job}: FAILED (exit {code}) after {minutes:.1f} min; the end of {log_path}:\n"
+                           f"{_tail(log_path)}")
+            bar.update(1)
 
     report = None
     if cfg.ablate.report:

@@ -146,3 +146,28 @@ def test_il_agent_protocol():
     assert agent.prev_actions.tolist() == (actions_seen[-1] + 1).tolist()
     with pytest.raises(ValueError, match="num_envs=2"):
         agent.act(o, np.array([True, False, False]))
+
+
+def test_extra_inputs_read_the_goal_pixels_and_depth():
+    cfg = {**TINY, "extra_inputs": ["goal_mask", "depth"], "extra_grid": 4}
+    torch.manual_seed(0)
+    policy = ILPolicy(cfg).eval()
+    assert policy.obs_keys == ("rgb", "gps", "compass", "objectgoal", "semantic", "depth")
+    B = 2
+    obs = _obs(0, B)
+    obs["objectgoal"] = torch.tensor([[2], [2]])
+    obs["semantic"] = torch.full((B, 16, 16, 1), -1, dtype=torch.int8)
+    obs["semantic"][:, :4, :4] = 2       # the goal in the top-left cell ...
+    obs["semantic"][1, :4, :4] = 3       # ... but for env 1 it is another category there
+    obs["depth"] = torch.full((B, 16, 16, 1), 0.5)
+    feats = policy._extra_features(obs, obs["objectgoal"][:, 0], B)
+    assert feats.shape == (B, 2 * 16)
+    assert feats[0, 0] == 1.0 and feats[0, 1:16].sum() == 0 and feats[1, :16].sum() == 0
+    assert torch.allclose(feats[:, 16:], torch.full((B, 16), 0.5))
+    with torch.no_grad():
+        out = policy(obs, torch.zeros(B, dtype=torch.long))
+    assert not torch.allclose(out.logits[0], out.logits[1])  # only the goal pixels differ
+    with pytest.raises(KeyError, match="semantic"):
+        policy({k: v for k, v in obs.items() if k != "semantic"}, torch.zeros(B, dtype=torch.long))
+    with pytest.raises(ValueError, match="extra_inputs"):
+        ILPolicy({**TINY, "extra_inputs": ["lidar"]})

@@ -1,6 +1,15 @@
-# The whole ablation (navllm/ablate.py): every variant and baseline, a mixing-weight sweep,
-# then the report. Every stage is cached, so a second run recomputes nothing.
-variants: [il, rl, rl_ft, semexp, full, no_ft, consecutive_obs, direct_action, no_collision_check]
-sweep: mixing_weight     # a file in sweeps/; null skips the sweep
+# The whole ablation (navllm/ablate.py): every variant and baseline and a mixing-weight sweep,
+# each a `python -m navllm.run` process, `jobs` at a time; then the report. Every stage is
+# cached (and locked while it is computed), so parallel jobs never compute a stage twice and a
+# second ablation recomputes nothing.
+#
+# Jobs start in this order as workers free up: first the ones whose stages the others reuse
+# (il: homes, demonstrations, the collector; no_ft: the LLM and the observation encoder; full:
+# the fine-tuning examples), the sweep after full (its w = 0.8 trial is full's stages), the
+# short baselines last to fill the gaps. `sweep:NAME` is a sweep in sweeps/.
+jobs_order: [il, no_ft, full, direct_action, "sweep:mixing_weight", no_collision_check, consecutive_obs,
+             rl_ft, semexp, rl]
+jobs: 2                  # jobs at once; the laptop has 2 cores (each job then gets threads // jobs)
 sweep_trials: 4          # the study's total trials (relaunching adds none once reached)
+log_dir: ablate_logs/${profile.name}   # one <job>.log each; relative to the launch directory
 report: true

@@ -27,3 +27,8 @@ augment:                        # training only (colour jitter + random shift, P
   saturation: 0.4
   hue: 0.0                      # PIRLNav uses 0.4; our goal categories are told apart by colour
   shift_fraction: 0.0625        # up to 1/16 of the image side (PIRLNav: 16 px of 256)
+# Coarse views of other sensors beside the RGB frame (PIRLNav: none; see il_policy.py):
+# goal_mask (per cell, the fraction of pixels the semantic sensor labels as the goal) and depth
+# (per cell, the mean depth), on an extra_grid x extra_grid layout of the frame.
+extra_inputs: []
+extra_grid: 8

@@ -4,7 +4,8 @@
     gps (2) ──> Linear(2, 32) ─────────────────────────────────────────┤
     compass ──> [cos, sin] ──> Linear(2, 32) ──────────────────────────┼─> concat ─> GRU (num_layers,
     objectgoal ──> Embedding(n_categories + 1, 32) ────────────────────┤        hidden_size)
-    previous action ──> Embedding(n_actions + 1, 32), 0 = start ───────┘          │
+    previous action ──> Embedding(n_actions + 1, 32), 0 = start ───────┤          │
+    extra_inputs (optional) ──> grid x grid means ──> Linear, ReLU ────┘          │
                                           features (the "history features") <─────┤
                                           actor: Linear(hidden, n_actions) <──────┤
                                           critic: Linear(hidden, 1) <─────────────┘
@@ -13,6 +14,13 @@ Tensors are time-major: (T, B, ...) for sequences, or (B, ...) for a single step
 `prev_actions` are *encoded*: 0 at an episode start, else the previous action + 1 (the
 `prev_actions` array of `navllm.demos.replay`). Where `episode_start` is True the GRU state is
 zeroed and the previous-action index forced to 0 before that step.
+
+`extra_inputs` (PIRLNav and the `paper` profile: none) add coarse views of other sensors:
+`goal_mask`, the fraction of each cell of a `extra_grid` x `extra_grid` layout of the frame
+that the semantic sensor labels as the goal category, and `depth`, each cell's mean depth.
+They stand in for what PIRLNav's ResNet learns from 77k demonstrations and that a few hundred
+cannot teach (which pixels are the goal, how far the wall is), as Habitat-Web's IL agent reads
+a pretrained segmenter's output. `ILPolicy.obs_keys` names the observation keys it reads.
 
 Checkpoints are safetensors (`save_policy` / `load_policy`), the config rides in the metadata.
 """
@@ -28,6 +36,7 @@ from typing import Any, Mapping, NamedTuple
 import numpy as np
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
@@ -35,6 +44,8 @@ from navllm.config import to_plain
 from navllm.models.resnet import ResNetEncoder
 
 FORMAT_VERSION = "1"
+BASE_OBS_KEYS = ("rgb", "gps", "compass", "objectgoal")
+EXTRA_INPUTS = {"goal_mask": "semantic", "depth": "depth"}  # extra input -> the sensor it reads
 
 
 # --- configuration (mirrors conf/policy/pirlnav.yaml) ------------------------------------
@@ -76,6 +87,20 @@ class PolicyConfig:
     num_layers: int = 2                   # GRU layers
     visual: VisualConfig = field(default_factory=VisualConfig)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
+    extra_inputs: list[str] = field(default_factory=list)  # goal_mask | depth (see the module doc)
+    extra_grid: int = 8                   # cells per side of the extra inputs' coarse layout
+
+    def __post_init__(self):
+        unknown = [x for x in self.extra_inputs if x not in EXTRA_INPUTS]
+        if unknown:
+            raise ValueError(f"policy.extra_inputs has {unknown}; known: {list(EXTRA_INPUTS)}")
+        if self.extra_grid < 1:
+            raise ValueError(f"policy.extra_grid={self.extra_grid}: need at least 1 cell per side")
+
+    @property
+    def obs_keys(self) -> tuple[str, ...]:
+        """The observation keys the policy reads."""
+        return BASE_OBS_KEYS + tuple(EXTRA_INPUTS[x] for x in self.extra_inputs)
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any] | "PolicyConfig") -> "PolicyConfig":
@@ -136,6 +161,11 @@ class ILPolicy(nn.Module):
         self.goal_embedding = nn.Embedding(cfg.n_categories + 1, e)
         self.prev_action_embedding = nn.Embedding(cfg.n_actions + 1, e)
         self.rnn_input_size = v.output_size + 4 * e
+        self.extra_embedding = None
+        if cfg.extra_inputs:
+            self.extra_embedding = nn.Sequential(
+                nn.Linear(len(cfg.extra_inputs) * cfg.extra_grid ** 2, 2 * e), nn.ReLU())
+            self.rnn_input_size += 2 * e
         self.rnn = nn.GRU(self.rnn_input_size, cfg.hidden_size, cfg.num_layers)
         self.actor = nn.Linear(cfg.hidden_size, cfg.n_actions)
         self.critic = nn.Linear(cfg.hidden_size, 1)
@@ -149,6 +179,10 @@ class ILPolicy(nn.Module):
         nn.init.zeros_(self.actor.bias)
         nn.init.orthogonal_(self.critic.weight)
         nn.init.zeros_(self.critic.bias)
+
+    @property
+    def obs_keys(self) -> tuple[str, ...]:
+        return self.cfg.obs_keys
 
     @property
     def num_recurrent_layers(self) -> int:
@@ -167,9 +201,9 @@ class ILPolicy(nn.Module):
     def _embed_inputs(self, obs: Mapping[str, torch.Tensor], prev_actions: torch.Tensor,
                       episode_start: torch.Tensor, T: int, B: int) -> torch.Tensor:
         n = T * B
-        missing = [k for k in ("rgb", "gps", "compass", "objectgoal") if k not in obs]
+        missing = [k for k in self.obs_keys if k not in obs]
         if missing:
-            raise KeyError(f"observation dict lacks {missing}; ILPolicy needs rgb, gps, compass, objectgoal")
+            raise KeyError(f"observation dict lacks {missing}; this ILPolicy reads {list(self.obs_keys)}")
         device = self.actor.weight.device
         rgb = obs["rgb"].to(device).reshape(n, *obs["rgb"].shape[-3:])
         gps = obs["gps"].to(device, torch.float32).reshape(n, -1)
@@ -190,14 +224,28 @@ class ILPolicy(nn.Module):
         if prev.numel() and (int(prev.min()) < 0 or int(prev.max()) > self.cfg.n_actions):
             raise ValueError(f"prev_actions must be encoded 0 (start) or action + 1 in 1..{self.cfg.n_actions}, "
                              f"got {int(prev.min())}..{int(prev.max())}")
-        x = torch.cat([
+        parts = [
             self.visual_encoder(rgb),
             self.gps_embedding(gps),
             self.compass_embedding(torch.cat([compass.cos(), compass.sin()], dim=1)),
             self.goal_embedding(goal),
             self.prev_action_embedding(prev),
-        ], dim=1)
-        return x.view(T, B, -1)
+        ]
+        if self.extra_embedding is not None:
+            parts.append(self.extra_embedding(self._extra_features(obs, goal, n)))
+        return torch.cat(parts, dim=1).view(T, B, -1)
+
+    def _extra_features(self, obs: Mapping[str, torch.Tensor], goal: torch.Tensor, n: int) -> torch.Tensor:
+        """(n, len(extra_inputs) * grid^2): per-cell goal-pixel fraction and mean depth."""
+        device, grid, maps = self.actor.weight.device, self.cfg.extra_grid, []
+        H, W = obs["rgb"].shape[-3:-1]
+        for name in self.cfg.extra_inputs:
+            if name == "goal_mask":
+                semantic = obs["semantic"].to(device).reshape(n, H, W).long()
+                maps.append((semantic == goal[:, None, None]).float())
+            else:  # depth, in [0, 1] of the sensor's range
+                maps.append(obs["depth"].to(device, torch.float32).reshape(n, H, W))
+        return F.adaptive_avg_pool2d(torch.stack(maps, dim=1), grid).flatten(1)
 
     def _run_rnn(self, x: torch.Tensor, hidden: torch.Tensor, episode_start: torch.Tensor):
         """GRU over (T, B, D) with per-env resets: split at every step where some env starts."""
@@ -337,7 +385,7 @@ class ILAgent:
         if start.numel() != self.num_envs:
             raise ValueError(f"episode_start has {start.numel()} entries but reset() was given "
                              f"num_envs={self.num_envs}")
-        batch = {k: torch.as_tensor(np.asarray(obs[k])) for k in ("rgb", "gps", "compass", "objectgoal")}
+        batch = {k: torch.as_tensor(np.asarray(obs[k])) for k in self.policy.obs_keys}
         with torch.inference_mode():
             out = self.policy(batch, self.prev_actions, self.hidden, start)
             probs = torch.softmax(out.logits.float(), dim=-1)

@@ -68,7 +68,7 @@ def collect_examples(episodes: Sequence[Mapping[str, np.ndarray]], il_policy, ob
     parts: dict[str, list] = {k: [] for k in EXAMPLE_KEYS}
     for e_idx, ep in enumerate(tqdm(episodes, desc="features", disable=not progress, unit="ep")):
         T = len(ep["actions"])
-        obs = {k: torch.as_tensor(np.asarray(ep[k]))[:, None] for k in ("rgb", "gps", "compass")}
+        obs = {k: torch.as_tensor(np.asarray(ep[k]))[:, None] for k in il_policy.obs_keys if k != "objectgoal"}
         obs["objectgoal"] = torch.as_tensor(np.asarray(ep["objectgoal"]).reshape(T, 1, 1))
         prev = torch.as_tensor(np.asarray(ep["prev_actions"]).reshape(T, 1))
         start = torch.zeros(T, 1, dtype=torch.bool)

@@ -87,7 +87,6 @@ class ILTrainConfig:
 
 FINAL_CHECKPOINT = "il_policy.safetensors"
 CHECKPOINT_GLOB = "checkpoint_*.safetensors"
-OBS_KEYS = ("rgb", "gps", "compass", "objectgoal")
 
 
 # --- inflection weighting ---------------------------------------------------------------
@@ -125,7 +124,7 @@ def _prepare_episodes(episodes: Sequence[Mapping[str, np.ndarray]], pcfg: Policy
     out = []
     for i, ep in enumerate(episodes):
         name = f"episode {i} ({ep.get('episode_id', '?')})"
-        missing = [k for k in (*OBS_KEYS, "actions") if k not in ep]
+        missing = [k for k in (*pcfg.obs_keys, "actions") if k not in ep]
         if missing:
             raise KeyError(f"{name} lacks {missing}; expected the arrays of navllm.demos.replay")
         actions = np.asarray(ep["actions"]).astype(np.int64).reshape(-1)
@@ -152,6 +151,10 @@ def _prepare_episodes(episodes: Sequence[Mapping[str, np.ndarray]], pcfg: Policy
             "prev_actions": prev.reshape(T),
             "actions": actions,
         }
+        if "semantic" in pcfg.obs_keys:
+            arrays["semantic"] = np.asarray(ep["semantic"]).astype(np.int8).reshape(T, *rgb.shape[1:3], 1)
+        if "depth" in pcfg.obs_keys:  # float16 halves the memory; the policy pools it to a coarse grid
+            arrays["depth"] = np.asarray(ep["depth"]).astype(np.float16).reshape(T, *rgb.shape[1:3], 1)
         if "train_mask" in ep:  # per-step BC weight from the demos (0 on perturbation steps)
             arrays["train_mask"] = np.asarray(ep["train_mask"], dtype=np.float32).reshape(T)
         out.append(arrays)
@@ -227,9 +230,10 @@ class EpisodeStreams:
 
 
 def gather_rollout(data: Sequence[Mapping[str, np.ndarray]], weights: Sequence[np.ndarray],
-                   plan: list[list[tuple[int, int, int]]], device: torch.device) -> dict[str, Any]:
+                   plan: list[list[tuple[int, int, int]]], device: torch.device,
+                   obs_keys: Sequence[str]) -> dict[str, Any]:
     """Stack the planned slices into time-major tensors (T, B, ...)."""
-    keys = (*OBS_KEYS, "prev_actions", "actions")
+    keys = (*obs_keys, "prev_actions", "actions")
     cols: dict[str, list[np.ndarray]] = {k: [] for k in (*keys, "weights", "episode_start")}
     for segs in plan:
         for k in keys:
@@ -238,7 +242,7 @@ def gather_rollout(data: Sequence[Mapping[str, np.ndarray]], weights: Sequence[n
         cols["episode_start"].append(np.concatenate(
             [np.arange(t0, t1) == 0 for e, t0, t1 in segs]))
     batch = {k: torch.from_numpy(np.stack(v, axis=1)).to(device) for k, v in cols.items()}
-    return {"obs": {k: batch[k] for k in OBS_KEYS}, **{k: batch[k] for k in
+    return {"obs": {k: batch[k] for k in obs_keys}, **{k: batch[k] for k in
             ("prev_actions", "actions", "weights", "episode_start")}}
 
 
@@ -380,7 +384,7 @@ def train_il(episodes: Sequence[Mapping[str, np.ndarray]], cfg: Mapping[str, Any
         for group in optimizer.param_groups:
             group["lr"] = lr
 
-        batch = gather_rollout(data, weights, streams.next_rollout(tcfg.rollout_length), device)
+        batch = gather_rollout(data, weights, streams.next_rollout(tcfg.rollout_length), device, pcfg.obs_keys)
         out = policy(batch["obs"], batch["prev_actions"], hidden, batch["episode_start"])
         loss = weighted_bc_loss(out.logits, batch["actions"], batch["weights"])
         if not torch.isfinite(loss):

@@ -37,7 +37,7 @@ from torch.distributions import Categorical
 from navllm.config import to_plain
 from navllm.training.rewards import ObjectNavReward, RewardConfig
 
-POLICY_KEYS = ("rgb", "gps", "compass", "objectgoal")  # what ILPolicy reads from the obs dict
+POLICY_KEYS = ("rgb", "depth", "semantic", "gps", "compass", "objectgoal")  # what ILPolicy may read
 
 
 # --- hyper-parameters (mirror conf/training/ppo.yaml, cfg.training.ppo) ---------------------

@@ -1,0 +1,40 @@
+"""The ablation runner: jobs as parallel `navllm.run` processes sharing stages through the
+cache, a failing job reported with its log and the others finished, a rerun computing nothing."""
+from mlflow.tracking import MlflowClient
+
+from navllm import ablate
+
+FAST = ["eval.episodes=2", "sim.max_steps=40", "ablate.report=false"]
+
+
+def _overrides(tmp, jobs_order, jobs=2):
+    return ["profile=tiny", f"cache_dir={tmp}/cache", f"tracking.uri=sqlite:///{tmp}/mlflow.db",
+            f"ablate.log_dir={tmp}/logs", f"ablate.jobs={jobs}", f"ablate.jobs_order=[{','.join(jobs_order)}]",
+            *FAST]
+
+
+def _eval_runs(tmp):
+    client = MlflowClient(f"sqlite:///{tmp}/mlflow.db")
+    exp = client.get_experiment_by_name("navllm-tiny")
+    return client.search_runs([exp.experiment_id], "tags.`navllm.stage` = 'eval'")
+
+
+def test_parallel_jobs_share_stages_and_a_failing_job_does_not_stop_the_rest(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # the jobs' Hydra output dirs land here
+    # semexp and rl both need the world stage: two processes at once, one computes it
+    code = ablate.main(_overrides(tmp_path, ["semexp", "rl", "no_such_variant"]))
+    assert code == 1
+    out = capsys.readouterr().out
+    assert "no_such_variant: FAILED" in out and "semexp: done" in out and "rl: done" in out
+    assert "no_such_variant" in (tmp_path / "logs" / "no_such_variant.log").read_text()
+    logs = [(tmp_path / "logs" / f"{job}.log").read_text() for job in ("semexp", "rl")]
+    assert sum(log.count("stage world        computing") for log in logs) == 1
+    assert sum(log.count("stage world        reused") for log in logs) == 1
+    variants = sorted(r.data.tags["navllm.variant"] for r in _eval_runs(tmp_path))
+    assert variants == ["rl", "semexp"]
+
+    # once finished, a rerun (one job at a time) computes nothing
+    assert ablate.main(_overrides(tmp_path, ["semexp", "rl"], jobs=1)) == 0
+    for job in ("semexp", "rl"):
+        assert "computing" not in (tmp_path / "logs" / f"{job}.log").read_text()
+    assert len(_eval_runs(tmp_path)) == 2
