@@ -13,6 +13,9 @@ policy:                       # PIRLNav IL policy, shrunk for 64x64 frames and 2
   hidden_size: 512
   visual: {backbone: resnet10, base_planes: 16, groups: 8, stem_kernel: 3,
            compression_flat_size: 512, output_size: 256}
+  # coarse goal-pixel and depth grids beside the frame: a few hundred demos cannot teach a
+  # from-scratch ResNet which pixels are the goal (see il_policy.py); paper keeps PIRLNav's RGB only
+  extra_inputs: [goal_mask, depth]
 training:
   finetune: {episodes: 120, iterations: 800, batch_size: 6, lr: 3.0e-3, warmup: 50, checkpoint_every: 200}
   il: {updates: 600, batch_episodes: 8}

@@ -15,6 +15,9 @@ policy:                       # PIRLNav IL policy, shrunk for 32x32 frames and 2
   hidden_size: 256
   visual: {backbone: resnet10, layers: [1, 1, 1], base_planes: 16, groups: 8, stem_kernel: 3,
            stem_pool: false, compression_flat_size: 256, output_size: 128}
+  # coarse goal-pixel and depth grids beside the frame: a few hundred demos cannot teach a
+  # from-scratch ResNet which pixels are the goal (see il_policy.py); paper keeps PIRLNav's RGB only
+  extra_inputs: [goal_mask, depth]
 training:
   finetune: {episodes: 16, iterations: 150, batch_size: 6, lr: 3.0e-3, warmup: 15, checkpoint_every: 30, log_every: 10}
   il: {updates: 300, batch_episodes: 8}
