@@ -315,14 +315,14 @@ def examples_stage(ctx: RunContext, world: StageOutput, demos: StageOutput, il: 
 
 
 def build_navllm_of(cfg: DictConfig, llm: StageOutput | None, obs_enc: StageOutput | None,
-                    il: StageOutput):
+                    il: StageOutput | None):
     from navllm.models.il_policy import load_policy
     from navllm.models.navllm_model import NavLLM
     from navllm.models.llm import load_llm
 
     model_llm, tokenizer = load_llm(llm_config(cfg, llm), str(RunContext.from_config(cfg).cache_dir),
                                     log=log.info)
-    history_dim = load_policy(il.path(IL_CHECKPOINT)).hidden_size
+    history_dim = load_policy(il.path(IL_CHECKPOINT)).hidden_size if il is not None else None
     return NavLLM(cfg.model, model_llm, tokenizer, load_obs_encoder_of(cfg, obs_enc),
                   history_dim=history_dim, prompt_cfg=cfg.get("prompt"))
 
@@ -368,9 +368,12 @@ def run_navllm(cfg: DictConfig) -> dict:
     ctx = setup_run(cfg)
     world = world_stage(ctx)
     demos = demos_stage(ctx, world)
-    il = il_stage(ctx, world, demos)
     llm = llm_stage(ctx)
     obs_enc = obs_encoder_stage(ctx, world, demos)
+    # the IL collector: the history source, and the source of the fine-tuning examples' P_SOTA.
+    # After llm and obs_encoder, so that a parallel job computes those while another trains IL.
+    needs_il = cfg.model.history == "collector" or bool(cfg.model.finetune)
+    il = il_stage(ctx, world, demos) if needs_il else None
     finetuned = None
     if cfg.model.finetune:
         examples = examples_stage(ctx, world, demos, il, obs_enc)
@@ -381,7 +384,7 @@ def run_navllm(cfg: DictConfig) -> dict:
         "finetune": cfg.model.finetune, "llm": cfg.llm.name, "trainable": cfg.llm.trainable,
         "decode": cfg.model.decode,
         "checkpoint": finetuned.key if finetuned is not None else None,
-        "history_collector": il.key,
+        "history_collector": il.key if il is not None else None,
     }
     agent_stage = finetuned or il
     factory = navllm_agent_factory(cfg, llm, obs_enc, il, finetuned)

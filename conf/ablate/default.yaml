@@ -4,11 +4,11 @@
 # second ablation recomputes nothing.
 #
 # Jobs start in this order as workers free up: first the ones whose stages the others reuse
-# (il: homes, demonstrations, the collector; no_ft: the LLM and the observation encoder; full:
-# the fine-tuning examples), the sweep after full (its w = 0.8 trial is full's stages), the
-# short baselines last to fill the gaps. `sweep:NAME` is a sweep in sweeps/.
-jobs_order: [il, no_ft, full, direct_action, "sweep:mixing_weight", no_collision_check, consecutive_obs,
-             rl_ft, semexp, rl]
+# (il: homes, demonstrations, the collector; no_ft: the LLM and the observation encoder, while
+# il trains), the short baselines that need no IL, full (the fine-tuning examples), the sweep
+# after full (its w = 0.8 trial is full's stages). `sweep:NAME` is a sweep in sweeps/.
+jobs_order: [il, no_ft, rl, semexp, full, direct_action, "sweep:mixing_weight", no_collision_check,
+             consecutive_obs, rl_ft]
 jobs: 2                  # jobs at once; the laptop has 2 cores (each job then gets threads // jobs)
 sweep_trials: 4          # the study's total trials (relaunching adds none once reached)
 log_dir: ablate_logs/${profile.name}   # one <job>.log each; relative to the launch directory
