@@ -34,7 +34,7 @@ from navllm.training.rewards import RewardConfig
 
 RL_FT_CHECKPOINT = "rl_ft_policy.safetensors"
 FROZEN_MODULES = ("visual_encoder", "gps_embedding", "compass_embedding", "goal_embedding",
-                  "prev_action_embedding")
+                  "prev_action_embedding", "extra_embedding")  # extra_embedding: None without extra_inputs
 ACTOR_MODULES = ("actor", "rnn")
 CRITIC_MODULES = ("critic",)
 
@@ -93,7 +93,8 @@ def learning_rates(update: int, cfg: RLFtConfig) -> dict[str, float]:
 def prepare_policy(policy: nn.Module, seed: int) -> list[dict]:
     """Freeze the encoder and embeddings, re-initialise the critic; return Adam param groups."""
     for name in FROZEN_MODULES:
-        getattr(policy, name).requires_grad_(False)
+        if getattr(policy, name) is not None:
+            getattr(policy, name).requires_grad_(False)
     gen_state = torch.random.get_rng_state()
     torch.manual_seed(seed)
     nn.init.orthogonal_(policy.critic.weight)
