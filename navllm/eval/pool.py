@@ -10,6 +10,8 @@ import multiprocessing as mp
 import traceback
 from typing import Callable
 
+from navllm.sim.vector import stop_workers
+
 
 def _worker(conn, env_factory: Callable) -> None:
     import torch
@@ -77,12 +79,4 @@ class EnvPool:
         if self.local_env is not None:
             self.local_env.close()
             return
-        for conn in self.conns:
-            try:
-                conn.send(("close", None))
-            except (BrokenPipeError, OSError):
-                pass
-        for proc in self.procs:
-            proc.join(timeout=5)
-            if proc.is_alive():
-                proc.terminate()
+        stop_workers(self.conns, self.procs)

@@ -120,6 +120,21 @@ def _worker(conn, env_kwargs: list[dict], first: int, buffers: dict, num_envs: i
         conn.close()
 
 
+def stop_workers(conns, procs, timeout_s: float = 5.0) -> None:
+    """Ask each worker to close (a ("close", None) command), wait, terminate stragglers."""
+    for conn in conns:
+        try:
+            conn.send(("close", None))
+        except (BrokenPipeError, OSError):  # the worker is gone already
+            pass
+    for proc in procs:
+        proc.join(timeout=timeout_s)
+        if proc.is_alive():
+            proc.terminate()
+    for conn in conns:
+        conn.close()
+
+
 class ObjectNavVectorEnv(gym.vector.VectorEnv):
     """`len(env_kwargs)` ObjectNavEnvs in `num_workers` processes (see the module docstring)."""
 
@@ -203,17 +218,7 @@ class ObjectNavVectorEnv(gym.vector.VectorEnv):
         return self._observations(), rewards, terminated, truncated, infos
 
     def close_extras(self, **kwargs):
-        for conn in self._conns:
-            try:
-                conn.send(("close", None))
-            except (BrokenPipeError, OSError):
-                pass
-        for proc in self._procs:
-            proc.join(timeout=5)
-            if proc.is_alive():
-                proc.terminate()
-        for conn in self._conns:
-            conn.close()
+        stop_workers(self._conns, self._procs)
 
 
 def split_episodes(episodes: list[Episode], n: int) -> list[list[Episode]]:
