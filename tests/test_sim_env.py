@@ -190,8 +190,23 @@ def test_vector_env_with_own_episode_lists(tiny, spin_s):
         assert infos["_final_info"][1] and not infos["_final_info"][0]
         assert infos["final_info"]["episode_id"][1] == per_env[1][0].episode_id
         np.testing.assert_array_equal(infos["final_obs"][1]["rgb"], single_obs["rgb"])
-        obs, *_ = venv.step(np.array([TURN_LEFT, TURN_LEFT, TURN_LEFT]))
+        obs, _, _, _, infos = venv.step(np.array([TURN_LEFT, TURN_LEFT, TURN_LEFT]))
         assert obs["semantic"].shape == (3, 32, 32, 1)
+        # the one-array-per-key batching gives what gymnasium's per-env _add_info gives
+        raw = []
+        for env_episodes in per_env:
+            env = ObjectNavEnv(sim_cfg=tiny, episodes=env_episodes)
+            env.reset()
+            raw.append(env.step(TURN_LEFT)[4])
+            env.close()
+        one_by_one = {}
+        for i, env_info in enumerate(raw):
+            one_by_one = venv._add_info(one_by_one, env_info, i)
+        batched = venv._batch_infos(raw)
+        assert batched.keys() == one_by_one.keys() and batched.keys() == infos.keys()
+        for key, value in one_by_one.items():
+            assert batched[key].dtype == value.dtype, key
+            np.testing.assert_array_equal(batched[key], value)
         with pytest.raises(ValueError, match="one action per env"):
             venv.step(np.array([TURN_LEFT]))
     finally:

@@ -207,15 +207,41 @@ class ObjectNavVectorEnv(gym.vector.VectorEnv):
         rewards = np.zeros(self.num_envs)
         terminated = np.zeros(self.num_envs, bool)
         truncated = np.zeros(self.num_envs, bool)
-        infos = {}
+        env_infos, finals = [], []
         for part, results in zip(self._slices, self._gather()):
             for j, (reward, term, trunc, info, final) in enumerate(results):
                 i = part.start + j
                 rewards[i], terminated[i], truncated[i] = reward, term, trunc
+                env_infos.append(info)
                 if final is not None:
-                    infos = self._add_info(infos, final, i)
-                infos = self._add_info(infos, info, i)
+                    finals.append((i, final))
+        infos = self._batch_infos(env_infos)
+        for i, final in finals:
+            infos = self._add_info(infos, final, i)
         return self._observations(), rewards, terminated, truncated, infos
+
+    def _batch_infos(self, env_infos: list[dict]) -> dict:
+        """The same dict as `_add_info` over every env, one array per key: a step's infos are
+        flat dicts with the same keys, and `_add_info` per env and key (17 keys x 8 envs) took
+        the caller ~1 ms a step, with both workers idle."""
+        keys = env_infos[0].keys()
+        if any(info.keys() != keys for info in env_infos) or any(isinstance(v, dict) for v in env_infos[0].values()):
+            infos = {}
+            for i, info in enumerate(env_infos):
+                infos = self._add_info(infos, info, i)
+            return infos
+        infos, present = {}, np.ones(self.num_envs, dtype=np.bool_)
+        for key, first in env_infos[0].items():
+            values = [info[key] for info in env_infos]
+            if type(first) in (int, float, bool) or isinstance(first, np.number):
+                infos[key] = np.array(values, dtype=type(first))
+            elif isinstance(first, np.ndarray):
+                infos[key] = np.stack(values).astype(first.dtype, copy=False)
+            else:
+                infos[key] = np.empty(self.num_envs, dtype=object)
+                infos[key][:] = values
+            infos[f"_{key}"] = present.copy()
+        return infos
 
     def close_extras(self, **kwargs):
         stop_workers(self._conns, self._procs)
