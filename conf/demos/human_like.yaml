@@ -15,7 +15,7 @@ frontier_reached_distance: 0.3
 frontier_choice: promising  # nearest | promising (size and heading matter too)
 promising_size_weight: 0.5
 promising_heading_weight: 0.3
-goal_margin: 0.15           # aim this far inside the view-point region
+goal_margin: 0.35           # stop this far inside the view-point region (a step early still succeeds)
 replan_every: 4             # steps between routine replans (also replans on events)
 imperfection:
   extra_look_around_prob: 0.03    # per step while exploring: turn 2-4 steps to look around

@@ -42,6 +42,7 @@ from navllm.demos.mapping import (
 from navllm.sim.actions import LOOK_DOWN, LOOK_UP, MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT
 
 SOURCES = ("human_like", "shortest_path", "frontier")
+SETTLE_STEPS = 6  # steps in the success zone before stopping short of the inner view points
 
 
 class DemoWorld(Protocol):
@@ -314,9 +315,11 @@ class MapExplorerPolicy:
         self.imp = params.imperfection
         self.goal_object = world.object_cells(goal_category)
         vp = world.view_point_cells(goal_category)
-        margin_cells = int(round(params.goal_margin / world.frame.cell_size))
-        inner = ndimage.binary_erosion(vp, iterations=margin_cells) if margin_cells else vp
-        self.view_points, self.inner_view_points = vp, inner
+        # the inner view points: at least goal_margin nearer the object than the region's outer edge
+        near = ndimage.distance_transform_edt(~self.goal_object) * world.frame.cell_size
+        reach = float(near[vp].max()) if vp.any() else 0.0
+        self.view_points, self.inner_view_points = vp, vp & (near <= reach - params.goal_margin)
+        self.steps_in_zone = 0
         self.follower = PathFollower(world, math.radians(params.turn_threshold_deg),
                                      params.waypoint_lookahead)
         self.seen = np.zeros(world.frame.shape, dtype=bool)
@@ -356,8 +359,7 @@ class MapExplorerPolicy:
     def act(self, pose: np.ndarray, collision_mask: np.ndarray) -> int:
         self.observe(pose)
         self.steps += 1
-        if self.goal_seen and (self.world.distance_to_goal(pose[:2], self.goal)
-                               < self.world.success_distance):
+        if self.goal_seen and self._stop_here(pose):
             return STOP
         if self.queue:
             action = self.queue.popleft()
@@ -380,6 +382,18 @@ class MapExplorerPolicy:
             return STOP
         self.steps_since_plan += 1
         return self.follower.act(pose, self.path_xy, passable, self._target_field, collision_mask)
+
+    def _stop_here(self, pose: np.ndarray) -> bool:
+        """Stop in the success zone once inside the inner view points, not at the zone's edge: a
+        learner that stops a step early then still succeeds (with the stop at the edge, most
+        failed IL episodes on small stopped 0.1-0.3 m short). Where there is no inner part, or
+        after SETTLE_STEPS steps in the zone without reaching it, stop where it stands."""
+        if self.world.distance_to_goal(pose[:2], self.goal) >= self.world.success_distance:
+            self.steps_in_zone = 0
+            return False
+        self.steps_in_zone += 1
+        iy, ix = (int(v) for v in self.world.frame.to_cell(pose[:2]))
+        return bool(self.inner_view_points[iy, ix]) or self.steps_in_zone > SETTLE_STEPS
 
     def _target_field(self) -> np.ndarray:
         """Geodesic distance to the current target over the cells seen when it was planned."""
