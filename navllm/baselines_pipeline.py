@@ -18,7 +18,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from navllm.pipeline import (
     IL_CHECKPOINT, _log_metric, setup_run, demos_stage, eval_metrics, eval_stage, il_stage,
-    load_episodes_of, policy_agent_factory, world_stage,
+    load_episodes_of, policy_agent, world_stage,
 )
 from navllm.tracking.stages import RunContext, StageOutput, run_stage
 
@@ -57,9 +57,7 @@ def run_rl(cfg: DictConfig) -> dict:
     ctx = setup_run(cfg)
     world = world_stage(ctx)
     rl = train_rl_stage(ctx, world)
-    deterministic = bool(cfg.eval.deterministic)
-    agent_config = {"kind": "rl", "checkpoint": rl.key, "deterministic": deterministic}
-    make = policy_agent_factory(rl, RL_CHECKPOINT, deterministic)
+    make, agent_config = policy_agent(cfg, rl, RL_CHECKPOINT, "rl")
     return eval_metrics(eval_stage(ctx, world, rl, make, agent_config))
 
 
@@ -89,9 +87,7 @@ def run_rl_ft(cfg: DictConfig) -> dict:
     demos = demos_stage(ctx, world)
     il = il_stage(ctx, world, demos)
     ft = train_rl_ft_stage(ctx, world, il)
-    deterministic = bool(cfg.eval.deterministic)
-    agent_config = {"kind": "rl_ft", "checkpoint": ft.key, "deterministic": deterministic}
-    make = policy_agent_factory(ft, RL_FT_CHECKPOINT, deterministic)
+    make, agent_config = policy_agent(cfg, ft, RL_FT_CHECKPOINT, "rl_ft")
     return eval_metrics(eval_stage(ctx, world, ft, make, agent_config))
 
 

@@ -133,15 +133,19 @@ def il_stage(ctx: RunContext, world: StageOutput, demos: StageOutput) -> StageOu
     return run_stage(ctx, "train_il", config, {"world": world, "demos": demos}, compute)
 
 
-def policy_agent_factory(stage: StageOutput, checkpoint: str, deterministic: bool) -> Callable:
-    """An ILAgent on a checkpoint in ILPolicy format (IL, RL and RL_Ft share the network)."""
+def policy_agent(cfg: DictConfig, stage: StageOutput, checkpoint: str, kind: str) -> tuple[Callable, dict]:
+    """(factory, agent config) of an ILAgent on a checkpoint in ILPolicy format (IL, RL and RL_Ft
+    share the network); the agent config keys the eval stage. `eval.deterministic: false` samples
+    the action, seeded by `seed`."""
+    deterministic, seed = bool(cfg.eval.deterministic), int(cfg.seed)
+    agent_config = {"kind": kind, "checkpoint": stage.key, "deterministic": deterministic, "seed": seed}
 
     def make():
         from navllm.models.il_policy import ILAgent, load_policy
 
-        return ILAgent(load_policy(stage.path(checkpoint)), deterministic=deterministic)
+        return ILAgent(load_policy(stage.path(checkpoint)), deterministic=deterministic, seed=seed)
 
-    return make
+    return make, agent_config
 
 
 # --- evaluation ----------------------------------------------------------------------
@@ -399,9 +403,7 @@ def run_il(cfg: DictConfig) -> dict:
     world = world_stage(ctx)
     demos = demos_stage(ctx, world)
     il = il_stage(ctx, world, demos)
-    deterministic = bool(cfg.eval.deterministic)
-    agent_config = {"kind": "il", "checkpoint": il.key, "deterministic": deterministic}
-    make = policy_agent_factory(il, IL_CHECKPOINT, deterministic)
+    make, agent_config = policy_agent(cfg, il, IL_CHECKPOINT, "il")
     return eval_metrics(eval_stage(ctx, world, il, make, agent_config))
 
 
