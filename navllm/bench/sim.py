@@ -40,7 +40,9 @@ def main(argv=None) -> int:
     inner = env.unwrapped
     venv = make_vector_env(args.num_envs, num_workers=args.num_workers, spin_s=args.spin_s, split=args.split,
                            sim_cfg=cfg, seed=args.seed)
-    venv.reset(seed=0)
+    # every env of the vector env starts the single env's episode (seeded reset: the same index),
+    # so both time the same homes and views; only the random actions differ
+    venv.reset(seed=[0] * args.num_envs)
     for _ in range(20):  # warm-up
         env.step(int(rng.integers(1, 6)))
         venv.step(rng.integers(1, 6, args.num_envs))
