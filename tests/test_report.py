@@ -88,7 +88,7 @@ def store(tmp_path_factory):
         if is_trial:
             with open_dict(run_cfg):
                 run_cfg.tracking.parent_run_id = sweep_parent
-        agent = {"kind": "random", "seed": seed, "variant": variant}
+        agent = {"kind": "random", "seed": seed, "variant": variant, "deterministic": variant != "il"}
         if weight is not None:
             agent["mix_weight"] = weight
         if variant == "full":
@@ -145,6 +145,8 @@ def test_three_tables_with_numbers_and_not_run(store):
         if run is not None:
             assert run.run_id in md and run.tags["navllm.cache_key"] in md
     assert "`agent.llm` = `random-stand-in`" in md  # the backbone section reads the params
+    sampled_note = next(line for line in md.splitlines() if "sampled their actions" in line)
+    assert sampled_note.startswith("- `il` sampled"), sampled_note  # only il's run says deterministic False
     tex = store["report"].latex.read_text()
     for token in (r"\toprule", r"\midrule", r"\bottomrule", r"\usepackage{booktabs",
                   "not run", "tbl:sota_bc", "tbl:variants", "tbl:collision"):

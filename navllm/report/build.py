@@ -238,6 +238,12 @@ def build_report(cfg: DictConfig) -> Report:
             sel.notes.append("The default mixing weight is unknown, so Ours is the latest "
                              "non-sweep `full` run at whatever weight it used.")
         results = tables.compute_results(sel.chosen, **boot)
+        sampled = sorted(v for v, res in results.items()
+                         if res.ran and res.run.params.get("agent.deterministic") == "False")
+        if sampled:
+            sel.notes.append(f"{', '.join(f'`{v}`' for v in sampled)} sampled their actions (seeded; "
+                             "`eval.deterministic: false`, as habitat-baselines evaluates); the others "
+                             "took the most likely action.")
         if out_dir.exists():
             shutil.rmtree(out_dir / "figures", ignore_errors=True)
         out_dir.mkdir(parents=True, exist_ok=True)
