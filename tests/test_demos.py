@@ -110,20 +110,24 @@ def test_spin_stops_when_the_goal_comes_into_view(sim_cfg):
         assert seen_after <= run <= seen_after + 1, demo.actions
 
 
-def test_human_like_stops_inside_the_inner_view_points(sim_cfg):
-    # The success zone's edge is 1 m from the chair; the demonstrator walks goal_margin deeper
-    # before it stops, so that a learner stopping a step early still lands in the zone.
+def test_stop_inside_stops_inside_the_inner_view_points(sim_cfg):
+    # The success zone's edge is 1 m from the chair; by default the demonstrator stops on
+    # entering it, with stop_inside it walks goal_margin deeper first.
     home = _box_room()
     world = SimDemoWorld(home, sim_cfg)
     grid = NavGrid.from_config(home, sim_cfg)
-    params = explorer_params(demos_cfg("human_like"))
-    assert params.goal_margin >= 0.25  # at least one forward step
-    for x, y in ((0.5, 0.5), (0.4, 2.6), (2.6, 0.4)):
-        ep = Episode("hand_2", "test", -1, (x, y), 0.0, CHAIR, grid.distance_to_goal(x, y, CHAIR))
-        demo = demonstrate(ep, world, "human_like", params, seed=0)
-        fx, fy = demo.poses[-1, :2]
-        to_chair = math.hypot(max(2.4 - fx, 0.0, fx - 2.9), max(2.4 - fy, 0.0, fy - 2.9))
-        assert demo.success and to_chair <= 1.0 - params.goal_margin + grid.cell_size, (x, y, to_chair)
+    for stop_inside in (False, True):
+        params = explorer_params(demos_cfg("human_like", stop_inside=stop_inside, goal_margin=0.35))
+        for x, y in ((0.5, 0.5), (0.4, 2.6), (2.6, 0.4)):
+            ep = Episode("hand_2", "test", -1, (x, y), 0.0, CHAIR, grid.distance_to_goal(x, y, CHAIR))
+            demo = demonstrate(ep, world, "human_like", params, seed=0)
+            fx, fy = demo.poses[-1, :2]
+            to_chair = math.hypot(max(2.4 - fx, 0.0, fx - 2.9), max(2.4 - fy, 0.0, fy - 2.9))
+            assert demo.success, (stop_inside, x, y)
+            if stop_inside:
+                assert to_chair <= 1.0 - 0.35 + grid.cell_size, (x, y, to_chair)
+            else:
+                assert to_chair > 1.0 - 0.35 + grid.cell_size, (x, y, to_chair)
 
 
 def _box_room():

@@ -15,7 +15,10 @@ frontier_reached_distance: 0.3
 frontier_choice: promising  # nearest | promising (size and heading matter too)
 promising_size_weight: 0.5
 promising_heading_weight: 0.3
-goal_margin: 0.35           # stop this far inside the view-point region (a step early still succeeds)
+goal_margin: 0.15           # aim this far inside the view-point region
+stop_inside: false          # true: also stop goal_margin inside it (else on entering the success zone).
+                            # On small, true with goal_margin 0.35: IL 0.775 val success (sampled), but
+                            # NavLLM full 0.05: argmax reaches the goal and presses into it, never stops
 replan_every: 4             # steps between routine replans (also replans on events)
 imperfection:
   extra_look_around_prob: 0.03    # per step while exploring: turn 2-4 steps to look around

@@ -153,6 +153,7 @@ class ExplorerParams:
     promising_size_weight: float = 0.5  # metres of path traded per metre of frontier length
     promising_heading_weight: float = 0.3  # metres of path traded per radian of turning
     goal_margin: float = 0.15  # aim this far inside the view-point region
+    stop_inside: bool = False  # stop goal_margin inside it too (else on entering the success zone)
     replan_every: int = 4  # steps between routine replans (also replans on events)
     imperfection: Imperfection = field(default_factory=Imperfection)
     perturbation: Perturbation = field(default_factory=Perturbation)
@@ -315,10 +316,14 @@ class MapExplorerPolicy:
         self.imp = params.imperfection
         self.goal_object = world.object_cells(goal_category)
         vp = world.view_point_cells(goal_category)
-        # the inner view points: at least goal_margin nearer the object than the region's outer edge
-        near = ndimage.distance_transform_edt(~self.goal_object) * world.frame.cell_size
-        reach = float(near[vp].max()) if vp.any() else 0.0
-        self.view_points, self.inner_view_points = vp, vp & (near <= reach - params.goal_margin)
+        if params.stop_inside:  # the inner view points: goal_margin nearer the object than the outer edge
+            near = ndimage.distance_transform_edt(~self.goal_object) * world.frame.cell_size
+            reach = float(near[vp].max()) if vp.any() else 0.0
+            inner = vp & (near <= reach - params.goal_margin)
+        else:  # the region eroded by goal_margin: only where to aim (it stops on entering the zone)
+            margin_cells = int(round(params.goal_margin / world.frame.cell_size))
+            inner = ndimage.binary_erosion(vp, iterations=margin_cells) if margin_cells else vp
+        self.view_points, self.inner_view_points = vp, inner
         self.steps_in_zone = 0
         self.follower = PathFollower(world, math.radians(params.turn_threshold_deg),
                                      params.waypoint_lookahead)
@@ -384,13 +389,13 @@ class MapExplorerPolicy:
         return self.follower.act(pose, self.path_xy, passable, self._target_field, collision_mask)
 
     def _stop_here(self, pose: np.ndarray) -> bool:
-        """Stop in the success zone once inside the inner view points, not at the zone's edge: a
-        learner that stops a step early then still succeeds (with the stop at the edge, most
-        failed IL episodes on small stopped 0.1-0.3 m short). Where there is no inner part, or
-        after SETTLE_STEPS steps in the zone without reaching it, stop where it stands."""
-        if self.world.distance_to_goal(pose[:2], self.goal) >= self.world.success_distance:
+        """Stop on entering the success zone, or with `stop_inside` once inside the inner view
+        points (a learner that stops a step early then still succeeds), stopping where it stands
+        after SETTLE_STEPS steps in the zone without reaching them."""
+        in_zone = self.world.distance_to_goal(pose[:2], self.goal) < self.world.success_distance
+        if not (in_zone and self.params.stop_inside):
             self.steps_in_zone = 0
-            return False
+            return in_zone
         self.steps_in_zone += 1
         iy, ix = (int(v) for v in self.world.frame.to_cell(pose[:2]))
         return bool(self.inner_view_points[iy, ix]) or self.steps_in_zone > SETTLE_STEPS
