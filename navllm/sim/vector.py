@@ -222,8 +222,8 @@ class ObjectNavVectorEnv(gym.vector.VectorEnv):
 
     def _batch_infos(self, env_infos: list[dict]) -> dict:
         """The same dict as `_add_info` over every env, one array per key: a step's infos are
-        flat dicts with the same keys, and `_add_info` per env and key (17 keys x 8 envs) took
-        the caller ~1 ms a step, with both workers idle."""
+        flat dicts with the same keys. `_add_info` per env and key (17 keys x 8 envs) kept the
+        caller busy 0.33 ms of a 9 ms step, with both workers idle; this makes it 0.25 ms."""
         keys = env_infos[0].keys()
         if any(info.keys() != keys for info in env_infos) or any(isinstance(v, dict) for v in env_infos[0].values()):
             infos = {}
