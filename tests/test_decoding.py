@@ -6,10 +6,11 @@ import torch
 from transformers.utils import logging
 
 from navllm.models.answers import format_distribution, parse_answers
-from navllm.models.decoding import (AnswerTemplate, answer_length, decode_distribution, generate_answers,
-                                    score_actions)
+from navllm.models.decoding import (AnswerTemplate, PrefixCache, answer_length, decode_distribution,
+                                    generate_answers, score_actions)
 from navllm.models.llm import build_tiny_llm, load_llm
 from navllm.models.navllm_model import NavLLM, ObsWindow, load_trainable, save_trainable
+from navllm.models.prompt import splice
 
 logging.disable_progress_bar()
 logging.set_verbosity_error()
@@ -117,6 +118,40 @@ def test_constrained_equals_greedy_generate_on_trained_model(trained):
     assert res["forwards"] < 18
     out_c, out_g = model.act(batch), model.act(batch, "generate")
     assert (out_c.actions == out_g.actions).all() and out_c.texts == out_g.texts and out_c.parse_failures == 0
+
+
+def test_prefix_cache_gives_the_uncached_answers(llm_dir):
+    torch.manual_seed(3)
+    llm, tok = load_llm({**TINY, "path": str(llm_dir)})
+    model = NavLLM({"history": "collector", "history_qformer": QF}, llm, tok, obs_dim=8, history_dim=12)
+    rng = np.random.default_rng(3)
+    goals = np.array([0, 5, 1, 5, 2, 3, 4])             # tv_monitor's prefix is longer than chair's
+    sugg = rng.dirichlet(np.ones(6), len(goals))
+    batch = {"goal": goals, "obs_features": torch.randn(len(goals), 32, 8),
+             "history_features": torch.randn(len(goals), 12), "suggested_probs": sugg}
+    embed = llm.get_input_embeddings()
+    with torch.no_grad():
+        sp = model.splice(batch, None, "left")
+        # made-up prompts whose prefixes end at different columns: some rows get nothing cached
+        odd = splice(tok, embed, ["a <ImageHere> b", "a much longer lead in <ImageHere> b", "c <ImageHere> b c d e"],
+                     {"image": torch.randn(3, 32, llm.config.hidden_size)}, None, "left")
+    assert len({len(p) for p in sp.text_prefixes}) > 1
+    for s_ in (sp, odd):
+        cache = PrefixCache(llm)
+        _, K = cache.batch(s_.text_prefixes, s_.attention_mask)
+        assert K > 0
+        plain = decode_distribution(llm, s_.inputs_embeds, s_.attention_mask, model.template)
+        cached = decode_distribution(llm, s_.inputs_embeds, s_.attention_mask, model.template, None, cache,
+                                     s_.text_prefixes)
+        assert torch.equal(plain["digits"], cached["digits"])
+        with torch.no_grad():
+            a = score_actions(llm, s_.inputs_embeds, s_.attention_mask, model.template)
+            b = score_actions(llm, s_.inputs_embeds, s_.attention_mask, model.template, cache, s_.text_prefixes)
+        assert torch.allclose(a, b, atol=1e-4)
+    model.act(batch)
+    assert len(model.prefix_cache.entries) == len(set(goals.tolist()))   # one prefix per goal, computed once
+    model.train()
+    assert not model.prefix_cache.entries                            # training changes the weights: cleared
 
 
 def test_score_actions_is_exact(llm_dir):

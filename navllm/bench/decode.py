@@ -1,6 +1,6 @@
 """Benchmark: constrained answer decoding vs transformers' generate of the whole answer.
 
-    python -m navllm.bench decode [--envs 8] [--train-steps 200] [--reps 5] [--seed 0] [--threads 1]
+    python -m navllm.bench decode [--envs 8] [--train-steps 200] [--reps 5] [--seed 0] [--threads N]
 
 Builds the tiny LLM (random init), trains the whole NavLLM (llm.trainable=all) for a few
 hundred seeded steps on synthetic batches through the real path (collector prompt with
@@ -9,7 +9,12 @@ targets mix_targets(P_SOTA, a random demo action, a random collision mask, 0.8))
 generation writes template-following answers, then decodes one batch of `--envs` prompts
 both ways and prints ONE JSON line:
 
-Timings are the fastest of --reps calls after a warm-up, on --threads torch threads.
+Timings are the fastest of --reps calls after a warm-up, the methods taking turns, on 1 torch
+thread and on --threads (default torch's own: the machine's cores); each headline rate is its
+method at its faster thread count (`naive_threads`, `constrained_threads`; every setting in
+`by_threads`; 1 thread is the eval's setting, where simulator workers share the cores). The
+constrained decoder keeps the prompts' leading text in its PrefixCache from the warm-up call on,
+as an evaluation does from its first steps (one entry per goal).
 
   naive_steps_per_s        env-steps/s of greedy `generate` (whole answer) on the spliced batch
   constrained_steps_per_s  env-steps/s of decode_distribution (forced template + greedy digits)
@@ -18,6 +23,7 @@ Timings are the fastest of --reps calls after a warm-up, on --threads torch thre
   same_answers             the answers are identical on every prompt
   template_rate            fraction of generate's answers that follow the template exactly
   act_*_steps_per_s        the same through NavLLM.act (prompt rendering + splicing included)
+  by_threads               naive, constrained and speedup at each thread count
 """
 from __future__ import annotations
 
@@ -63,15 +69,25 @@ def train(model, steps: int, batch_size: int, lr: float, seed: int, obs_dim: int
     return loss.item()
 
 
-def _rate(fn, n_envs: int, reps: int):
-    """env-steps/s from the fastest of `reps` timed calls after one warm-up (the machine is shared:
-    the minimum is the least disturbed measurement)."""
-    out, best = fn(), float("inf")
-    for _ in range(reps):
-        t = time.perf_counter()
-        out = fn()
-        best = min(best, time.perf_counter() - t)
-    return n_envs / best, out
+def _rates(fns: dict, n_envs: int, reps: int, threads=(None,)) -> dict:
+    """env-steps/s of each function on each thread count, {(name, threads): rate}: the fastest of
+    `reps` timed calls after one warm-up, all settings taking turns in every repetition so that a
+    slow spell of the shared machine hits them alike (the minimum is the least disturbed one).
+    The outputs of the last calls are under `outputs`, by the same keys."""
+    best, outs = {}, {}
+    for rep in range(reps + 1):
+        for n_threads in threads:
+            if n_threads is not None:
+                torch.set_num_threads(n_threads)
+            for name, fn in fns.items():
+                t = time.perf_counter()
+                outs[(name, n_threads)] = fn()
+                if rep > 0:  # rep 0 is the warm-up
+                    key = (name, n_threads)
+                    best[key] = min(best.get(key, float("inf")), time.perf_counter() - t)
+    rates = {key: n_envs / b for key, b in best.items()}
+    rates["outputs"] = outs
+    return rates
 
 
 def main(argv=None) -> int:
@@ -89,7 +105,8 @@ def run(argv=None) -> dict:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--hidden", type=int, default=128)
     ap.add_argument("--layers", type=int, default=2)
-    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--threads", type=int, default=torch.get_num_threads(),
+                    help="torch threads to try besides 1 (default: torch's default, the machine's cores)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
@@ -97,7 +114,7 @@ def run(argv=None) -> dict:
     hf_logging.disable_progress_bar()
     hf_logging.set_verbosity_error()
     from navllm.models.answers import follows_template, parse_answers, round_hundredths
-    from navllm.models.decoding import answer_length, decode_distribution, generate_answers
+    from navllm.models.decoding import PrefixCache, answer_length, decode_distribution, generate_answers
     from navllm.models.llm import build_tiny_llm, load_llm
     from navllm.models.navllm_model import NavLLM
 
@@ -121,32 +138,47 @@ def run(argv=None) -> dict:
         sp = model.splice(batch, None, "left")
     n_new = answer_length(model.template) + 2
     torch.set_grad_enabled(False)
-    prefill_rate, _ = _rate(lambda: llm(inputs_embeds=sp.inputs_embeds, attention_mask=sp.attention_mask,
-                                        position_ids=sp.position_ids, logits_to_keep=1), args.envs, args.reps)
-    naive_rate, texts = _rate(lambda: generate_answers(llm, tok, sp.inputs_embeds, sp.attention_mask, n_new),
-                              args.envs, args.reps)
     proposal = np.stack([round_hundredths(p) for p in batch["suggested_probs"]])
-    cons_rate, res = _rate(lambda: decode_distribution(llm, sp.inputs_embeds, sp.attention_mask, model.template,
-                                                       proposal), args.envs, args.reps)
-    cons_texts = [tok.decode(ids, skip_special_tokens=True) for ids in res["ids"]]
+    prefix_cache = PrefixCache(llm)  # filled by the warm-up call, as by an evaluation's first steps
+    fns = {"prefill": lambda: llm(inputs_embeds=sp.inputs_embeds, attention_mask=sp.attention_mask,
+                                  position_ids=sp.position_ids, logits_to_keep=1),
+           "naive": lambda: generate_answers(llm, tok, sp.inputs_embeds, sp.attention_mask, n_new),
+           "constrained": lambda: decode_distribution(llm, sp.inputs_embeds, sp.attention_mask, model.template,
+                                                      proposal, prefix_cache, sp.text_prefixes)}
+    thread_counts = sorted({1, args.threads})
+    rates = _rates(fns, args.envs, args.reps, thread_counts)
+    torch.set_num_threads(args.threads)
+    # each method at its faster thread count: neither is handicapped by a setting that suits the other
+    best = {name: max(thread_counts, key=lambda t: rates[(name, t)]) for name in fns}
+    naive_rate, cons_rate, prefill_rate = (rates[(n, best[n])] for n in ("naive", "constrained", "prefill"))
     fallback = batch["suggested_probs"]
-    naive = parse_answers(texts, "distribution", fallback)
-    cons = parse_answers(cons_texts, "distribution", fallback)
+    same_actions, same_answers = True, True
+    for t in thread_counts:  # the answers on every thread count
+        texts, res = rates["outputs"][("naive", t)], rates["outputs"][("constrained", t)]
+        cons_texts = [tok.decode(ids, skip_special_tokens=True) for ids in res["ids"]]
+        naive = parse_answers(texts, "distribution", fallback)
+        cons = parse_answers(cons_texts, "distribution", fallback)
+        same_actions &= bool((naive.actions == cons.actions).all())
+        same_answers &= all(a == b for a, b in zip(texts, cons_texts))
     template_rate = float(np.mean([follows_template(t) for t in texts]))
-    act_naive, _ = _rate(lambda: model.act(batch, "generate"), args.envs, args.reps)
-    act_cons, _ = _rate(lambda: model.act(batch, "constrained"), args.envs, args.reps)
+    act = _rates({"naive": lambda: model.act(batch, "generate"), "constrained": lambda: model.act(batch)},
+                 args.envs, args.reps)
     result = {
         "bench": "decode", "envs": args.envs, "train_steps": args.train_steps, "final_train_loss": round(final_loss, 4),
         "train_s": round(train_s, 1), "answer_tokens": n_new - 2,
         "naive_steps_per_s": round(naive_rate, 2), "constrained_steps_per_s": round(cons_rate, 2),
         "speedup": round(cons_rate / naive_rate, 2),
-        "prefill_only_steps_per_s": round(prefill_rate, 2),   # the prompt forward alone: no decoder beats it
-        "same_actions": bool((naive.actions == cons.actions).all()),
-        "same_answers": bool(all(a == b for a, b in zip(texts, cons_texts))),
+        "prefill_only_steps_per_s": round(prefill_rate, 2),   # one forward of the whole prompt, nothing decoded
+        "same_actions": same_actions, "same_answers": same_answers,
         "template_rate": round(template_rate, 3), "naive_parse_failures": naive.failures,
-        "act_naive_steps_per_s": round(act_naive, 2), "act_constrained_steps_per_s": round(act_cons, 2),
+        "act_naive_steps_per_s": round(act[("naive", None)], 2),
+        "act_constrained_steps_per_s": round(act[("constrained", None)], 2),
         "distinct_actions": int(len(set(cons.actions.tolist()))), "constrained_forwards": res["forwards"],
-        "device": "cpu", "threads": args.threads,
+        "device": "cpu", "naive_threads": best["naive"], "constrained_threads": best["constrained"],
+        "by_threads": {str(t): {"naive_steps_per_s": round(rates[("naive", t)], 2),
+                                "constrained_steps_per_s": round(rates[("constrained", t)], 2),
+                                "speedup": round(rates[("constrained", t)] / rates[("naive", t)], 2)}
+                       for t in thread_counts},
     }
     torch.set_grad_enabled(True)
     print(json.dumps(result))

@@ -126,14 +126,69 @@ def _crop(cache, length: int) -> None:
         cache.crop(-extra)
 
 
+class PrefixCache:
+    """Keys and values of prompt prefixes, computed once per distinct prefix, then reused.
+
+    Every prompt begins with text up to its first soft token ("###Human: Imagine you are a
+    robot, ... to find <Goal>chair</Goal>. With current observation <Img>"); in evaluation
+    (fixed paraphrase) that text is the same at every step, one per goal category. Its keys and
+    values depend only on those tokens and their positions (0, 1, ...: position ids count real
+    tokens), so they are computed once, alone, and copied into each batch's cache instead of
+    being recomputed: exact up to the last bits of float sums. Entries go stale when the LLM's
+    weights change: NavLLM clears its cache whenever train()/eval() switches mode or weights load.
+    """
+
+    def __init__(self, model, max_entries: int = 64):
+        self.model, self.max_entries, self.entries = model, max_entries, {}
+
+    def clear(self) -> None:
+        self.entries.clear()
+
+    def _kv(self, ids: tuple) -> list:
+        kv = self.entries.get(ids)
+        if kv is None:
+            if len(self.entries) >= self.max_entries:
+                self.entries.pop(next(iter(self.entries)))  # oldest first
+            device = self.model.get_input_embeddings().weight.device
+            cache = _cache(self.model)
+            embeds = self.model.get_input_embeddings()(torch.tensor([ids], device=device))
+            self.model(inputs_embeds=embeds, position_ids=torch.arange(len(ids), device=device)[None],
+                       cache=cache, use_cache=True, logits_to_keep=1)
+            kv = self.entries[ids] = [(layer.keys, layer.values) for layer in cache.layers]
+        return kv
+
+    @torch.no_grad()
+    def batch(self, text_prefixes: list, attention_mask: torch.Tensor):
+        """(cache, K): a cache holding columns [0, K) of a left-padded batch, where K is the first
+        column that is not prefix text in every row (each row: leading padding, then its prefix)."""
+        offsets = (attention_mask.shape[1] - attention_mask.sum(1)).tolist()   # left padding per row
+        K = min(off + len(ids) for off, ids in zip(offsets, text_prefixes))
+        if K <= 0 or K >= attention_mask.shape[1]:
+            return _cache(self.model), 0
+        rows = [self._kv(tuple(ids)) if K > off else None for off, ids in zip(offsets, text_prefixes)]
+        template = next(r for r in rows if r is not None)
+        cache = _cache(self.model)
+        for layer, (k0, v0) in enumerate(template):
+            keys = k0.new_zeros(len(rows), k0.shape[1], K, k0.shape[3])   # padding columns: masked out
+            values = v0.new_zeros(len(rows), v0.shape[1], K, v0.shape[3])
+            for b, (row, off) in enumerate(zip(rows, offsets)):
+                if row is not None:
+                    keys[b, :, off:] = row[layer][0][0, :, :K - off]
+                    values[b, :, off:] = row[layer][1][0, :, :K - off]
+            cache.update(keys, values, layer)
+        return cache, K
+
+
 @torch.no_grad()
-def decode_distribution(model, inputs_embeds, attention_mask, template: AnswerTemplate, proposal=None) -> dict:
+def decode_distribution(model, inputs_embeds, attention_mask, template: AnswerTemplate, proposal=None,
+                        prefix_cache: PrefixCache | None = None, text_prefixes=None) -> dict:
     """Greedy digits in the forced template, exactly, by guess-and-verify (left-padded batch).
 
     proposal: (B, 6) hundredths to guess first (e.g. the history collector's suggestion,
     which the model mostly copies), default all zeros. Returns a dict with `cents` (B, 6),
     `probs` (B, 6) (cents renormalised), `valid` (B,) (cents not all zero), `digits` (B, 18),
-    `ids` (B lists of answer ids incl. eos) and `forwards` (LLM calls made)."""
+    `ids` (B lists of answer ids incl. eos) and `forwards` (LLM calls made). With prefix_cache and
+    text_prefixes (Spliced.text_prefixes) the prompts' leading text comes from the cache."""
     embed = model.get_input_embeddings()
     B, L, device = inputs_embeds.shape[0], inputs_embeds.shape[1], inputs_embeds.device
     digit_ids = torch.tensor(template.digit_ids, device=device)
@@ -149,7 +204,8 @@ def decode_distribution(model, inputs_embeds, attention_mask, template: AnswerTe
     mask = torch.cat([attention_mask, attention_mask.new_ones(B, end)], dim=1)
     rows = torch.arange(B, device=device)      # the rows still decoding (finished rows leave the batch)
     final = digits.clone()
-    cache, cached, fed, forwards = _cache(model), None, 0, 0
+    cache, K = prefix_cache.batch(text_prefixes, attention_mask) if prefix_cache is not None else (_cache(model), 0)
+    cached, fed, forwards = None, 0, 0
     k_idx = torch.arange(template.n_digits, device=device)
     while True:
         ids = base.expand(len(rows), -1).clone()
@@ -165,10 +221,10 @@ def decode_distribution(model, inputs_embeds, attention_mask, template: AnswerTe
         pos = n_real[:, None] + start + torch.arange(end - start, device=device)[None]
         seen = dpos - 1 >= start                                          # digits predicted by this chunk
         keep = (dpos[seen] - 1 - start)                                   # ... from these chunk positions
-        if forwards == 0:  # first call: the prompt and the guessed answer together
-            chunk = torch.cat([inputs_embeds, chunk.to(inputs_embeds.dtype)], dim=1)
-            pos = torch.cat([_positions(attention_mask), pos], dim=1)
-            keep = keep + L
+        if forwards == 0:  # first call: the prompt (past the cached prefix) and the guessed answer together
+            chunk = torch.cat([inputs_embeds[:, K:], chunk.to(inputs_embeds.dtype)], dim=1)
+            pos = torch.cat([_positions(attention_mask)[:, K:], pos], dim=1)
+            keep = keep + L - K
         else:
             _crop(cache, L + start)
         # lm_head only where a digit is predicted (logits_to_keep takes indices)
@@ -200,13 +256,15 @@ def decode_distribution(model, inputs_embeds, attention_mask, template: AnswerTe
 
 
 @torch.no_grad()
-def score_actions(model, inputs_embeds, attention_mask, template: AnswerTemplate) -> torch.Tensor:
-    """(B, 6) log p(phrase_k + eos | prompt) for the six action phrases (left-padded batch)."""
+def score_actions(model, inputs_embeds, attention_mask, template: AnswerTemplate,
+                  prefix_cache: PrefixCache | None = None, text_prefixes=None) -> torch.Tensor:
+    """(B, 6) log p(phrase_k + eos | prompt) for the six action phrases (left-padded batch);
+    prefix_cache / text_prefixes as in decode_distribution."""
     embed = model.get_input_embeddings()
     B, device = inputs_embeds.shape[0], inputs_embeds.device
-    cache = _cache(model)
+    cache, K = prefix_cache.batch(text_prefixes, attention_mask) if prefix_cache is not None else (_cache(model), 0)
     pos = _positions(attention_mask)
-    out = model(inputs_embeds=inputs_embeds, attention_mask=attention_mask, position_ids=pos,
+    out = model(inputs_embeds=inputs_embeds[:, K:], attention_mask=attention_mask, position_ids=pos[:, K:],
                 cache=cache, use_cache=True, logits_to_keep=1)
     first_logp = out.logits[:, -1].float().log_softmax(-1)  # (B, V)
     cands = template.action_ids

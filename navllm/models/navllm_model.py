@@ -49,8 +49,8 @@ import torch
 from torch import nn
 
 from navllm.models.answers import format_action, parse_answers, round_hundredths
-from navllm.models.decoding import (AnswerTemplate, answer_length, decode_distribution, generate_answers,
-                                    score_actions)
+from navllm.models.decoding import (AnswerTemplate, PrefixCache, answer_length, decode_distribution,
+                                    generate_answers, score_actions)
 from navllm.models.prompt import HISTORY_BLOCKS, Prompter, splice
 from navllm.sim.actions import NUM_ACTIONS
 
@@ -140,6 +140,7 @@ class NavLLM(nn.Module):
                 self.hist_proj = HistoryProjector(self.obs_dim + STEP_EXTRA, d_llm, **qkw)
         self.prompter = Prompter(prompt_cfg, self.history)
         self.template = AnswerTemplate(tokenizer)
+        self.prefix_cache = PrefixCache(llm)  # the prompts' leading text, computed once (act, constrained)
         self.rng = np.random.default_rng(int(_get(cfg, "seed", 0)))
 
     # ------------------------------------------------------------------ building blocks
@@ -149,6 +150,8 @@ class NavLLM(nn.Module):
 
     def train(self, mode: bool = True):
         super().train(mode)
+        if hasattr(self, "prefix_cache"):
+            self.prefix_cache.clear()  # training changes the weights the cached keys/values came from
         if self.obs_encoder is not None:
             self.obs_encoder.eval()  # frozen, always
         return self
@@ -241,11 +244,13 @@ class NavLLM(nn.Module):
             return NavLLMOutput(parsed.actions, parsed.probs, parsed.failed, texts, parsed.failures)
         if self.output == "distribution":
             proposal = None if fallback is None else np.stack([round_hundredths(p) for p in fallback])
-            res = decode_distribution(self.llm, sp.inputs_embeds, sp.attention_mask, self.template, proposal)
+            res = decode_distribution(self.llm, sp.inputs_embeds, sp.attention_mask, self.template, proposal,
+                                      self.prefix_cache, sp.text_prefixes)
             texts = [tok.decode(ids, skip_special_tokens=True) for ids in res["ids"]]
             parsed = parse_answers(texts, "distribution", fallback)  # same numbers, same fallback rule
             return NavLLMOutput(parsed.actions, parsed.probs, parsed.failed, texts, parsed.failures)
-        scores = score_actions(self.llm, sp.inputs_embeds, sp.attention_mask, self.template)
+        scores = score_actions(self.llm, sp.inputs_embeds, sp.attention_mask, self.template, self.prefix_cache,
+                               sp.text_prefixes)
         probs = scores.softmax(-1).double().cpu().numpy()
         actions = scores.argmax(-1).cpu().numpy().astype(np.int64)
         texts = [format_action(int(a)) for a in actions]
@@ -270,6 +275,7 @@ class NavLLM(nn.Module):
         if missing:
             raise ValueError(f"checkpoint has tensors this NavLLM lacks (different model/llm config?): {missing[:5]}")
         self.load_state_dict(state, strict=False)
+        self.prefix_cache.clear()
         return self
 
 

@@ -133,6 +133,8 @@ class Spliced:
     labels: torch.Tensor           # (B, L) -100 except answer positions
     soft_positions: dict           # name -> (B, n) long: where each soft token landed
     prompt_lengths: torch.Tensor   # (B,) real tokens before the answer
+    text_prefixes: list            # B lists of token ids: the text before the first soft token (BOS
+                                   # included), the same at every evaluation step (decoding caches it)
 
 
 def splice(tokenizer, embed: torch.nn.Module, prompts: list[str], soft: dict[str, torch.Tensor],
@@ -147,10 +149,11 @@ def splice(tokenizer, embed: torch.nn.Module, prompts: list[str], soft: dict[str
     weight = embed.weight
     device, dtype = weight.device, weight.dtype
     bos = [tokenizer.bos_token_id] if add_bos and tokenizer.bos_token_id is not None else []
-    rows, label_rows, positions = [], [], {name: [] for name in soft}
+    rows, label_rows, positions, text_prefixes = [], [], {name: [] for name in soft}, []
     for b, prompt in enumerate(prompts):
         chunks, labels, cursor = [], [], 0
         ids = list(bos)
+        text_prefix = None
         for part in split_prompt(prompt):
             name = SOFT_PLACEHOLDERS.get(part)
             if name is None:
@@ -158,6 +161,8 @@ def splice(tokenizer, embed: torch.nn.Module, prompts: list[str], soft: dict[str
                 continue
             if name not in soft:
                 raise ValueError(f"the prompt has {part} but no {name!r} soft tokens were given")
+            if text_prefix is None:
+                text_prefix = list(ids)
             if ids:
                 chunks.append(embed(torch.tensor(ids, device=device)))
                 cursor += len(ids)
@@ -167,6 +172,7 @@ def splice(tokenizer, embed: torch.nn.Module, prompts: list[str], soft: dict[str
             chunks.append(tokens)
             cursor += tokens.shape[0]
         n_prompt = cursor + len(ids)
+        text_prefixes.append(text_prefix if text_prefix is not None else list(ids))
         answer = list(answers[b]) if answers is not None else []
         ids += answer
         if ids:
@@ -192,4 +198,5 @@ def splice(tokenizer, embed: torch.nn.Module, prompts: list[str], soft: dict[str
     prompt_lengths = torch.tensor([len(lr) - len(answers[b]) if answers is not None else len(lr)
                                    for b, lr in enumerate(label_rows)])
     soft_positions = {name: torch.stack(p).to(device) for name, p in positions.items()}
-    return Spliced(inputs_embeds, attention_mask, position_ids, labels, soft_positions, prompt_lengths)
+    return Spliced(inputs_embeds, attention_mask, position_ids, labels, soft_positions, prompt_lengths,
+                   text_prefixes)
