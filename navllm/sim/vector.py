@@ -10,7 +10,8 @@ gymnasium's AsyncVectorEnv: it runs one env per process, so every env step pays 
 (pipe, wake-up, pickling) that on this project's VMs costs 0.3-0.5 ms, a fifth of a 64x64 step,
 and 2 envs on 2 cores reach only ~1.3x one env. Here each of `num_workers` processes steps its
 contiguous share of the envs in a loop and writes their observations straight into shared
-memory; one small message per worker per step carries rewards, flags and infos. With several
+memory; one small message per worker per step carries rewards, flags and infos (already as one
+array per key, built by the worker while the caller waits for the other). With several
 envs per worker the round trip is paid once per worker, not once per env.
 
 Autoreset (default "same_step"): when env i finishes, the same `step` call resets it and returns
@@ -65,6 +66,25 @@ def _obs_views(buffers: dict, space: gym.spaces.Dict, num_envs: int) -> dict[str
     return {k: np.frombuffer(buffers[k], dtype=s.dtype).reshape(num_envs, *s.shape) for k, s in space.items()}
 
 
+def info_columns(env_infos: list[dict]) -> dict | None:
+    """One array per key for flat infos with the same keys (a step's infos are), the arrays that
+    gymnasium's per-env `_add_info` builds; None when the infos are not alike."""
+    keys = env_infos[0].keys()
+    if any(info.keys() != keys for info in env_infos) or any(isinstance(v, dict) for v in env_infos[0].values()):
+        return None
+    columns = {}
+    for key, first in env_infos[0].items():
+        values = [info[key] for info in env_infos]
+        if type(first) in (int, float, bool) or isinstance(first, np.number):
+            columns[key] = np.array(values, dtype=type(first))
+        elif isinstance(first, np.ndarray):
+            columns[key] = np.stack(values).astype(first.dtype, copy=False)
+        else:
+            columns[key] = np.empty(len(values), dtype=object)
+            columns[key][:] = values
+    return columns
+
+
 def _worker(conn, env_kwargs: list[dict], first: int, buffers: dict, num_envs: int, autoreset_mode: str,
             spin_s: float) -> None:
     """Steps envs first .. first+len(env_kwargs)-1; observations go to the shared buffers, the rest to `conn`."""
@@ -75,7 +95,7 @@ def _worker(conn, env_kwargs: list[dict], first: int, buffers: dict, num_envs: i
     try:
         envs = [_make_env(kw) for kw in env_kwargs]
         obs_buf = _obs_views(buffers, envs[0].observation_space, num_envs)
-        needs_reset = [False] * len(envs)
+        needs_reset, last_infos = [False] * len(envs), []
 
         def write(j, obs):
             for key, value in obs.items():
@@ -93,21 +113,27 @@ def _worker(conn, env_kwargs: list[dict], first: int, buffers: dict, num_envs: i
                     needs_reset[j] = False
                 conn.send(("ok", infos))
             elif cmd == "step":  # arg: this worker's actions
-                results = []
+                rewards, terminated, truncated, infos, finals = [], [], [], [], []
                 for j, (env, action) in enumerate(zip(envs, arg)):
-                    final = None
                     if autoreset_mode == "next_step" and needs_reset[j]:
                         obs, info = env.reset()
-                        reward, terminated, truncated = 0.0, False, False
+                        reward, term, trunc = 0.0, False, False
                     else:
-                        obs, reward, terminated, truncated, info = env.step(action)
-                        if autoreset_mode == "same_step" and (terminated or truncated):
-                            final = {"final_obs": obs, "final_info": info}
+                        obs, reward, term, trunc, info = env.step(action)
+                        if autoreset_mode == "same_step" and (term or trunc):
+                            finals.append((j, {"final_obs": obs, "final_info": info}))
                             obs, info = env.reset()
-                    needs_reset[j] = terminated or truncated
+                    needs_reset[j] = term or trunc
                     write(j, obs)
-                    results.append((reward, terminated, truncated, info, final))
-                conn.send(("ok", results))
+                    rewards.append(reward)
+                    terminated.append(term)
+                    truncated.append(trunc)
+                    infos.append(info)
+                # the infos as columns, built here in parallel rather than by the waiting caller
+                conn.send(("ok", (rewards, terminated, truncated, info_columns(infos), finals)))
+                last_infos = infos
+            elif cmd == "infos":  # the last step's infos one by one (when they were not alike)
+                conn.send(("ok", last_infos))
             elif cmd == "close":
                 break
     except (EOFError, KeyboardInterrupt):
@@ -207,41 +233,42 @@ class ObjectNavVectorEnv(gym.vector.VectorEnv):
         rewards = np.zeros(self.num_envs)
         terminated = np.zeros(self.num_envs, bool)
         truncated = np.zeros(self.num_envs, bool)
-        env_infos, finals = [], []
-        for part, results in zip(self._slices, self._gather()):
-            for j, (reward, term, trunc, info, final) in enumerate(results):
-                i = part.start + j
-                rewards[i], terminated[i], truncated[i] = reward, term, trunc
-                env_infos.append(info)
-                if final is not None:
-                    finals.append((i, final))
-        infos = self._batch_infos(env_infos)
+        columns, finals = [], []
+        for part, (r, term, trunc, cols, worker_finals) in zip(self._slices, self._gather()):
+            rewards[part], terminated[part], truncated[part] = r, term, trunc
+            columns.append(cols)
+            finals += [(part.start + j, final) for j, final in worker_finals]
+        infos = self._merge_columns(columns)
         for i, final in finals:
             infos = self._add_info(infos, final, i)
         return self._observations(), rewards, terminated, truncated, infos
 
+    def _merge_columns(self, columns: list) -> dict:
+        """The workers' info columns joined, with gymnasium's `_key` masks (all True); when some
+        worker's infos were not alike, the infos are fetched one by one and added as gymnasium does."""
+        if all(c is not None for c in columns) and all(c.keys() == columns[0].keys() for c in columns):
+            infos, present = {}, np.ones(self.num_envs, dtype=np.bool_)
+            for key in columns[0]:
+                infos[key] = np.concatenate([c[key] for c in columns])
+                infos[f"_{key}"] = present.copy()
+            return infos
+        for conn in self._conns:
+            conn.send(("infos", None))
+        infos = {}
+        for i, info in enumerate(info for worker_infos in self._gather() for info in worker_infos):
+            infos = self._add_info(infos, info, i)
+        return infos
+
     def _batch_infos(self, env_infos: list[dict]) -> dict:
-        """The same dict as `_add_info` over every env, one array per key: a step's infos are
-        flat dicts with the same keys. `_add_info` per env and key (17 keys x 8 envs) kept the
-        caller busy 0.33 ms of a 9 ms step, with both workers idle; this makes it 0.25 ms."""
-        keys = env_infos[0].keys()
-        if any(info.keys() != keys for info in env_infos) or any(isinstance(v, dict) for v in env_infos[0].values()):
+        """What `step` returns as infos for these per-env infos (one worker's columns, or one by one)."""
+        columns = info_columns(env_infos)
+        if columns is None:
             infos = {}
             for i, info in enumerate(env_infos):
                 infos = self._add_info(infos, info, i)
             return infos
-        infos, present = {}, np.ones(self.num_envs, dtype=np.bool_)
-        for key, first in env_infos[0].items():
-            values = [info[key] for info in env_infos]
-            if type(first) in (int, float, bool) or isinstance(first, np.number):
-                infos[key] = np.array(values, dtype=type(first))
-            elif isinstance(first, np.ndarray):
-                infos[key] = np.stack(values).astype(first.dtype, copy=False)
-            else:
-                infos[key] = np.empty(self.num_envs, dtype=object)
-                infos[key][:] = values
-            infos[f"_{key}"] = present.copy()
-        return infos
+        present = np.ones(len(env_infos), dtype=np.bool_)
+        return {k: v for key, col in columns.items() for k, v in ((key, col), (f"_{key}", present.copy()))}
 
     def close_extras(self, **kwargs):
         stop_workers(self._conns, self._procs)
