@@ -315,7 +315,8 @@ def examples_stage(ctx: RunContext, world: StageOutput, demos: StageOutput, il: 
     if obs_enc is not None:
         upstream["obs_encoder"] = obs_enc
     config = {"episodes": cfg.training.finetune.episodes, "obs_encoder": cfg.obs_encoder}
-    return run_stage(ctx, "examples", config, upstream, compute)
+    # version 2: examples carry the demos' train_mask (finetune draws only its True steps)
+    return run_stage(ctx, "examples", config, upstream, compute, version=2)
 
 
 def build_navllm_of(cfg: DictConfig, llm: StageOutput | None, obs_enc: StageOutput | None,

@@ -117,7 +117,8 @@ def test_stop_inside_stops_inside_the_inner_view_points(sim_cfg):
     world = SimDemoWorld(home, sim_cfg)
     grid = NavGrid.from_config(home, sim_cfg)
     for stop_inside in (False, True):
-        params = explorer_params(demos_cfg("human_like", stop_inside=stop_inside, goal_margin=0.35))
+        params = explorer_params(demos_cfg("human_like", stop_inside=stop_inside, goal_margin=0.35,
+                                           perturbation={"overshoot_prob": 0.0}))
         for x, y in ((0.5, 0.5), (0.4, 2.6), (2.6, 0.4)):
             ep = Episode("hand_2", "test", -1, (x, y), 0.0, CHAIR, grid.distance_to_goal(x, y, CHAIR))
             demo = demonstrate(ep, world, "human_like", params, seed=0)

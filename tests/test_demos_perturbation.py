@@ -57,7 +57,7 @@ def test_perturbation_off_leaves_demos_unchanged(sim_cfg):
     base = OmegaConf.load(CONF / "human_like.yaml")
     del base["perturbation"]  # the demonstrator as it was before perturbations existed
     plain = generate_demos(eps, sim_cfg, base, progress=False)
-    zero = generate_demos(eps, sim_cfg, cfg(prob=0.0, bump_prob=0.0), progress=False)
+    zero = generate_demos(eps, sim_cfg, cfg(prob=0.0, bump_prob=0.0, overshoot_prob=0.0), progress=False)
     on = generate_demos(eps, sim_cfg, cfg(prob=0.2), progress=False)
     assert any(not d.train_mask.all() for d in on)
     for a, b in zip(plain, zero):
@@ -72,6 +72,23 @@ def test_train_mask_round_trip_and_replay(tmp_path, sim_cfg, perturbed):
         np.testing.assert_array_equal(a.train_mask, b.train_mask)
     for demo, item in zip(demos, replay(loaded, sim_cfg, progress=False)):  # collisions replay
         np.testing.assert_array_equal(item["train_mask"], demo.train_mask.astype(np.float32))
+
+
+def test_overshoot_walks_past_the_stop_then_stops_as_a_target(sim_cfg):
+    eps = make_episodes("train", sim_cfg)[:8]
+    plain = generate_demos(eps, sim_cfg, cfg(prob=0.0, bump_prob=0.0, overshoot_prob=0.0), progress=False)
+    over = generate_demos(eps, sim_cfg, cfg(prob=0.0, bump_prob=0.0, overshoot_prob=1.0, max_overshoot=2),
+                          progress=False)
+    for a, b in zip(plain, over):
+        assert a.success and b.success
+        extra = b.num_steps - a.num_steps  # the same demo, 1-2 forward steps longer before the stop
+        assert 1 <= extra <= 2, (a.actions, b.actions)
+        np.testing.assert_array_equal(a.actions[:-1], b.actions[:a.num_steps - 1])
+        assert (b.actions[a.num_steps - 1:-1] == MOVE_FORWARD).all()
+        assert not b.train_mask[a.num_steps - 1:-1].any()  # the walk-on is not a BC target ...
+        assert b.actions[-1] == STOP and b.train_mask[-1]   # ... the stop after it is
+    # the walk-on ends nearer the goal (or pressed against it) than the demonstrator's own stop
+    assert np.mean([b.extra["distance_to_goal"] <= a.extra["distance_to_goal"] for a, b in zip(plain, over)]) == 1.0
 
 
 def test_keep_perturbations_as_targets(sim_cfg):

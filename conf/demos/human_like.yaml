@@ -15,10 +15,9 @@ frontier_reached_distance: 0.3
 frontier_choice: promising  # nearest | promising (size and heading matter too)
 promising_size_weight: 0.5
 promising_heading_weight: 0.3
-goal_margin: 0.15           # aim this far inside the view-point region
-stop_inside: false          # true: also stop goal_margin inside it (else on entering the success zone).
-                            # On small, true with goal_margin 0.35: IL 0.775 val success (sampled), but
-                            # NavLLM full 0.05: argmax reaches the goal and presses into it, never stops
+goal_margin: 0.35           # aim (and with stop_inside, stop) this far inside the view-point region
+stop_inside: true           # stop goal_margin inside it, not on entering the success zone: a learner
+                            # that stops a step early still succeeds (see README, "What stands in")
 replan_every: 4             # steps between routine replans (also replans on events)
 imperfection:
   extra_look_around_prob: 0.03    # per step while exploring: turn 2-4 steps to look around
@@ -32,5 +31,7 @@ perturbation:                     # DART-style noise injection, then recovery by
   max_turns: 2
   max_forwards: 2
   max_bumps: 2
+  overshoot_prob: 0.5             # per episode: at the stop, walk on 1-max_overshoot forward steps first,
+  max_overshoot: 2                # so the demos also show stopping nearer the goal (argmax agents overshoot)
   min_step: 0                     # no perturbation before this step
   train_on_perturbations: false   # false: perturbation steps get BC weight 0 (Demo.train_mask)

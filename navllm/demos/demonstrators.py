@@ -99,6 +99,11 @@ class Perturbation:
       times (a collision, like a person bumping into furniture);
     - ``prob``: a random perturbation, half the time 1..``max_turns`` turns one way, half the
       time one turn then 1..``max_forwards`` forward steps (which may collide).
+    - ``overshoot_prob``: once per episode, when the demonstrator would stop, walk on
+      1..``max_overshoot`` forward steps first (a person taking a step too many), then stop.
+      The demos then also teach stopping from nearer the goal than the demonstrator's own
+      stop: an argmax agent that walks past the stop point still stops instead of pressing
+      into the object (NavLLM, which takes the most likely action, did exactly that).
     ``train_on_perturbations`` false gives the perturbation steps BC weight 0
     (``Demo.train_mask``), true keeps them as targets like the rest of a human demo.
     ``min_step``: no perturbation before this step (keeps the initial look-around clean).
@@ -109,21 +114,23 @@ class Perturbation:
     max_turns: int = 2
     max_forwards: int = 2
     max_bumps: int = 2
+    overshoot_prob: float = 0.0
+    max_overshoot: int = 2
     min_step: int = 0
     train_on_perturbations: bool = False
 
     def __post_init__(self) -> None:
-        for name in ("prob", "bump_prob"):
+        for name in ("prob", "bump_prob", "overshoot_prob"):
             p = getattr(self, name)
             if not 0.0 <= p <= 1.0:
                 raise ValueError(f"demos.perturbation.{name}={p} is not a probability in [0, 1]")
-        for name in ("max_turns", "max_forwards", "max_bumps"):
+        for name in ("max_turns", "max_forwards", "max_bumps", "max_overshoot"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"demos.perturbation.{name}={getattr(self, name)} must be >= 1")
 
     @property
     def active(self) -> bool:
-        return self.prob > 0.0 or self.bump_prob > 0.0
+        return self.prob > 0.0 or self.bump_prob > 0.0 or self.overshoot_prob > 0.0
 
     def sample(self, rng: np.random.Generator, collision_mask: np.ndarray) -> list[int]:
         """The perturbation actions to execute now (empty: act normally). Draws a fixed
@@ -137,6 +144,11 @@ class Perturbation:
                 return [turn] * (1 + int(u[1] * self.max_turns))
             return [turn] + [MOVE_FORWARD] * (1 + int(u[1] * self.max_forwards))
         return []
+
+    def sample_overshoot(self, rng: np.random.Generator) -> list[int]:
+        """The forward steps to take instead of the episode's first stop (empty: stop now)."""
+        u = rng.random(2)
+        return [MOVE_FORWARD] * (1 + int(u[1] * self.max_overshoot)) if u[0] < self.overshoot_prob else []
 
 
 @dataclass

@@ -81,12 +81,17 @@ def demonstrate(episode: Episode, world: SimDemoWorld, source: str, params: Expl
     pert = params.perturbation
     prng = perturbation_rng(seed, episode) if pert.active else None
     pending: list[int] = []
+    overshot = False  # the overshoot is drawn at the first stop only
     actions, masks, poses, train_mask = [], [], [pose], []
     path_length, collisions, perturbed_steps = 0.0, 0, 0
     for t in range(world.max_steps):
         mask = world.collision_mask(pose)
         if prng is not None and not pending and t >= pert.min_step:
             pending = pert.sample(prng, mask)
+        action = None if pending else policy.act(pose, mask)
+        if action == STOP and prng is not None and not overshot:
+            overshot = True
+            pending = pert.sample_overshoot(prng)  # walk on instead of stopping (then stop)
         if pending:  # a perturbation step: the demonstrator only looks, then recovers
             action = pending.pop(0)
             if hasattr(policy, "observe"):
@@ -94,7 +99,6 @@ def demonstrate(episode: Episode, world: SimDemoWorld, source: str, params: Expl
             perturbed_steps += 1
             train_mask.append(pert.train_on_perturbations)
         else:
-            action = policy.act(pose, mask)
             train_mask.append(True)
         actions.append(action)
         masks.append(mask)

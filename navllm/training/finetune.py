@@ -57,7 +57,7 @@ class FinetuneConfig:  # mirrors conf/training/finetune.yaml
 
 
 EXAMPLE_KEYS = ("goal", "obs_features", "history_features", "p_sota", "actions", "collision_mask",
-                "gps", "compass", "prev_actions", "episode_index", "step_index")
+                "gps", "compass", "prev_actions", "episode_index", "step_index", "train_mask")
 
 
 @torch.no_grad()
@@ -85,6 +85,9 @@ def collect_examples(episodes: Sequence[Mapping[str, np.ndarray]], il_policy, ob
         parts["prev_actions"].append(prev[:, 0].long())
         parts["episode_index"].append(torch.full((T,), e_idx, dtype=torch.long))
         parts["step_index"].append(torch.arange(T))
+        # False on the demonstrator's perturbation steps: kept (the consecutive_obs window reads
+        # them) but never drawn as a training example, as they have BC weight 0 for IL
+        parts["train_mask"].append(torch.as_tensor(np.asarray(ep.get("train_mask", np.ones(T))) > 0))
     return {k: torch.cat(v) for k, v in parts.items()}
 
 
@@ -156,14 +159,19 @@ def finetune(model, examples: dict[str, torch.Tensor], ft_cfg: Mapping, model_cf
         model.load_trainable(state)
         log.info("finetune: resuming at iteration %d", start)
 
-    n = len(examples["actions"])
+    # the steps that are targets (perturbation steps are not; examples without a mask: all)
+    pool = torch.nonzero(examples["train_mask"]).squeeze(1) if "train_mask" in examples \
+        else torch.arange(len(examples["actions"]))
+    if len(pool) == 0:
+        raise ValueError("finetune: no example is a training target (every train_mask is 0); "
+                         "check demos.perturbation (train_on_perturbations or lower prob)")
     model.train()
     bar = tqdm(range(start, cfg.iterations), desc="finetune", disable=not progress, unit="it",
                initial=start, total=cfg.iterations)
     running = None
     for step in bar:
         g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
-        idx = torch.randint(n, (cfg.batch_size,), generator=g)
+        idx = pool[torch.randint(len(pool), (cfg.batch_size,), generator=g)]
         batch = make_batch(examples, idx, history, window, w, collision_check)
         for group in optimizer.param_groups:
             group["lr"] = _lr_at(step, cfg)
