@@ -1,0 +1,46 @@
+"""NavLLM fine-tuning draws its examples only from the demos' training steps (train_mask)."""
+import numpy as np
+import pytest
+import torch
+from transformers.utils import logging
+
+from navllm.models.llm import build_tiny_llm, load_llm
+from navllm.models.navllm_model import NavLLM
+from navllm.training.finetune import finetune
+
+logging.disable_progress_bar()
+logging.set_verbosity_error()
+TINY = {"name": "tiny", "seed": 0, "vocab_size": 400, "hidden_size": 64, "intermediate_size": 128, "num_layers": 2,
+        "num_heads": 4, "corpus_size": 100, "pretrain": {"steps": 0}}
+FT = {"iterations": 30, "batch_size": 6, "lr": 1e-3, "warmup": 5, "checkpoint_every": 1000, "log_every": 10}
+MODEL = {"mix_weight": 0.8, "collision_check": True}
+
+
+@pytest.fixture(scope="module")
+def model(tmp_path_factory):
+    llm_dir = build_tiny_llm(tmp_path_factory.mktemp("llm") / "tiny", TINY, log=None)
+    llm, tok = load_llm({**TINY, "path": str(llm_dir), "trainable": "all"})
+    return NavLLM({"history": "none", "seed": 0}, llm, tok, obs_dim=8)
+
+
+def examples(train_mask: np.ndarray) -> dict[str, torch.Tensor]:
+    """Random examples whose masked steps carry NaN features: drawing one makes the weights NaN."""
+    n = len(train_mask)
+    rng = np.random.default_rng(0)
+    obs = torch.randn(n, 32, 8)
+    obs[~torch.as_tensor(train_mask)] = float("nan")
+    return {"goal": torch.as_tensor(rng.integers(0, 6, n)), "obs_features": obs,
+            "p_sota": torch.as_tensor(rng.dirichlet(np.ones(6), n)), "actions": torch.as_tensor(rng.integers(0, 6, n)),
+            "collision_mask": torch.zeros(n, 6, dtype=torch.bool), "train_mask": torch.as_tensor(train_mask)}
+
+
+def test_finetune_never_draws_a_masked_step(model, tmp_path):
+    mask = np.arange(40) % 2 == 0  # half the steps are perturbations (180 draws would hit one)
+    final = finetune(model, examples(mask), FT, MODEL, tmp_path, progress=False)
+    assert final.exists()
+    assert all(torch.isfinite(p).all() for p in model.trainable_parameters())
+
+
+def test_finetune_without_targets_says_why(model, tmp_path):
+    with pytest.raises(ValueError, match="train_mask"):
+        finetune(model, examples(np.zeros(10, bool)), FT, MODEL, tmp_path, progress=False)
