@@ -12,8 +12,10 @@
 
 `Perturbation` (``demos.perturbation``) adds DART-style noise on top of any source: with a
 per-step probability `generate.demonstrate` executes a random turn / turn-and-forward / bump
-into an obstacle instead of the policy's action and lets the policy recover; those steps are
-flagged in ``Demo.train_mask`` (BC weight 0 unless ``train_on_perturbations``).
+into an obstacle instead of the policy's action and lets the policy recover, and once per
+episode may walk a step or two past the policy's stop; those steps are flagged in
+``Demo.train_mask`` (BC weight 0 for IL and never a NavLLM example, unless
+``train_on_perturbations``).
 
 Every policy sees the world through a `DemoWorld` (see `navllm.demos.world`), so the
 demonstrators drive the agent's kinematics without rendering a pixel.
