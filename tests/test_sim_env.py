@@ -227,3 +227,15 @@ def test_vector_env_next_step_autoreset_and_worker_errors(tiny):
             venv.step(np.array([9, 0]))  # not an action: the worker's traceback reaches the caller
     finally:
         venv.close()
+
+
+def test_bench_sim_prints_the_three_rates(capsys):
+    import json
+
+    from navllm.bench.sim import main
+
+    assert main(["--profile", "tiny", "--steps", "40", "--num-envs", "2", "--same-walk"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    for key in ("env_steps_per_s", "raw_render_per_s", "vector_steps_per_s"):
+        assert out[key] > 0, out
+    assert out["same_walk"] is True and out["num_envs"] == 2 and out["steps"] == 40

@@ -6,6 +6,9 @@ Prints one JSON line:
 - vector_steps_per_s: make_vector_env(num_envs, num_workers): num_envs envs in num_workers processes
   (default 8 envs, as eval.num_envs, in 2 processes; env steps summed over envs).
 The three are timed in alternating chunks of 100 steps so that background load hits them alike.
+`--same-walk`: every vector env takes the single env's actions, so all render the same views
+in equal time; the gap to the default (8 different walks) is what waiting for the slower
+worker costs, the gap to 2x what the pipes, shared memory and the VM cost.
 """
 from __future__ import annotations
 
@@ -28,6 +31,7 @@ def main(argv=None) -> int:
     ap.add_argument("--num-envs", type=int, default=8, help="envs in the vector env (eval.num_envs is 8)")
     ap.add_argument("--num-workers", type=int, default=2, help="its worker processes")
     ap.add_argument("--spin-s", type=float, default=0.002, help="make_vector_env(spin_s=...)")
+    ap.add_argument("--same-walk", action="store_true", help="every vector env takes the single env's actions")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     cfg = load_sim_config(args.profile)
@@ -41,19 +45,28 @@ def main(argv=None) -> int:
     venv = make_vector_env(args.num_envs, num_workers=args.num_workers, spin_s=args.spin_s, split=args.split,
                            sim_cfg=cfg, seed=args.seed)
     # every env of the vector env starts the single env's episode (seeded reset: the same index),
-    # so both time the same homes and views; only the random actions differ
+    # so both time the same homes; the views differ only by the random actions (not at all
+    # with --same-walk)
     venv.reset(seed=[0] * args.num_envs)
-    for _ in range(20):  # warm-up
-        env.step(int(rng.integers(1, 6)))
-        venv.step(rng.integers(1, 6, args.num_envs))
+
+    def vector_actions(single: np.ndarray) -> np.ndarray:  # (n,) single-env actions -> (n, num_envs)
+        if args.same_walk:
+            return np.repeat(single[:, None], args.num_envs, axis=1)
+        return rng.integers(1, 6, (len(single), args.num_envs))
+
+    warmup = rng.integers(1, 6, 20)
+    for a, va in zip(warmup, vector_actions(warmup)):
+        env.step(int(a))
+        venv.step(va)
     # Alternate chunks of the three measurements so that background load hits them alike.
     env_time = raw_time = vec_time = 0.0
     chunk, done = 100, 0
     while done < args.steps:
         n = min(chunk, args.steps - done)
-        poses = []
+        poses, single = [], rng.integers(1, 6, n)
+        actions = vector_actions(single)
         t = time.perf_counter()
-        for a in rng.integers(1, 6, n):
+        for a in single:
             _, _, terminated, truncated, _ = env.step(int(a))
             poses.append(inner.pose)
             if terminated or truncated:
@@ -64,7 +77,6 @@ def main(argv=None) -> int:
         for pose in poses:
             world.raw_image(pose)
         raw_time += time.perf_counter() - t
-        actions = rng.integers(1, 6, (n, args.num_envs))
         t = time.perf_counter()
         for a in actions:
             venv.step(a)
@@ -79,6 +91,6 @@ def main(argv=None) -> int:
     print(json.dumps({
         "env_steps_per_s": round(env_sps, 1), "raw_render_per_s": round(raw_sps, 1),
         "vector_steps_per_s": round(vec_sps, 1), "env_over_raw": round(env_sps / raw_sps, 3),
-        "vector_over_env": round(vec_sps / env_sps, 3), "num_envs": args.num_envs, "num_workers": args.num_workers, "profile": args.profile,
-        "image_size": [h, w], "steps": args.steps}))
+        "vector_over_env": round(vec_sps / env_sps, 3), "num_envs": args.num_envs, "num_workers": args.num_workers,
+        "same_walk": args.same_walk, "profile": args.profile, "image_size": [h, w], "steps": args.steps}))
     return 0
