@@ -3,6 +3,7 @@ import math
 
 import gymnasium
 import numpy as np
+import pybullet
 import pytest
 
 import navllm.sim
@@ -139,6 +140,22 @@ def test_world_keeps_scene_for_same_home(tiny):
     world.load(cached_home(1, tiny.home))
     assert world.home is not home
     world.close()
+
+
+def test_world_rebuilds_the_scene_in_a_new_process(tiny):
+    world = World(tiny)
+    home = cached_home(0, tiny.home)
+    world.load(home)
+    x0, y0, x1, y1 = home.rooms[0].bounds
+    pose = Pose((x0 + x1) / 2, (y0 + y1) / 2, 0.0, 0.0)
+    before = world.render(pose)[0]
+    parent_client = world.client
+    world._pid = -1  # as in a forked child: the parent's client is not this process's
+    world.load(home)  # a new client, so the same home must be built again
+    assert world.client != parent_client
+    np.testing.assert_array_equal(world.render(pose)[0], before)
+    world.close()
+    pybullet.disconnect(physicsClientId=parent_client)
 
 
 def test_topdown_png(tiny, tmp_path):

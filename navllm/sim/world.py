@@ -52,7 +52,7 @@ class World:
     def _connect(self):
         if self.client is None or self._pid != os.getpid():  # never reuse a client across fork
             self.client = pb.connect(pb.DIRECT)
-            self._pid = os.getpid()
+            self._pid, self.home = os.getpid(), None  # a new client is empty: load() must build
 
     def load(self, home: Home) -> None:
         """Build `home` (a no-op if it is the one already loaded)."""
