@@ -187,15 +187,15 @@ def test_vector_env_with_own_episode_lists(tiny, spin_s):
     per_env = split_episodes(eps, 3)
     with pytest.raises(ValueError, match="spin_s"):
         make_vector_env(2, sim_cfg=tiny, spin_s=-1)
-    with pytest.raises(ValueError, match="num_workers"):
-        make_vector_env(2, num_workers=3, sim_cfg=tiny)
-    # 3 envs in 2 workers: one worker steps two envs, the other one
-    venv = make_vector_env(3, num_workers=2, sim_cfg=tiny, episodes_per_env=per_env, spin_s=spin_s)
+    with pytest.raises(ValueError, match="num_processes"):
+        make_vector_env(2, num_processes=3, sim_cfg=tiny)
+    # 3 envs in 2 processes: the caller steps envs 0 and 1, a worker env 2
+    venv = make_vector_env(3, num_processes=2, sim_cfg=tiny, episodes_per_env=per_env, spin_s=spin_s)
     try:
         obs, infos = venv.reset()
         assert obs["rgb"].shape == (3, 32, 32, 3) and venv.observation_space.contains(obs)
         assert list(infos["episode_id"]) == [e[0].episode_id for e in per_env]
-        single = ObjectNavEnv(sim_cfg=tiny, episodes=per_env[1])  # env 1 shares its worker with env 0
+        single = ObjectNavEnv(sim_cfg=tiny, episodes=per_env[1])  # env 1 shares the caller's process with env 0
         single_obs, _ = single.reset()
         np.testing.assert_array_equal(obs["rgb"][1], single_obs["rgb"])
         obs, rewards, terminated, truncated, infos = venv.step(np.array([MOVE_FORWARD, STOP, TURN_LEFT]))
@@ -230,18 +230,28 @@ def test_vector_env_with_own_episode_lists(tiny, spin_s):
         venv.close()
 
 
-def test_vector_env_next_step_autoreset_and_worker_errors(tiny):
+def test_vector_env_next_step_autoreset_and_errors(tiny):
     from navllm.sim.vector import make_vector_env
 
-    venv = make_vector_env(2, num_workers=1, sim_cfg=tiny, autoreset_mode="next_step")
+    venv = make_vector_env(3, num_processes=2, sim_cfg=tiny, autoreset_mode="next_step")  # caller: 0, 1; worker: 2
     try:
         venv.reset(seed=0)
-        _, _, terminated, *_ = venv.step(np.array([STOP, TURN_LEFT]))
-        assert list(terminated) == [True, False]
-        _, rewards, terminated, _, infos = venv.step(np.array([TURN_LEFT, TURN_LEFT]))  # env 0 resets here
-        assert not terminated.any() and rewards[0] == 0.0 and infos["steps"][0] == 0 and infos["steps"][1] == 2
-        with pytest.raises(RuntimeError, match="worker 0 failed"):
-            venv.step(np.array([9, 0]))  # not an action: the worker's traceback reaches the caller
+        _, _, terminated, *_ = venv.step(np.array([STOP, TURN_LEFT, STOP]))
+        assert list(terminated) == [True, False, True]
+        _, rewards, terminated, _, infos = venv.step(np.array([TURN_LEFT] * 3))  # envs 0 and 2 reset here
+        assert not terminated.any() and rewards[0] == rewards[2] == 0.0
+        assert list(infos["steps"]) == [0, 2, 0]
+        with pytest.raises(RuntimeError, match=r"worker 1 \(envs 2..2\) failed"):
+            venv.step(np.array([0, 0, 9]))  # not an action: the worker's traceback reaches the caller
+    finally:
+        venv.close()
+    venv = make_vector_env(2, num_processes=2, sim_cfg=tiny)
+    try:
+        venv.reset(seed=0)
+        with pytest.raises(ValueError, match="action"):
+            venv.step(np.array([9, TURN_LEFT]))  # the caller's own env fails; the worker's reply is still read
+        _, _, _, _, infos = venv.step(np.array([TURN_LEFT, TURN_LEFT]))  # so the next step gets fresh replies
+        assert infos["steps"][1] == 2
     finally:
         venv.close()
 

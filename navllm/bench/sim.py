@@ -3,8 +3,9 @@
 Prints one JSON line:
 - raw_render_per_s: bare pybullet getCameraImage calls (same home, resolution and poses as the env);
 - env_steps_per_s: ObjectNavEnv via gymnasium.make, random non-stop actions, one process;
-- vector_steps_per_s: make_vector_env(num_envs, num_workers): num_envs envs in num_workers processes
-  (default 8 envs, as eval.num_envs, in 2 processes; env steps summed over envs).
+- vector_steps_per_s: make_vector_env(num_envs, num_processes): num_envs envs in num_processes
+  processes, the caller's and its workers' (default 8 envs, as eval.num_envs, in 2 processes;
+  env steps summed over envs).
 The three are timed in alternating chunks of 100 steps so that background load hits them alike.
 `--same-walk`: every vector env takes the single env's actions, so all render the same views
 in equal time; the gap to the default (8 different walks) is what waiting for the slower
@@ -29,7 +30,7 @@ def main(argv=None) -> int:
     ap.add_argument("--split", default="val")
     ap.add_argument("--steps", type=int, default=1000, help="timed steps per measurement")
     ap.add_argument("--num-envs", type=int, default=8, help="envs in the vector env (eval.num_envs is 8)")
-    ap.add_argument("--num-workers", type=int, default=2, help="its worker processes")
+    ap.add_argument("--num-processes", type=int, default=2, help="processes that step them (the caller and workers)")
     ap.add_argument("--spin-s", type=float, default=0.002, help="make_vector_env(spin_s=...)")
     ap.add_argument("--same-walk", action="store_true", help="every vector env takes the single env's actions")
     ap.add_argument("--seed", type=int, default=0)
@@ -42,7 +43,7 @@ def main(argv=None) -> int:
     env = gymnasium.make(navllm.sim.ENV_ID, split=args.split, sim_cfg=cfg, seed=args.seed)
     env.reset(seed=0)
     inner = env.unwrapped
-    venv = make_vector_env(args.num_envs, num_workers=args.num_workers, spin_s=args.spin_s, split=args.split,
+    venv = make_vector_env(args.num_envs, num_processes=args.num_processes, spin_s=args.spin_s, split=args.split,
                            sim_cfg=cfg, seed=args.seed)
     # every env of the vector env starts the single env's episode (seeded reset: the same index),
     # so both time the same homes; the views differ only by the random actions (not at all
@@ -91,6 +92,6 @@ def main(argv=None) -> int:
     print(json.dumps({
         "env_steps_per_s": round(env_sps, 1), "raw_render_per_s": round(raw_sps, 1),
         "vector_steps_per_s": round(vec_sps, 1), "env_over_raw": round(env_sps / raw_sps, 3),
-        "vector_over_env": round(vec_sps / env_sps, 3), "num_envs": args.num_envs, "num_workers": args.num_workers,
+        "vector_over_env": round(vec_sps / env_sps, 3), "num_envs": args.num_envs, "num_processes": args.num_processes,
         "same_walk": args.same_walk, "profile": args.profile, "image_size": [h, w], "steps": args.steps}))
     return 0

@@ -1,6 +1,6 @@
-"""Several ObjectNavEnvs stepped in parallel worker processes, several envs per worker.
+"""Several ObjectNavEnvs stepped in parallel processes, several envs per process.
 
-    venv = make_vector_env(8, num_workers=2, split="val", profile="small")            # same kwargs for all
+    venv = make_vector_env(8, num_processes=2, split="val", profile="small")          # same kwargs for all
     venv = make_vector_env(4, sim_cfg=cfg, episodes_per_env=split_episodes(eps, 4))  # own list per env
     obs, infos = venv.reset()
     obs, rewards, terminated, truncated, infos = venv.step(actions)
@@ -8,11 +8,13 @@
 A `gymnasium.vector.VectorEnv` with gymnasium's batching of observations and infos. Why not
 gymnasium's AsyncVectorEnv: it runs one env per process, so every env step pays a round trip
 (pipe, wake-up, pickling) that on this project's VMs costs 0.3-0.5 ms, a fifth of a 64x64 step,
-and 2 envs on 2 cores reach only ~1.3x one env. Here each of `num_workers` processes steps its
-contiguous share of the envs in a loop and writes their observations straight into shared
-memory; one small message per worker per step carries rewards, flags and infos (already as one
-array per key, built by the worker while the caller waits for the other). With several
-envs per worker the round trip is paid once per worker, not once per env.
+and 2 envs on 2 cores reach only ~1.3x one env. Here the envs are split into `num_processes`
+contiguous shares. The caller steps the first share itself while each of `num_processes - 1`
+worker processes steps another, in a loop, writing the observations straight into shared
+memory; one small message per worker per step carries rewards, flags and infos (already as
+one array per key, built by the worker). So the round trip is paid once per worker, not once
+per env, and no core sits idle in a caller that only waits: on 2 cores, the caller and one
+worker reach ~1.75-1.8x one env where the caller and two workers reached ~1.6x.
 
 Autoreset (default "same_step"): when env i finishes, the same `step` call resets it and returns
 the *new* episode's first observation in obs[i]; the finished episode's last observation and
@@ -22,11 +24,11 @@ info are in `infos["final_obs"][i]` / `infos["final_info"][...][i]` (valid where
 resets (the caller does). Each env cycles through its own episode list in order.
 Workers start with `spawn` (no pybullet or torch state inherited from the parent).
 
-Workers poll their pipe for `spin_s` seconds (yielding the core) before blocking on it: a caller
-that steps in a tight loop sends the next command within the spin, so the workers pay no
-wake-up. `spin_s=0` blocks at once (use it when the caller thinks for long between steps, e.g. a
-big policy on few cores). The caller blocks while it waits (spinning there was no faster: it
-takes a core from the workers).
+Every process polls its pipe for `spin_s` seconds (yielding the core) before blocking on it: a
+caller that steps in a tight loop sends the next command within the spin, and a worker's reply
+mostly comes within it too, so neither side pays a wake-up (a cross-core wake-up costs the
+most on a VM). `spin_s=0` blocks at once (use it when the caller thinks for long between steps,
+e.g. a big policy on few cores, or when there are more processes than cores).
 """
 from __future__ import annotations
 
@@ -85,55 +87,73 @@ def info_columns(env_infos: list[dict]) -> dict | None:
     return columns
 
 
+class EnvShare:
+    """Envs first .. first+len(envs)-1 of a vector env, stepped in turn in one process (a worker's,
+    or the caller's own share); their observations go to the shared buffers."""
+
+    def __init__(self, env_kwargs: list[dict], first: int, buffers: dict, num_envs: int, autoreset_mode: str):
+        self.envs = [_make_env(kw) for kw in env_kwargs]
+        self.first, self.autoreset_mode = first, autoreset_mode
+        self.obs_buf = _obs_views(buffers, self.envs[0].observation_space, num_envs)
+        self.needs_reset, self.last_infos = [False] * len(self.envs), []
+
+    def _write(self, j: int, obs: dict) -> None:
+        for key, value in obs.items():
+            self.obs_buf[key][self.first + j] = value
+
+    def reset(self, seeds: list, options) -> list[dict]:
+        infos = []
+        for j, env in enumerate(self.envs):
+            obs, info = env.reset(seed=seeds[j], options=options)
+            self._write(j, obs)
+            infos.append(info)
+            self.needs_reset[j] = False
+        return infos
+
+    def step(self, actions: list[int]) -> tuple:
+        """(rewards, terminated, truncated, info columns or None, [(j, final obs and info)])."""
+        rewards, terminated, truncated, infos, finals = [], [], [], [], []
+        for j, (env, action) in enumerate(zip(self.envs, actions)):
+            if self.autoreset_mode == "next_step" and self.needs_reset[j]:
+                obs, info = env.reset()
+                reward, term, trunc = 0.0, False, False
+            else:
+                obs, reward, term, trunc, info = env.step(action)
+                if self.autoreset_mode == "same_step" and (term or trunc):
+                    finals.append((j, {"final_obs": obs, "final_info": info}))
+                    obs, info = env.reset()
+            self.needs_reset[j] = term or trunc
+            self._write(j, obs)
+            rewards.append(reward)
+            terminated.append(term)
+            truncated.append(trunc)
+            infos.append(info)
+        self.last_infos = infos
+        # the infos as columns, built here in parallel rather than by the waiting caller
+        return rewards, terminated, truncated, info_columns(infos), finals
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+
 def _worker(conn, env_kwargs: list[dict], first: int, buffers: dict, num_envs: int, autoreset_mode: str,
             spin_s: float) -> None:
-    """Steps envs first .. first+len(env_kwargs)-1; observations go to the shared buffers, the rest to `conn`."""
+    """Serves an EnvShare: commands come from `conn`, replies go back on it."""
     import torch
 
     torch.set_num_threads(1)  # rendering is the work here; leave the cores to the caller
-    envs = []
+    share = None
     try:
-        envs = [_make_env(kw) for kw in env_kwargs]
-        obs_buf = _obs_views(buffers, envs[0].observation_space, num_envs)
-        needs_reset, last_infos = [False] * len(envs), []
-
-        def write(j, obs):
-            for key, value in obs.items():
-                obs_buf[key][first + j] = value
-
+        share = EnvShare(env_kwargs, first, buffers, num_envs, autoreset_mode)
         while True:
             cmd, arg = _recv(conn, spin_s)
             if cmd == "reset":  # arg: (seeds, options)
-                seeds, options = arg
-                infos = []
-                for j, env in enumerate(envs):
-                    obs, info = env.reset(seed=seeds[j], options=options)
-                    write(j, obs)
-                    infos.append(info)
-                    needs_reset[j] = False
-                conn.send(("ok", infos))
+                conn.send(("ok", share.reset(*arg)))
             elif cmd == "step":  # arg: this worker's actions
-                rewards, terminated, truncated, infos, finals = [], [], [], [], []
-                for j, (env, action) in enumerate(zip(envs, arg)):
-                    if autoreset_mode == "next_step" and needs_reset[j]:
-                        obs, info = env.reset()
-                        reward, term, trunc = 0.0, False, False
-                    else:
-                        obs, reward, term, trunc, info = env.step(action)
-                        if autoreset_mode == "same_step" and (term or trunc):
-                            finals.append((j, {"final_obs": obs, "final_info": info}))
-                            obs, info = env.reset()
-                    needs_reset[j] = term or trunc
-                    write(j, obs)
-                    rewards.append(reward)
-                    terminated.append(term)
-                    truncated.append(trunc)
-                    infos.append(info)
-                # the infos as columns, built here in parallel rather than by the waiting caller
-                conn.send(("ok", (rewards, terminated, truncated, info_columns(infos), finals)))
-                last_infos = infos
+                conn.send(("ok", share.step(arg)))
             elif cmd == "infos":  # the last step's infos one by one (when they were not alike)
-                conn.send(("ok", last_infos))
+                conn.send(("ok", share.last_infos))
             elif cmd == "close":
                 break
     except (EOFError, KeyboardInterrupt):
@@ -141,8 +161,8 @@ def _worker(conn, env_kwargs: list[dict], first: int, buffers: dict, num_envs: i
     except Exception:  # the parent raises it with this worker's traceback
         conn.send(("error", traceback.format_exc()))
     finally:
-        for env in envs:
-            env.close()
+        if share is not None:
+            share.close()
         conn.close()
 
 
@@ -162,9 +182,10 @@ def stop_workers(conns, procs, timeout_s: float = 5.0) -> None:
 
 
 class ObjectNavVectorEnv(gym.vector.VectorEnv):
-    """`len(env_kwargs)` ObjectNavEnvs in `num_workers` processes (see the module docstring)."""
+    """`len(env_kwargs)` ObjectNavEnvs in `num_processes` processes: the caller's and
+    `num_processes - 1` workers' (see the module docstring)."""
 
-    def __init__(self, env_kwargs: list[dict], num_workers: int, autoreset_mode: str = "same_step",
+    def __init__(self, env_kwargs: list[dict], num_processes: int, autoreset_mode: str = "same_step",
                  spin_s: float = 0.002, context: str = "spawn"):
         probe = _make_env(env_kwargs[0])  # builds no pybullet world until its first reset
         self.num_envs = len(env_kwargs)
@@ -179,10 +200,12 @@ class ObjectNavVectorEnv(gym.vector.VectorEnv):
         self._buffers = {k: ctx.RawArray(ctypes.c_uint8, self.num_envs * int(np.prod(s.shape)) * s.dtype.itemsize)
                          for k, s in self.single_observation_space.items()}
         self._obs = _obs_views(self._buffers, self.single_observation_space, self.num_envs)
-        bounds = np.linspace(0, self.num_envs, num_workers + 1).round().astype(int)
+        bounds = np.linspace(0, self.num_envs, num_processes + 1).round().astype(int)
         self._slices = [slice(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]
+        # the caller steps the first share itself: it would only wait for the workers otherwise
+        self._own = EnvShare(env_kwargs[self._slices[0]], 0, self._buffers, self.num_envs, autoreset_mode)
         self._conns, self._procs = [], []
-        for part in self._slices:
+        for part in self._slices[1:]:
             parent, child = ctx.Pipe()
             proc = ctx.Process(target=_worker, daemon=True, name=f"navllm-env-{part.start}-{part.stop - 1}",
                                args=(child, env_kwargs[part], part.start, self._buffers, self.num_envs,
@@ -195,16 +218,29 @@ class ObjectNavVectorEnv(gym.vector.VectorEnv):
     def _gather(self) -> list:
         """Each worker's reply, in worker order; a failed worker's traceback is raised here."""
         replies = []
-        for w, conn in enumerate(self._conns):
+        for w, conn in enumerate(self._conns, start=1):
             try:
-                status, payload = conn.recv()  # blocking: the caller leaves the cores to the workers
-            except EOFError:
+                status, payload = _recv(conn, self.spin_s)
+            except (EOFError, ConnectionError):  # its end of the pipe closed
                 raise RuntimeError(f"environment worker {w} (envs {self._slices[w].start}.."
                                    f"{self._slices[w].stop - 1}) died without a word") from None
             if status == "error":
-                raise RuntimeError(f"environment worker {w} failed:\n{payload}")
+                raise RuntimeError(f"environment worker {w} (envs {self._slices[w].start}.."
+                                   f"{self._slices[w].stop - 1}) failed:\n{payload}")
             replies.append(payload)
         return replies
+
+    def _run(self, cmd: str, worker_args: list, own_call):
+        """Send `cmd` to every worker, run `own_call()` on the caller's share meanwhile, and return
+        [own result, *worker replies]. The replies are collected even when the own share raises,
+        so that no stale reply is left in a pipe for the next call."""
+        for conn, arg in zip(self._conns, worker_args):
+            conn.send((cmd, arg))
+        try:
+            own = own_call()
+        finally:
+            replies = self._gather()
+        return [own, *replies]
 
     def _observations(self) -> dict[str, np.ndarray]:
         return {k: v.copy() for k, v in self._obs.items()}  # the buffers are overwritten by the next step
@@ -216,10 +252,10 @@ class ObjectNavVectorEnv(gym.vector.VectorEnv):
             seeds = list(seed)
         if len(seeds) != self.num_envs:
             raise ValueError(f"reset(seed=...) got {len(seeds)} seeds for {self.num_envs} envs")
-        for conn, part in zip(self._conns, self._slices):
-            conn.send(("reset", (seeds[part], options)))
+        shares = self._run("reset", [(seeds[part], options) for part in self._slices[1:]],
+                           lambda: self._own.reset(seeds[self._slices[0]], options))
         infos = {}
-        for part, env_infos in zip(self._slices, self._gather()):
+        for part, env_infos in zip(self._slices, shares):
             for j, info in enumerate(env_infos):
                 infos = self._add_info(infos, info, part.start + j)
         return self._observations(), infos
@@ -228,39 +264,38 @@ class ObjectNavVectorEnv(gym.vector.VectorEnv):
         actions = np.asarray(actions)
         if actions.shape != (self.num_envs,):
             raise ValueError(f"step() needs one action per env: shape ({self.num_envs},), got {actions.shape}")
-        for conn, part in zip(self._conns, self._slices):
-            conn.send(("step", actions[part].tolist()))
+        shares = self._run("step", [actions[part].tolist() for part in self._slices[1:]],
+                           lambda: self._own.step(actions[self._slices[0]].tolist()))
         rewards = np.zeros(self.num_envs)
         terminated = np.zeros(self.num_envs, bool)
         truncated = np.zeros(self.num_envs, bool)
         columns, finals = [], []
-        for part, (r, term, trunc, cols, worker_finals) in zip(self._slices, self._gather()):
+        for part, (r, term, trunc, cols, share_finals) in zip(self._slices, shares):
             rewards[part], terminated[part], truncated[part] = r, term, trunc
             columns.append(cols)
-            finals += [(part.start + j, final) for j, final in worker_finals]
+            finals += [(part.start + j, final) for j, final in share_finals]
         infos = self._merge_columns(columns)
         for i, final in finals:
             infos = self._add_info(infos, final, i)
         return self._observations(), rewards, terminated, truncated, infos
 
     def _merge_columns(self, columns: list) -> dict:
-        """The workers' info columns joined, with gymnasium's `_key` masks (all True); when some
-        worker's infos were not alike, the infos are fetched one by one and added as gymnasium does."""
+        """The shares' info columns joined, with gymnasium's `_key` masks (all True); when some
+        share's infos were not alike, the infos are fetched one by one and added as gymnasium does."""
         if all(c is not None for c in columns) and all(c.keys() == columns[0].keys() for c in columns):
             infos, present = {}, np.ones(self.num_envs, dtype=np.bool_)
             for key in columns[0]:
                 infos[key] = np.concatenate([c[key] for c in columns])
                 infos[f"_{key}"] = present.copy()
             return infos
-        for conn in self._conns:
-            conn.send(("infos", None))
+        shares = self._run("infos", [None] * len(self._conns), lambda: self._own.last_infos)
         infos = {}
-        for i, info in enumerate(info for worker_infos in self._gather() for info in worker_infos):
+        for i, info in enumerate(info for share_infos in shares for info in share_infos):
             infos = self._add_info(infos, info, i)
         return infos
 
     def _batch_infos(self, env_infos: list[dict]) -> dict:
-        """What `step` returns as infos for these per-env infos (one worker's columns, or one by one)."""
+        """What `step` returns as infos for these per-env infos (one share's columns, or one by one)."""
         columns = info_columns(env_infos)
         if columns is None:
             infos = {}
@@ -272,6 +307,7 @@ class ObjectNavVectorEnv(gym.vector.VectorEnv):
 
     def close_extras(self, **kwargs):
         stop_workers(self._conns, self._procs)
+        self._own.close()
 
 
 def split_episodes(episodes: list[Episode], n: int) -> list[list[Episode]]:
@@ -284,16 +320,17 @@ def split_episodes(episodes: list[Episode], n: int) -> list[list[Episode]]:
 
 
 def make_vector_env(num_envs: int, episodes_per_env: list[list[Episode]] | None = None,
-                    num_workers: int | None = None, autoreset_mode: str = "same_step", context: str = "spawn",
+                    num_processes: int | None = None, autoreset_mode: str = "same_step", context: str = "spawn",
                     spin_s: float = 0.002, **env_kwargs) -> ObjectNavVectorEnv:
-    """`num_envs` ObjectNavEnv(**env_kwargs) in `num_workers` processes (default: one per core, at
-    most one per env); `episodes_per_env[i]` (optional) becomes env i's `episodes`; `spin_s`: how
-    long an idle worker polls before it blocks."""
+    """`num_envs` ObjectNavEnv(**env_kwargs) stepped in `num_processes` processes, the caller's
+    and `num_processes - 1` workers' (default: one per core, at most one per env; 1 steps all in
+    the caller); `episodes_per_env[i]` (optional) becomes env i's `episodes`; `spin_s`: how long
+    an idle worker polls before it blocks."""
     if num_envs < 1:
         raise ValueError(f"num_envs={num_envs}: need at least 1")
-    num_workers = min(num_envs, os.cpu_count() or 1) if num_workers is None else int(num_workers)
-    if not 1 <= num_workers <= num_envs:
-        raise ValueError(f"num_workers={num_workers}: need 1 <= num_workers <= num_envs={num_envs}")
+    num_processes = min(num_envs, os.cpu_count() or 1) if num_processes is None else int(num_processes)
+    if not 1 <= num_processes <= num_envs:
+        raise ValueError(f"num_processes={num_processes}: need 1 <= num_processes <= num_envs={num_envs}")
     if spin_s < 0:
         raise ValueError(f"spin_s={spin_s}: must be >= 0 seconds (0 blocks at once)")
     if autoreset_mode not in AUTORESET_MODES:
@@ -309,4 +346,4 @@ def make_vector_env(num_envs: int, episodes_per_env: list[list[Episode]] | None 
     if episodes_per_env is not None:
         for kw, eps in zip(kwargs, episodes_per_env):
             kw["episodes"] = list(eps)
-    return ObjectNavVectorEnv(kwargs, num_workers, autoreset_mode=autoreset_mode, spin_s=spin_s, context=context)
+    return ObjectNavVectorEnv(kwargs, num_processes, autoreset_mode=autoreset_mode, spin_s=spin_s, context=context)
