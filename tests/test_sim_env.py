@@ -1,5 +1,6 @@
 """Rendering, gymnasium env, top-down map and vector env tests (real pybullet, tiny sizes)."""
 import math
+import weakref
 
 import gymnasium
 import numpy as np
@@ -140,6 +141,31 @@ def test_world_keeps_scene_for_same_home(tiny):
     world.load(cached_home(1, tiny.home))
     assert world.home is not home
     world.close()
+
+
+def test_envs_in_one_home_share_a_world(tiny):
+    import gc
+
+    eps = make_episodes("val", tiny)
+    first = eps[0]
+    same = next(e for e in eps[1:] if e.scene_seed == first.scene_seed)
+    other = next(e for e in eps if e.scene_seed != first.scene_seed)
+    a, b = ObjectNavEnv(sim_cfg=tiny, episodes=[first, other]), ObjectNavEnv(sim_cfg=tiny, episodes=[same])
+    b.reset()
+    a.reset()
+    assert a._world is b._world  # one pybullet client for the home
+    a.reset()  # a moves to another home, in a World of its own; b's scene stays as it was
+    assert a._world is not b._world and a._world.home is home_of(other, tiny)
+    obs_b, *_ = b.step(TURN_LEFT)
+    alone = World(tiny)
+    alone.load(home_of(same, tiny))
+    np.testing.assert_array_equal(obs_b["rgb"], alone.render(b.pose)[0])
+    alone.close()
+    worlds = [weakref.ref(a._world), weakref.ref(b._world)]
+    a.close()
+    b.close()
+    gc.collect()
+    assert all(w() is None for w in worlds)  # closing the last env that held a World let it go
 
 
 def test_world_rebuilds_the_scene_in_a_new_process(tiny):

@@ -27,7 +27,7 @@ from navllm.sim.config import as_config, load_sim_config
 from navllm.sim.episodes import Episode, home_of, make_episodes
 from navllm.sim.measures import EpisodeMeasures
 from navllm.sim.navgrid import NavGrid
-from navllm.sim.world import World
+from navllm.sim.world import shared_world
 
 
 def observation_space(sim_cfg) -> spaces.Dict:
@@ -92,9 +92,9 @@ class ObjectNavEnv(gym.Env):
         self.home = home_of(episode, self.sim_cfg)
         self.grid = NavGrid.from_config(self.home, self.sim_cfg)
         self.kinematics = AgentKinematics.from_config(self.home, self.sim_cfg)
-        if self._world is None:
-            self._world = World(self.sim_cfg)
-        self._world.load(self.home)  # keeps the scene when the home is unchanged
+        if self._world is None or self._world.home is not self.home:
+            self._world = shared_world(self.home, self.sim_cfg)  # with this process's other envs in the home
+        self._world.load(self.home)  # a no-op for a built scene; builds it anew in a forked child
 
         self.pose = Pose(float(episode.start_position[0]), float(episode.start_position[1]),
                          float(episode.start_heading), 0.0)
@@ -133,9 +133,7 @@ class ObjectNavEnv(gym.Env):
         return self._last_rgb
 
     def close(self):
-        if self._world is not None:
-            self._world.close()
-            self._world = None
+        self._world = None  # the World closes when no env of this process holds it
 
     # ------------------------------------------------------------------ helpers
     def _observe(self) -> dict:

@@ -3,11 +3,16 @@
 Bodies are visual-only (no collision shapes: collisions are the agent's own AABB test). One
 getCameraImage call (TinyRenderer) gives RGB, the depth buffer and the segmentation mask; a numpy
 lookup table maps body uid -> category for the semantic channel.
+
+`shared_world(home, sim_cfg)`: the envs of one process that show the same home render through
+one World (its scene is built once, and one client's data stays in the caches: four envs with
+four clients of one home step ~2-5% slower than with one).
 """
 from __future__ import annotations
 
 import math
 import os
+import weakref
 
 import numpy as np
 import pybullet as pb
@@ -127,3 +132,22 @@ class World:
             self.close()
         except Exception:
             pass
+
+
+
+# One World per (home, camera) in this process, alive while some env holds it (a World closes its
+# client when it is collected). The World holds its Home, so no other Home can take the id in
+# the key while the entry lives.
+_SHARED: "weakref.WeakValueDictionary[tuple, World]" = weakref.WeakValueDictionary()
+
+
+def shared_world(home: Home, sim_cfg) -> World:
+    """This process's World showing `home` with this camera (built on first use)."""
+    cfg = as_config(sim_cfg)
+    key = (id(home), tuple(int(v) for v in cfg.image_size), float(cfg.hfov_deg), float(cfg.sensor_height),
+           float(cfg.depth_min), float(cfg.depth_max))
+    world = _SHARED.get(key)
+    if world is None:
+        world = _SHARED[key] = World(cfg)
+    world.load(home)  # a no-op when built; builds anew in a forked child (a new client)
+    return world
