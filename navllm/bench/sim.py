@@ -8,8 +8,10 @@ Prints one JSON line:
   env steps summed over envs).
 The three are timed in alternating chunks of 100 steps so that background load hits them alike.
 `--same-walk`: every vector env takes the single env's actions, so all render the same views
-in equal time; the gap to the default (8 different walks) is what waiting for the slower
-worker costs, the gap to 2x what the pipes, shared memory and the VM cost.
+in equal time; the gap to the default (8 different walks) is what waiting for the process
+with the costlier views costs, the gap to 2x what the pipes, shared memory and the VM cost.
+The one env's rate swings with its one walk's views (240-400 steps/s from one 100-step chunk to
+the next), so take the ratio over a few thousand steps or several seeds.
 """
 from __future__ import annotations
 

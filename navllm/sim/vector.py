@@ -13,8 +13,9 @@ contiguous shares. The caller steps the first share itself while each of `num_pr
 worker processes steps another, in a loop, writing the observations straight into shared
 memory; one small message per worker per step carries rewards, flags and infos (already as
 one array per key, built by the worker). So the round trip is paid once per worker, not once
-per env, and no core sits idle in a caller that only waits: on 2 cores, the caller and one
-worker reach ~1.75-1.8x one env where the caller and two workers reached ~1.6x.
+per env, and no core sits idle in a caller that only waits: on 2 cores, 8 envs in the caller
+and one worker step at 1.7-1.85x one env (1.79x when all render the same views), where an idle
+caller with two workers reached ~1.6x.
 
 Autoreset (default "same_step"): when env i finishes, the same `step` call resets it and returns
 the *new* episode's first observation in obs[i]; the finished episode's last observation and
