@@ -130,7 +130,7 @@ class EnvShare:
             truncated.append(trunc)
             infos.append(info)
         self.last_infos = infos
-        # the infos as columns, built here in parallel rather than by the waiting caller
+        # the infos as columns, built by each process for its own share, in parallel
         return rewards, terminated, truncated, info_columns(infos), finals
 
     def close(self) -> None:
