@@ -25,7 +25,7 @@ def run(cfg: DictConfig) -> dict[str, float]:
             f"{', '.join(available_variants())} (e.g. python -m navllm.run +variant=il profile=tiny)"
         )
     kind = cfg.variant.kind
-    pipelines = pipeline.all_pipelines()
+    pipelines = pipeline.PIPELINES
     if kind not in pipelines:
         raise SystemExit(f"variant.kind={kind!r} has no pipeline; known kinds: {', '.join(sorted(pipelines))}")
     metrics = pipelines[kind](cfg)

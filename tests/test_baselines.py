@@ -4,7 +4,7 @@ import math
 import pytest
 from mlflow.tracking import MlflowClient
 
-from navllm.baselines_pipeline import BASELINE_PIPELINES
+from navllm.pipeline import PIPELINES
 from navllm.config import load_config
 from navllm.models.il_policy import read_metadata
 from navllm.training.ddppo import train_rl
@@ -62,8 +62,11 @@ def check_curves(run_id, steps):
         assert [m.step for m in history] == list(range(steps)), name
 
 
-def test_baselines_registered():
-    assert set(BASELINE_PIPELINES) == {"rl", "rl_ft", "semexp"}
+def test_every_variant_kind_has_a_pipeline():
+    from navllm.config import available_variants
+
+    kinds = {load_config([f"+variant={v}"]).variant.kind for v in available_variants()}
+    assert kinds == set(PIPELINES) == {"il", "rl", "rl_ft", "semexp", "navllm"}
 
 
 @pytest.mark.slow

@@ -26,7 +26,7 @@ from navllm.report import ReportError, build_report
 from navllm.report import figures as figs
 from navllm.report.stats import bootstrap_mean, paired_difference
 from navllm.report.store import find_mix_weight, mix_weight_of
-from navllm.tracking.stages import RunContext
+from navllm.tracking.stage_cache import RunContext
 
 EPISODES = 6
 DEFAULT_WEIGHT = 0.5
@@ -43,18 +43,18 @@ RUNS = [
 
 
 def _world(ctx):
-    from navllm import pipeline
+    from navllm import stages
 
     try:
-        return pipeline.world_stage(ctx)
+        return stages.world_stage(ctx)
     except ImportError:  # navllm.sim.topdown (home previews) not written yet: same stage, no previews
         from navllm.sim.episodes import make_episodes, save_episodes
-        from navllm.tracking.stages import run_stage
+        from navllm.tracking.stage_cache import run_stage
 
         def compute(workdir):
             for split in ("train", "val"):
                 eps = make_episodes(split, ctx.cfg.sim, seed=int(ctx.cfg.seed))
-                save_episodes(workdir / pipeline.EPISODES_FILE.format(split=split), eps)
+                save_episodes(workdir / stages.EPISODES_FILE.format(split=split), eps)
 
         return run_stage(ctx, "world", {"sim": ctx.cfg.sim, "seed": ctx.cfg.seed}, {}, compute)
 
@@ -65,7 +65,7 @@ def _failing_agent():
 
 @pytest.fixture(scope="module")
 def store(tmp_path_factory):
-    from navllm import pipeline
+    from navllm import stages
 
     tmp = tmp_path_factory.mktemp("report_store")
     uri = f"sqlite:///{tmp}/mlflow.db"
@@ -94,14 +94,14 @@ def store(tmp_path_factory):
         if variant == "full":
             agent.update(llm="random-stand-in", trainable=["projections"])
         run_ctx = dataclasses.replace(ctx, cfg=run_cfg, variant=variant)
-        out = pipeline.eval_stage(run_ctx, world, None, lambda s=seed: RandomAgent(s), agent)
+        out = stages.eval_stage(run_ctx, world, None, lambda s=seed: RandomAgent(s), agent)
         runs[(variant, weight, is_trial)] = out.run_id
     client.set_terminated(sweep_parent, "FINISHED")
 
     # The latest `full` run at the default weight failed: the report must not pick it.
     failing = {"kind": "random", "seed": 99, "variant": "full", "mix_weight": DEFAULT_WEIGHT}
     with pytest.raises(RuntimeError, match="on purpose"):
-        pipeline.eval_stage(dataclasses.replace(ctx, variant="full"), world, None,
+        stages.eval_stage(dataclasses.replace(ctx, variant="full"), world, None,
                             _failing_agent, failing)
 
     report = build_report(cfg)

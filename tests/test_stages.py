@@ -6,7 +6,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 from omegaconf import OmegaConf
 
-from navllm.tracking.stages import RunContext, run_stage
+from navllm.tracking.stage_cache import RunContext, run_stage
 
 
 @pytest.fixture

@@ -69,7 +69,7 @@ def study_lock(url: str, study_name: str) -> Iterator[None]:
     """Mutual exclusion among every process working on `study_name` in storage `url`."""
     path = sqlite_path(url)
     if path is not None and path != ":memory:":
-        from navllm.tracking.stages import file_lock
+        from navllm.tracking.stage_cache import file_lock
 
         with file_lock(Path(path + ".lock")):
             yield

@@ -20,7 +20,7 @@ from mlflow.tracking import MlflowClient
 from omegaconf import OmegaConf
 
 if TYPE_CHECKING:
-    from navllm.tracking.stages import RunContext, StageOutput
+    from navllm.tracking.stage_cache import RunContext, StageOutput
 
 log = logging.getLogger(__name__)
 
