@@ -7,9 +7,7 @@ point works from anywhere.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Sequence
-
-from typing import Any
+from typing import Any, Sequence
 
 from hydra import compose, initialize_config_dir
 from omegaconf import DictConfig, OmegaConf
@@ -30,7 +28,12 @@ def load_config(overrides: Sequence[str] = ()) -> DictConfig:
 
 
 def to_plain(config: Any) -> Any:
-    """OmegaConf nodes -> plain Python containers (interpolations resolved); others unchanged."""
+    """OmegaConf nodes -> plain Python containers with every interpolation resolved, also where
+    they sit inside plain dicts and lists (a stage key must hash values, not `${...}` text)."""
     if OmegaConf.is_config(config):
         return OmegaConf.to_container(config, resolve=True)
+    if isinstance(config, dict):
+        return {k: to_plain(v) for k, v in config.items()}
+    if isinstance(config, (list, tuple)):
+        return [to_plain(v) for v in config]
     return config

@@ -11,19 +11,18 @@ import logging
 import hydra
 from omegaconf import DictConfig
 
-from navllm.config import CONF_DIR, available_variants
+from navllm.config import CONF_DIR
+from navllm.validate import check_config, exit_on_config_error
 
 log = logging.getLogger("navllm")
 
 
 def run(cfg: DictConfig) -> dict[str, float]:
+    """Check the config (navllm.validate.ConfigError on a value that cannot work), then run the
+    variant's pipeline."""
+    check_config(cfg)
     from navllm import pipeline
 
-    if cfg.get("variant") is None:
-        raise SystemExit(
-            "No variant chosen: add +variant=NAME to the command, with NAME one of "
-            f"{', '.join(available_variants())} (e.g. python -m navllm.run +variant=il profile=tiny)"
-        )
     kind = cfg.variant.kind
     pipelines = pipeline.PIPELINES
     if kind not in pipelines:
@@ -40,6 +39,7 @@ def run(cfg: DictConfig) -> dict[str, float]:
 @hydra.main(config_path=str(CONF_DIR), config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> dict[str, float]:
     """Returns the eval metrics; a sweep optimises the one its `optuna.objective` names."""
+    exit_on_config_error(lambda: check_config(cfg))  # one line and exit 2, before any stage
     return run(cfg)
 
 

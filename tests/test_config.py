@@ -52,5 +52,5 @@ def test_mix_weight_outside_unit_interval_is_a_clear_error():
 def test_run_without_variant_names_the_fix():
     from navllm.run import run
 
-    with pytest.raises(SystemExit, match=r"\+variant=NAME"):
+    with pytest.raises(ConfigError, match=r"\+variant=NAME"):
         run(load_config(["profile=tiny"]))

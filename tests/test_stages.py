@@ -72,3 +72,42 @@ def test_killed_stage_leaves_no_entry_and_resumes_in_same_run(ctx):
     assert seen["checkpoint"] == "step 5" and out.run_id == killed_id
     assert MlflowClient().get_run(killed_id).info.status == "FINISHED"
     assert not list(stage_dir.glob("*.partial"))
+
+
+def test_a_damaged_entry_is_moved_aside_and_computed_again(ctx, caplog):
+    calls = []
+
+    def compute(workdir):
+        calls.append(workdir)
+        (workdir / "weights.bin").write_bytes(bytes(range(256)) * 64)
+        return {}
+
+    first = run_stage(ctx, "train_il", {"a": 1}, {}, compute)
+    assert first.record["files"]["weights.bin"]["size"] == 256 * 64
+    assert run_stage(ctx, "train_il", {"a": 1}, {}, compute).reused  # intact: reused
+
+    path = first.dir / "weights.bin"
+    path.write_bytes(path.read_bytes()[: 128 * 64])  # truncated to half its size
+    with caplog.at_level("WARNING"):
+        again = run_stage(ctx, "train_il", {"a": 1}, {}, compute)
+    assert not again.reused and len(calls) == 2
+    assert (again.dir / "weights.bin").stat().st_size == 256 * 64
+    assert "train_il" in caplog.text and "weights.bin" in caplog.text and "bytes" in caplog.text
+    aside = list(first.dir.parent.glob(f"{first.key}.corrupt-*"))
+    assert len(aside) == 1 and (aside[0] / "weights.bin").stat().st_size == 128 * 64
+
+    # same size, other bytes: the digest catches it
+    data = bytearray(path.read_bytes())
+    data[0] ^= 0xFF
+    path.write_bytes(bytes(data))
+    assert not run_stage(ctx, "train_il", {"a": 1}, {}, compute).reused and len(calls) == 3
+
+
+def test_stage_keys_hash_resolved_values(ctx):
+    from navllm.tracking.stage_cache import stage_key
+
+    cfg = OmegaConf.create({"sim": {"episodes": 8}, "eval": {"episodes": "${sim.episodes}"}})
+    plain = {"eval": {"episodes": 8}}
+    assert stage_key("eval", 1, {"eval": cfg.eval}, {}) == stage_key("eval", 1, plain, {})
+    cfg.sim.episodes = 9  # the interpolation now points elsewhere: another key
+    assert stage_key("eval", 1, {"eval": cfg.eval}, {}) != stage_key("eval", 1, plain, {})

@@ -36,6 +36,7 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 from optuna.trial import TrialState
 
 from navllm.sweep.space import Dimension, flatten, parse_space, quote
+from navllm.validate import ConfigError, check_config, exit_on_config_error
 from navllm.sweep.study import (
     make_pruner,
     make_sampler,
@@ -149,6 +150,7 @@ class OptunaSweeperImpl(Sweeper):
         # n_trials FAIL trials.
         example = {d.name: d.example() for d in self.dims}
         self.validate_batch_is_legal([self._job_overrides(0, example, parent_run_id="check")])
+        exit_on_config_error(lambda: self._check_space_extremes(example))
 
         study = self._open_study()
         sweep_dir = Path(self.config.hydra.sweep.dir)
@@ -201,7 +203,25 @@ class OptunaSweeperImpl(Sweeper):
 
         summary = self._summary(study, ran)
         OmegaConf.save(OmegaConf.create(summary), sweep_dir / "optimization_results.yaml")
+        if summary["best_trial"] is None:  # a sweep that learnt nothing is no success
+            raise SystemExit(f"navllm: study {self.study_name} has no COMPLETE trial "
+                             f"({summary['trial_states']}); each trial's log is in "
+                             f"{sweep_dir}/<trial number>/")
         return summary
+
+    def _check_space_extremes(self, example: Dict[str, Any]) -> None:
+        """Compose a job at each edge of each searched range and run navllm's config check on
+        it: a range outside its parameter's domain fails here, not as n_trials FAIL trials."""
+        for dim in self.dims:
+            for value in dim.extremes():
+                overrides = self._job_overrides(0, {**example, dim.name: value}, parent_run_id="check")
+                job = self.hydra_context.config_loader.load_sweep_config(self.config, overrides)
+                try:
+                    check_config(job)
+                except ConfigError as error:
+                    raise ConfigError(f"hydra.sweeper.params.{dim.name}", dim.describe(),
+                                      f"at {value!r} a trial's config fails ({error.problem})",
+                                      f"keep the range inside what {error.key} accepts") from None
 
     # --- study ----------------------------------------------------------------------
 

@@ -73,6 +73,10 @@ class Dimension:
         """A legal value (used to validate the overrides before any trial is created)."""
         return self.choices[0] if self.kind == "choice" else self.low
 
+    def extremes(self) -> tuple[Any, ...]:
+        """The values a sampler can reach at the edges: both bounds, or every choice."""
+        return tuple(self.choices) if self.kind == "choice" else (self.low, self.high)
+
     def describe(self) -> str:
         if self.kind == "choice":
             return f"choice({', '.join(map(repr, self.choices))})"

@@ -89,11 +89,55 @@ def file_lock(lock_path: Path):
             fcntl.flock(fh, fcntl.LOCK_UN)
 
 
+def file_digests(directory: Path) -> dict[str, dict]:
+    """{relative path: {"size", "blake2b"}} of every file under `directory` but the record."""
+    digests = {}
+    for path in sorted(p for p in directory.rglob("*") if p.is_file()):
+        rel = path.relative_to(directory).as_posix()
+        if rel in (STAGE_RECORD, RUN_ID_FILE):
+            continue
+        h = hashlib.blake2b(digest_size=16)
+        with open(path, "rb") as fh:
+            for chunk in iter(lambda: fh.read(1 << 20), b""):
+                h.update(chunk)
+        digests[rel] = {"size": path.stat().st_size, "blake2b": h.hexdigest()}
+    return digests
+
+
+def entry_damage(final_dir: Path, record: dict) -> str | None:
+    """What no longer matches the record's file list (None: the entry is intact). Sizes first,
+    so a truncated file is found without reading the rest."""
+    expected = record.get("files")
+    if expected is None:
+        return None  # an entry written before records listed files: nothing to check against
+    for rel, want in expected.items():
+        path = final_dir / rel
+        if not path.is_file():
+            return f"{path} is missing"
+        if path.stat().st_size != want["size"]:
+            return f"{path} has {path.stat().st_size} bytes, {want['size']} when written"
+    actual = file_digests(final_dir)
+    for rel, want in expected.items():
+        if actual[rel]["blake2b"] != want["blake2b"]:
+            return f"{final_dir / rel} changed since it was written (its digest differs)"
+    return None
+
+
 def _load_finished(final_dir: Path, name: str, key: str) -> StageOutput | None:
+    """The finished entry, or None if there is none or it was damaged (then moved aside)."""
     record_path = final_dir / STAGE_RECORD
     if not record_path.exists():
         return None
     record = json.loads(record_path.read_text())
+    damage = entry_damage(final_dir, record)
+    if damage is not None:
+        stamp, n = time.strftime("%Y%m%d-%H%M%S"), 0
+        while (aside := final_dir.with_name(f"{key}.corrupt-{stamp}" + (f"-{n}" if n else ""))).exists():
+            n += 1
+        final_dir.rename(aside)
+        log.warning("stage %s: cache entry %s is damaged (%s); moved it to %s and computing the "
+                    "stage again", name, key, damage, aside)
+        return None
     return StageOutput(name, key, final_dir, record["run_id"], reused=True, record=record)
 
 
@@ -150,6 +194,7 @@ def run_stage(
             "upstream": {k: {"key": v.key, "run_id": v.run_id} for k, v in upstream.items()},
             "wall_time_s": wall_time,
             "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S"),
+            "files": file_digests(partial_dir),
         }
         (partial_dir / STAGE_RECORD).write_text(json.dumps(record, indent=2, default=str))
         run_id_path.unlink()

@@ -1,0 +1,157 @@
+"""Check the whole composed config before any stage runs: fail in seconds, lose nothing.
+
+A bad value found inside a stage costs the stages before it (a fresh directory trains the
+world, the demonstrations and IL first) and leaves a FAILED MLflow run and a `.partial`
+entry behind. So `navllm.run`, `navllm.ablate` and the sweeper call `check_config` first;
+it raises `ConfigError`, whose one-line message names the key, the value and the fix, and
+the entry points print that line and exit 2 (HYDRA_FULL_ERROR=1 adds the traceback).
+
+What is checked here is what composition cannot see: values against each other (episode
+counts against what a split holds), the file system (checkpoint paths) and the machine (the
+device). Types, unknown keys and each component's own ranges are the structured configs'
+(`navllm/config.py` registers them; their `__post_init__` raises ConfigError too).
+"""
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+from typing import Any, Callable
+
+from omegaconf import DictConfig, OmegaConf
+
+
+class ConfigError(ValueError):
+    """A config value that cannot work: `key=value: problem. Fix: ...` on one line."""
+
+    def __init__(self, key: str, value: Any, problem: str, fix: str):
+        self.key, self.value, self.problem, self.fix = key, value, problem, fix
+        super().__init__(f"{key}={value!r}: {problem}. Fix: {fix}")
+
+
+def check_config(cfg: DictConfig) -> None:
+    """Raise ConfigError on the first value that cannot work; return None when all can."""
+    if cfg.get("variant") is None:
+        from navllm.config import available_variants
+
+        raise ConfigError("variant", None, "no variant chosen",
+                          f"add +variant=NAME with NAME one of {', '.join(available_variants())}")
+    check_schemas(cfg)
+    check_mix_weight(cfg)
+    check_eval(cfg)
+    check_checkpoint_path(cfg, "llm", "a local causal-LM checkpoint saved with save_pretrained")
+    check_checkpoint_path(cfg, "obs_encoder", "a local BLIP-2 checkpoint saved with save_pretrained")
+    check_devices(cfg)
+    for key in ("threads", "workers"):
+        if int(cfg[key]) < (1 if key == "threads" else 0):
+            raise ConfigError(key, cfg[key], "must be >= 1" if key == "threads" else "must be >= 0",
+                              f"set {key}=1")
+
+
+def check_schemas(cfg: DictConfig) -> None:
+    """Build every structured component config, so that its `__post_init__` range checks run."""
+    from navllm.config import build_schemas
+
+    build_schemas(cfg)
+
+
+def check_mix_weight(cfg: DictConfig) -> None:
+    from navllm.models.targets import check_mix_weight as check  # the rule the targets apply
+
+    try:
+        check(cfg.model.mix_weight)
+    except ValueError as error:
+        raise ConfigError("model.mix_weight", cfg.model.mix_weight, "not a weight in [0, 1]",
+                          str(error).split("; ", 1)[-1]) from None
+
+
+def check_eval(cfg: DictConfig) -> None:
+    split = str(cfg.eval.split)
+    splits = cfg.sim.splits
+    if split not in splits:
+        raise ConfigError("eval.split", split, f"no such split (sim.splits has {', '.join(splits)})",
+                          f"set eval.split to one of {', '.join(splits)}")
+    available = int(splits[split].episodes)
+    episodes = cfg.eval.episodes
+    if not isinstance(episodes, int) or isinstance(episodes, bool) or not 1 <= episodes <= available:
+        raise ConfigError("eval.episodes", episodes,
+                          f"must be a whole number from 1 to the {available} episodes split {split!r} holds",
+                          f"set eval.episodes between 1 and {available}, or raise "
+                          f"sim.splits.{split}.episodes")
+    for key, low in (("num_envs", 1), ("block_size", 1), ("max_steps", 1)):
+        value = cfg.eval[key]
+        if not isinstance(value, int) or value < low:
+            raise ConfigError(f"eval.{key}", value, f"must be an integer >= {low}", f"set eval.{key}={low} or more")
+
+
+def check_checkpoint_path(cfg: DictConfig, group: str, what: str) -> None:
+    """A user-given checkpoint directory: it exists, is a transformers checkpoint, and holds
+    safetensors weights (navllm never unpickles a checkpoint it is handed)."""
+    node = cfg.get(group)
+    path = node.get("path") if node is not None else None
+    if path is None:
+        if node is not None and node.name in ("hf", "blip2"):
+            raise ConfigError(f"{group}.path", None, f"{group}={node.name} loads {what}",
+                              f"set {group}.path=DIR")
+        return
+    directory = Path(str(path)).expanduser()
+    if not directory.is_dir():
+        raise ConfigError(f"{group}.path", str(path), "no such directory", f"point {group}.path at {what}")
+    if group == "obs_encoder" and node.name == "sim_pretrained":
+        return  # an obs_encoder stage's own output directory (navllm's format, safetensors)
+    if not (directory / "config.json").is_file():
+        raise ConfigError(f"{group}.path", str(path), "not a transformers checkpoint (no config.json)",
+                          f"point {group}.path at {what}")
+    if not any(directory.glob("*.safetensors")):
+        found = sorted(p.name for p in directory.glob("*.bin"))
+        raise ConfigError(f"{group}.path", str(path),
+                          "holds no *.safetensors weights" + (f" (only {', '.join(found[:3])})" if found else ""),
+                          "navllm loads safetensors only, never pickled weights: convert the checkpoint "
+                          "(load it once yourself and save_pretrained(DIR, safe_serialization=True))")
+
+
+def device_keys(cfg: DictConfig) -> dict[str, str]:
+    """Every `device` key in the config (dotted key -> value)."""
+    found: dict[str, str] = {}
+
+    def walk(node: Any, prefix: str) -> None:
+        if isinstance(node, dict):
+            for k, v in node.items():
+                if k == "device" and isinstance(v, str):
+                    found[f"{prefix}{k}"] = v
+                else:
+                    walk(v, f"{prefix}{k}.")
+
+    # a job's config also holds the `hydra` node, whose interpolations resolve only in a job
+    walk({k: OmegaConf.to_container(cfg[k], resolve=True) if OmegaConf.is_config(cfg[k]) else cfg[k]
+          for k in cfg if k != "hydra"}, "")
+    return found
+
+
+def check_devices(cfg: DictConfig) -> None:
+    for key, device in device_keys(cfg).items():
+        if device in ("auto", "cpu"):
+            continue
+        if device != "cuda" and not (device.startswith("cuda:") and device[5:].isdigit()):
+            raise ConfigError(key, device, "not a device", f"set {key} to auto, cpu, cuda or cuda:N")
+        import torch  # only when a GPU is asked for: torch takes seconds to import
+
+        if not torch.cuda.is_available():
+            raise ConfigError(key, device, "this machine has no CUDA device",
+                              f"set {key}=auto (CUDA when present, else the CPU) or {key}=cpu")
+        index = int(device[5:]) if ":" in device else 0
+        if index >= torch.cuda.device_count():
+            raise ConfigError(key, device, f"this machine has {torch.cuda.device_count()} CUDA device(s)",
+                              f"set {key}=cuda:0 .. cuda:{torch.cuda.device_count() - 1}")
+
+
+def exit_on_config_error(check: Callable[[], Any]) -> Any:
+    """Run `check`; on ConfigError print its one line to stderr and exit 2 (no traceback unless
+    HYDRA_FULL_ERROR=1)."""
+    try:
+        return check()
+    except ConfigError as error:
+        if os.environ.get("HYDRA_FULL_ERROR") == "1":
+            raise
+        print(f"navllm: config error: {error}", file=sys.stderr)
+        raise SystemExit(2) from None
