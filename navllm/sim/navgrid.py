@@ -8,8 +8,8 @@ draws them in world orientation. Cell (iy, ix) has its centre at
   the same for walls only. For visibility ray casting.
 - `navigable`: an agent circle of `agent_radius` centred on the cell centre touches no obstacle,
   the same test `navllm.sim.agent` applies to the continuous pose.
-- Geodesic fields: multi-source Dijkstra (8-connected, diagonal cost sqrt(2) * cell, no corner
-  cutting) from the view points of a category = navigable cells within `view_point_radius` of an
+- Geodesic fields: multi-source Dijkstra (`navllm.sim.grid`: 8-connected, diagonal cost
+  sqrt(2) * cell, no corner cutting) from the view points of a category = navigable cells within `view_point_radius` of an
   instance's footprint, in that instance's room. Computed lazily and cached per category.
 """
 from __future__ import annotations
@@ -17,10 +17,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components, dijkstra
+from scipy.sparse.csgraph import connected_components
 
 from navllm.sim.categories import NUM_CATEGORIES
+from navllm.sim.grid import distance_field, grid_graph
 from navllm.sim.home import Home, HomeObject
 
 
@@ -51,7 +51,8 @@ class NavGrid:
         for box in boxes:
             self._box_distance_mask(box, self.agent_radius, blocked, inclusive=False)
         self.navigable = free & ~blocked
-        self._build_graph()
+        self._graph = grid_graph(self.navigable, self.cell_size)
+        self._cells = np.argwhere(self.navigable)  # graph node -> (iy, ix)
         self._fields: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._view_points: dict[int, np.ndarray] = {}
         self._components = None
@@ -110,27 +111,6 @@ class NavGrid:
         out[iy0:iy1, ix0:ix1] |= hit
 
     # ------------------------------------------------------------------ graph and fields
-    def _build_graph(self):
-        nav = self.navigable
-        self._node = np.full(nav.shape, -1, np.int64)
-        self._node[nav] = np.arange(int(nav.sum()))
-        rows, cols, costs = [], [], []
-        cs = self.cell_size
-        for dy, dx, cost in ((0, 1, cs), (1, 0, cs), (1, 1, cs * math.sqrt(2)), (1, -1, cs * math.sqrt(2))):
-            a = nav[: self.ny - dy, max(-dx, 0): self.nx - max(dx, 0)]
-            b = nav[dy:, max(dx, 0): self.nx + min(dx, 0)]
-            ok = a & b
-            if dx and dy:  # diagonal: both orthogonal neighbours must be free (no corner cutting)
-                ok &= nav[dy:, max(-dx, 0): self.nx - max(dx, 0)] & nav[: self.ny - dy, max(dx, 0): self.nx + min(dx, 0)]
-            ys, xs = np.nonzero(ok)
-            src = self._node[ys, xs + max(-dx, 0)]
-            dst = self._node[ys + dy, xs + max(-dx, 0) + dx]
-            rows.append(src), cols.append(dst), costs.append(np.full(len(src), cost))
-        n = int(nav.sum())
-        self._graph = coo_matrix((np.concatenate(costs), (np.concatenate(rows), np.concatenate(cols))),
-                                 shape=(n, n)).tocsr()
-        self._cells = np.argwhere(nav)  # node -> (iy, ix)
-
     def components(self) -> np.ndarray:
         """Connected-component label per cell (-1 for non-navigable), as an [iy, ix] array."""
         if self._components is None:
@@ -165,15 +145,8 @@ class NavGrid:
 
     def _field(self, category: int) -> tuple[np.ndarray, np.ndarray]:
         if category not in self._fields:
-            sources = self._node[self.view_points(category)]
-            field = np.full(self.shape, np.inf)
-            pred = np.full(self.shape, -9999, np.int64)
-            if len(sources):
-                dist, p, _ = dijkstra(self._graph, directed=False, indices=sources, min_only=True,
-                                      return_predecessors=True)
-                field[self.navigable] = dist
-                pred[self.navigable] = p
-            self._fields[category] = (field, pred)
+            self._fields[category] = distance_field(self.navigable, self.view_points(category),
+                                                    graph=self._graph, return_predecessors=True)
         return self._fields[category]
 
     def geodesic_to_goal(self, category: int) -> np.ndarray:
