@@ -13,11 +13,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from navllm.sim.actions import LOOK_DOWN, LOOK_UP, MOVE_FORWARD, NUM_ACTIONS, STOP, TURN_LEFT, TURN_RIGHT, check_action
-
-
-def wrap_angle(a: float) -> float:
-    """Wrap to [-pi, pi)."""
-    return (a + math.pi) % (2 * math.pi) - math.pi
+from navllm.sim.grid import wrap_angle
 
 
 @dataclass(frozen=True)

@@ -21,10 +21,11 @@ from gymnasium import spaces
 from omegaconf import OmegaConf
 
 from navllm.sim.actions import MOVE_FORWARD, NUM_ACTIONS, STOP, TURN_LEFT, TURN_RIGHT, check_action
-from navllm.sim.agent import AgentKinematics, Pose, wrap_angle
+from navllm.sim.agent import AgentKinematics, Pose
 from navllm.sim.categories import NUM_CATEGORIES, OTHER
 from navllm.sim.config import as_config, load_sim_config
 from navllm.sim.episodes import Episode, home_of, make_episodes
+from navllm.sim.grid import wrap_angle
 from navllm.sim.measures import EpisodeMeasures
 from navllm.sim.navgrid import NavGrid
 from navllm.sim.world import shared_world
