@@ -7,8 +7,6 @@ import pytest
 
 from navllm.demos.mapping import (
     GridFrame,
-    descend_path,
-    distance_field,
     frontier_mask,
     segment_is_clear,
     visible_cells,
@@ -66,25 +64,6 @@ def test_frontier_is_seen_free_next_to_unseen():
     seen2[5, 5] = False
     assert frontier_mask(seen2, passable).sum() == 8
     assert not frontier_mask(seen2, passable, min_cluster_cells=9).any()
-
-
-def test_distance_field_and_path_go_round_a_wall():
-    passable = np.ones((30, 30), bool)
-    passable[0:25, 15] = False  # wall with a gap at rows 25..29
-    src = np.zeros_like(passable)
-    src[5, 25] = True
-    field = distance_field(passable, src, CELL)
-    assert field[5, 25] == 0.0
-    assert np.isinf(field[~passable]).all()
-    assert field[5, 5] > 20 * 2 * CELL  # must detour through the gap, not 20 cells straight
-    path = descend_path(field, (5, 5))
-    assert path[0] == (5, 5) and path[-1] == (5, 25)
-    assert all(passable[r, c] for r, c in path)
-    assert any(r >= 25 for r, c in path)  # through the gap
-    sealed = passable.copy()
-    sealed[25:, 15] = False
-    assert np.isinf(distance_field(sealed, src, CELL)[5, 5])
-    assert descend_path(distance_field(sealed, src, CELL), (5, 5)) == []
 
 
 def test_segment_clear():

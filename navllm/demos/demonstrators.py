@@ -33,15 +33,13 @@ from scipy import ndimage
 
 from navllm.demos.mapping import (
     GridFrame,
-    descend_path,
-    distance_field,
     frontier_clusters,
     frontier_mask,
     segment_is_clear,
     visible_cells,
-    wrap_angle,
 )
 from navllm.sim.actions import LOOK_DOWN, LOOK_UP, MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT
+from navllm.sim.grid import descend, distance_field, wrap_angle
 
 SOURCES = ("human_like", "shortest_path", "frontier")
 SETTLE_STEPS = 6  # steps in the success zone before stopping short of the inner view points
@@ -310,7 +308,7 @@ class ShortestPathPolicy:
         cell = _best_cell_near(self.field, self.world.frame, pose[:2])
         if cell is None:
             return STOP  # the goal is unreachable from here (the episode sampler prevents it)
-        path_xy = self.world.frame.to_world(np.array(descend_path(self.field, cell)))
+        path_xy = self.world.frame.to_world(np.array(descend(self.field, cell)))
         if len(path_xy) < 2:
             path_xy = np.stack([pose[:2], path_xy[0]])
         return self.follower.act(pose, path_xy, self.world.navigable, lambda: self.field,
@@ -418,8 +416,9 @@ class MapExplorerPolicy:
         """Geodesic distance to the current target over the cells seen when it was planned."""
         if self._cost_field is None:
             target_mask = _one_hot(self._passable_at_plan.shape, self.target)
-            self._cost_field = distance_field(self._passable_at_plan, target_mask,
-                                              self.world.frame.cell_size)
+            # in cells, then metres: how the demonstrators always rounded (navllm.sim.grid)
+            self._cost_field = distance_field(self._passable_at_plan, target_mask) \
+                * self.world.frame.cell_size
         return self._cost_field
 
     def _maybe_queue_imperfection(self) -> None:
@@ -462,7 +461,8 @@ class MapExplorerPolicy:
         previous_target, previous_mode = self.target, self.mode
         frame = self.world.frame
         agent_cell = tuple(frame.to_cell(pose[:2]))
-        from_agent = distance_field(passable, _one_hot(passable.shape, agent_cell), frame.cell_size)
+        # in cells, then metres: how the demonstrators always rounded (navllm.sim.grid)
+        from_agent = distance_field(passable, _one_hot(passable.shape, agent_cell)) * frame.cell_size
         target = None
         if self.goal_seen:
             target = self._goal_target(from_agent)
@@ -477,7 +477,7 @@ class MapExplorerPolicy:
             * frame.cell_size > 0.5
         if moved or self.mode != previous_mode:
             self.follower.reset()
-        path = descend_path(from_agent, target)[::-1]
+        path = descend(from_agent, target)[::-1]
         self.path_xy = frame.to_world(np.array(path)) if len(path) >= 2 else None
         if self.path_xy is None:
             if self.mode == "explore":
@@ -509,7 +509,7 @@ class MapExplorerPolicy:
             sizes = ndimage.sum(frontier, labels, idx) * self.world.frame.cell_size
             centres = self.world.frame.to_world(np.array(nearest_pos))
             bearing = np.arctan2(centres[:, 1] - pose[1], centres[:, 0] - pose[0])
-            turn = np.abs((bearing - pose[2] + np.pi) % (2 * np.pi) - np.pi)
+            turn = np.abs(wrap_angle(bearing - pose[2]))
             cost = cost - p.promising_size_weight * np.minimum(sizes, 2.0) \
                 + p.promising_heading_weight * turn
             if self.goal_seen:  # the goal was spotted but is not reachable yet: head its way

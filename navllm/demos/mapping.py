@@ -1,5 +1,6 @@
 """What a demonstrator that does not know the home can compute: a 2-D map of what it has
-seen, its frontiers, and shortest paths through the seen free space.
+seen, its frontiers, and whether a straight segment stays in the seen free space. Shortest
+paths through it are `navllm.sim.grid`'s.
 
 Everything here works on boolean grids indexed ``mask[row, col]`` plus a `GridFrame`
 that converts world metres to cells, so it can be tested on hand-made grids.
@@ -12,10 +13,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import dijkstra
-
-_SQRT2 = math.sqrt(2.0)
 
 
 @dataclass(frozen=True)
@@ -130,83 +127,6 @@ def frontier_clusters(frontier: np.ndarray) -> tuple[np.ndarray, int]:
     return ndimage.label(frontier, structure=np.ones((3, 3), bool))
 
 
-def _grid_graph(passable: np.ndarray) -> coo_matrix:
-    """8-connected graph over passable cells; diagonal moves may not cut blocked corners."""
-    h, w = passable.shape
-    idx = np.arange(h * w).reshape(h, w)
-    src, dst, cost = [], [], []
-    for dr, dc in ((0, 1), (1, 0), (1, 1), (1, -1)):
-        r0, r1 = max(0, -dr), h - max(0, dr)
-        c0, c1 = max(0, -dc), w - max(0, dc)
-        a = passable[r0:r1, c0:c1]
-        b = passable[r0 + dr : r1 + dr, c0 + dc : c1 + dc]
-        ok = a & b
-        if dr and dc:  # both orthogonal neighbours must be passable too
-            ok &= passable[r0 + dr : r1 + dr, c0:c1] & passable[r0:r1, c0 + dc : c1 + dc]
-        s = idx[r0:r1, c0:c1][ok]
-        d = idx[r0 + dr : r1 + dr, c0 + dc : c1 + dc][ok]
-        src += [s, d]
-        dst += [d, s]
-        c = _SQRT2 if (dr and dc) else 1.0
-        cost += [np.full(s.size, c), np.full(s.size, c)]
-    src = np.concatenate(src)
-    dst = np.concatenate(dst)
-    cost = np.concatenate(cost)
-    return coo_matrix((cost, (src, dst)), shape=(h * w, h * w)).tocsr()
-
-
-def distance_field(passable: np.ndarray, sources: np.ndarray, cell_size: float) -> np.ndarray:
-    """Geodesic distance (metres) from any source cell to every cell, through passable cells.
-
-    ``sources`` is a boolean mask (sources outside ``passable`` are ignored); unreachable
-    cells get ``inf``.
-    """
-    if passable.shape != sources.shape:
-        raise ValueError(f"passable {passable.shape} and sources {sources.shape} differ in shape")
-    field = np.full(passable.shape, np.inf)
-    if not (sources & passable).any():
-        return field
-    # Work on the bounding box of the passable cells only (early on the seen map is small).
-    rows = np.flatnonzero(passable.any(axis=1))
-    cols = np.flatnonzero(passable.any(axis=0))
-    box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
-    sub_passable = passable[box]
-    src = np.flatnonzero(sources[box] & sub_passable)
-    graph = _grid_graph(sub_passable)  # already holds both directions of every edge
-    dist = dijkstra(graph, directed=True, indices=src, min_only=True)
-    field[box] = dist.reshape(sub_passable.shape) * cell_size
-    return field
-
-
-def descend_path(field: np.ndarray, start: tuple[int, int], max_cells: int = 10_000) -> list[tuple[int, int]]:
-    """Cells from ``start`` down the distance ``field`` to a zero (a source cell).
-
-    Follows the lowest 8-neighbour each step; stops at a source or where it cannot
-    descend any further. Returns [] if ``start`` is unreachable (field is inf there).
-    """
-    h, w = field.shape
-    r, c = start
-    if not (0 <= r < h and 0 <= c < w) or not np.isfinite(field[r, c]):
-        return []
-    path = [(r, c)]
-    for _ in range(max_cells):
-        if field[r, c] <= 0.0:
-            break
-        best, best_val = None, field[r, c]
-        for dr in (-1, 0, 1):
-            for dc in (-1, 0, 1):
-                if dr == 0 and dc == 0:
-                    continue
-                rr, cc = r + dr, c + dc
-                if 0 <= rr < h and 0 <= cc < w and field[rr, cc] < best_val:
-                    best, best_val = (rr, cc), field[rr, cc]
-        if best is None:
-            break
-        r, c = best
-        path.append(best)
-    return path
-
-
 def segment_is_clear(passable: np.ndarray, frame: GridFrame, a: np.ndarray, b: np.ndarray) -> bool:
     """Whether the straight world segment a->b stays on passable cells (sampled per 1/2 cell)."""
     length = float(np.hypot(*(np.asarray(b) - np.asarray(a))))
@@ -217,7 +137,3 @@ def segment_is_clear(passable: np.ndarray, frame: GridFrame, a: np.ndarray, b: n
         return False
     return bool(passable[cells[:, 0], cells[:, 1]].all())
 
-
-def wrap_angle(angle: float) -> float:
-    """Wrap to [-pi, pi)."""
-    return (angle + math.pi) % (2.0 * math.pi) - math.pi

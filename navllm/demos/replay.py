@@ -17,6 +17,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from navllm.demos.storage import Demo
 from navllm.sim.actions import STOP
+from navllm.sim.grid import wrap_angle
 
 POSITION_TOLERANCE = 1e-3  # metres; poses are stored as float32
 ANGLE_TOLERANCE = 1e-3  # radians
@@ -33,16 +34,12 @@ def prev_actions_of(actions: np.ndarray) -> np.ndarray:
     return prev
 
 
-def _angle_diff(a: float, b: float) -> float:
-    return abs((a - b + np.pi) % (2 * np.pi) - np.pi)
-
-
 def _check_pose(demo: Demo, t: int, info: dict) -> None:
     want = demo.poses[t]
     pos = np.asarray(info["position"], dtype=np.float64)
     bad = (
         np.abs(pos - want[:2]).max() > POSITION_TOLERANCE
-        or _angle_diff(float(info["heading"]), float(want[2])) > ANGLE_TOLERANCE
+        or abs(wrap_angle(float(info["heading"]) - float(want[2]))) > ANGLE_TOLERANCE
         or abs(float(info.get("tilt", want[3])) - float(want[3])) > ANGLE_TOLERANCE
     )
     if bad:
