@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from navllm.models.semexp import (
-    Camera, LocalPlanner, SemanticMap, SemExpAgent, SemExpConfig, depth_to_points, distance_field, steer,
+    Camera, LocalPlanner, SemanticMap, SemExpAgent, SemExpConfig, depth_to_points, steer,
 )
 from navllm.sim.actions import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT
 from navllm.sim.categories import BED, CHAIR, OTHER, PLANT, SOFA
@@ -64,18 +64,6 @@ def test_map_marks_wall_obstacle_free_space_and_semantics():
     chair = m.cell_center(*np.nonzero(m.semantic[CHAIR]))
     assert len(chair) and np.all(np.abs(chair[:, 1] - 2.0) < 0.06) and np.all(np.abs(chair[:, 0] - 1.0) < 0.2)
     assert not m.semantic[SOFA].any()
-
-
-def test_distance_field_goes_through_the_gap():
-    free = np.ones((20, 20), bool)
-    free[10, :] = False
-    free[10, 17] = True  # a one-cell gap on the right
-    src = np.zeros_like(free)
-    src[15, 2] = True
-    field = distance_field(free, src, 0.1)
-    assert math.isinf(field[10, 5])
-    assert field[5, 2] > 1.0 + 2 * 0.1 * 10 * 0.9  # around through the gap, not straight down
-    assert np.isfinite(field[0, 0])
 
 
 def test_steer_turns_when_off_by_more_than_15_degrees():

@@ -12,8 +12,8 @@
       - else a frontier (explored free cells next to unknown ones), the `nearest` (geodesic)
         or `largest` cluster (`goal_policy: frontier`), or the cell picked by a PPO-trained
         policy over the map (`goal_policy: learned`, navllm.training.semexp);
-    local planner (deterministic): Dijkstra (8-connected, no corner cutting) on the obstacle +
-      collision map inflated by the agent radius, unknown cells optimistic; a waypoint
+    local planner (deterministic): Dijkstra (8-connected, no corner cutting; navllm.sim.grid) on
+      the obstacle + collision map inflated by the agent radius, unknown cells optimistic; a waypoint
       `lookahead_m` down the distance field; turn if it is off by more than 15 deg, else forward.
     stop: when the agent's cell is within `stop_distance` (below the sim's 1 m view-point
       radius) of a goal-category cell, measured around the other obstacles on the map (so never
@@ -32,11 +32,10 @@ from typing import Any, Mapping
 
 import numpy as np
 from scipy import ndimage
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import dijkstra
 
 from navllm.sim.actions import MOVE_FORWARD, NUM_ACTIONS, STOP, TURN_LEFT, TURN_RIGHT
 from navllm.sim.categories import NUM_CATEGORIES
+from navllm.sim.grid import descend, distance_field, wrap_angle
 
 GOAL_POLICIES = ("frontier",)  # "learned" (PPO on exploration reward) is not implemented yet
 FRONTIER_MODES = ("nearest", "largest")
@@ -280,64 +279,10 @@ class SemanticMap:
 # --- planning -------------------------------------------------------------------------------
 
 
-def grid_graph(free: np.ndarray, cell: float):
-    """8-connected graph over the True cells of `free` (no corner cutting, as NavGrid).
-    Returns (csr graph, node index per cell (-1 where not free))."""
-    ny, nx = free.shape
-    node = np.full(free.shape, -1, np.int64)
-    node[free] = np.arange(int(free.sum()))
-    rows, cols, costs = [], [], []
-    for dy, dx, cost in ((0, 1, cell), (1, 0, cell), (1, 1, cell * math.sqrt(2)), (1, -1, cell * math.sqrt(2))):
-        a = free[: ny - dy, max(-dx, 0): nx - max(dx, 0)]
-        b = free[dy:, max(dx, 0): nx + min(dx, 0)]
-        ok = a & b
-        if dx and dy:
-            ok &= free[dy:, max(-dx, 0): nx - max(dx, 0)] & free[: ny - dy, max(dx, 0): nx + min(dx, 0)]
-        ys, xs = np.nonzero(ok)
-        rows.append(node[ys, xs + max(-dx, 0)])
-        cols.append(node[ys + dy, xs + max(-dx, 0) + dx])
-        costs.append(np.full(len(ys), cost))
-    n = int(free.sum())
-    graph = coo_matrix((np.concatenate(costs), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n)).tocsr()
-    return graph, node
-
-
-def distance_field(free: np.ndarray, sources: np.ndarray, cell: float) -> np.ndarray:
-    """Geodesic distance (m) from the nearest True cell of `sources` over `free` cells; inf elsewhere."""
-    field_ = np.full(free.shape, np.inf)
-    src = sources & free
-    if not src.any():
-        return field_
-    graph, node = grid_graph(free, cell)
-    dist = dijkstra(graph, directed=False, indices=node[src], min_only=True)
-    field_[free] = dist
-    return field_
-
-
-_NEIGHBOURS = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]
-
-
-def descend(field_: np.ndarray, start: tuple[int, int], max_cells: int) -> tuple[int, int]:
-    """Follow the steepest descent of `field_` from `start` for up to `max_cells` cells."""
-    iy, ix = start
-    ny, nx = field_.shape
-    for _ in range(max_cells):
-        best, nxt = field_[iy, ix], None
-        for dy, dx in _NEIGHBOURS:
-            y, x = iy + dy, ix + dx
-            if 0 <= y < ny and 0 <= x < nx and field_[y, x] < best:
-                best, nxt = field_[y, x], (y, x)
-        if nxt is None:
-            break
-        iy, ix = nxt
-    return iy, ix
-
-
 def steer(pose, waypoint_xy: np.ndarray, turn_threshold_deg: float) -> int:
     """Turn towards the waypoint if it is off by more than the threshold, else move forward."""
     dx, dy = waypoint_xy[0] - pose[0], waypoint_xy[1] - pose[1]
-    err = math.atan2(dy, dx) - pose[2]
-    err = (err + math.pi) % (2 * math.pi) - math.pi
+    err = wrap_angle(math.atan2(dy, dx) - pose[2])
     if abs(err) <= math.radians(turn_threshold_deg):
         return MOVE_FORWARD
     return TURN_LEFT if err > 0 else TURN_RIGHT
@@ -382,7 +327,7 @@ class LocalPlanner:
             return None, field_
         if field_[ly, lx] <= 0:
             return TURN_LEFT, field_  # on the goal already: caller decides (look around)
-        wy, wx = descend(field_, (ly, lx), max(1, int(round(self.cfg.lookahead_m / m.cs))))
+        wy, wx = descend(field_, (ly, lx), max(1, int(round(self.cfg.lookahead_m / m.cs))))[-1]
         waypoint = m.cell_center(wy + win[0].start, wx + win[1].start)
         return steer(pose, waypoint, self.cfg.turn_threshold_deg), field_
 
