@@ -7,6 +7,7 @@ from mlflow.tracking import MlflowClient
 from navllm.baselines_pipeline import BASELINE_PIPELINES
 from navllm.config import load_config
 from navllm.models.il_policy import read_metadata
+from navllm.training.checkpoints import latest_checkpoint
 from navllm.training.ddppo import train_rl
 
 # Quick settings for CI: 2 val episodes of at most 60 steps, a 3-update IL checkpoint.
@@ -108,8 +109,9 @@ def test_rl_training_resumes_from_its_checkpoint(tmp_path):
     cfg = load_config([*base, "training.ppo.updates=2"])
     episodes = make_episodes("train", cfg.sim, 0)[:4]
     steps = []
-    train_rl(cfg, episodes, tmp_path, log_metric=lambda k, v, s: steps.append(s))
-    assert read_metadata(tmp_path / "policy.safetensors")["update"] == "2"
+    first = train_rl(cfg, episodes, tmp_path, log_metric=lambda k, v, s: steps.append(s))
+    assert read_metadata(first)["update"] == "2"
+    assert latest_checkpoint(tmp_path).name == "checkpoint_00000002.safetensors"
     cfg = load_config([*base, "training.ppo.updates=3"])  # e.g. the stage was killed after update 2
     steps.clear()
     out = train_rl(cfg, episodes, tmp_path, log_metric=lambda k, v, s: steps.append(s))

@@ -1,4 +1,5 @@
-"""NavLLM fine-tuning draws its examples only from the demos' training steps (train_mask)."""
+"""NavLLM fine-tuning draws its examples only from the demos' training steps (train_mask) and
+resumes from its checkpoint with the weights of an uninterrupted run."""
 import numpy as np
 import pytest
 import torch
@@ -6,6 +7,7 @@ from transformers.utils import logging
 
 from navllm.models.llm import build_tiny_llm, load_llm
 from navllm.models.navllm_model import NavLLM
+from navllm.training.checkpoints import latest_checkpoint, load_weights
 from navllm.training.finetune import finetune
 
 logging.disable_progress_bar()
@@ -44,3 +46,31 @@ def test_finetune_never_draws_a_masked_step(model, tmp_path):
 def test_finetune_without_targets_says_why(model, tmp_path):
     with pytest.raises(ValueError, match="train_mask"):
         finetune(model, examples(np.zeros(10, bool)), FT, MODEL, tmp_path, progress=False)
+
+
+class Interrupt(Exception):
+    pass
+
+
+def test_finetune_resumes_after_interruption_with_the_same_weights(model, tmp_path):
+    ex = examples(np.ones(40, bool))
+    cfg = {**FT, "checkpoint_every": 10}
+    start = {k: v.clone() for k, v in model.trainable_state_dict().items()}
+
+    def as_built(model):  # the weights and paraphrase RNG of a model built afresh in a new process
+        model.load_trainable(start)
+        model.rng = np.random.default_rng(0)
+        return model
+
+    straight = load_weights(finetune(as_built(model), ex, cfg, MODEL, tmp_path / "straight", progress=False))
+
+    def crash_at_20(name, value, step):
+        if step == 20:
+            raise Interrupt
+    with pytest.raises(Interrupt):
+        finetune(as_built(model), ex, cfg, MODEL, tmp_path / "cut", log_metric=crash_at_20, progress=False)
+    assert latest_checkpoint(tmp_path / "cut").name == "checkpoint_00000020.safetensors"
+    resumed = load_weights(finetune(as_built(model), ex, cfg, MODEL, tmp_path / "cut", progress=False))
+    assert straight.keys() == resumed.keys()
+    assert all(torch.equal(straight[k], resumed[k]) for k in straight)
+    assert latest_checkpoint(tmp_path / "cut") is None  # deleted once the final file is written

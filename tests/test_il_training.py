@@ -5,13 +5,8 @@ import torch
 from safetensors.torch import load_file
 
 from navllm.models.il_policy import load_policy
-from navllm.training.il import (
-    EpisodeStreams,
-    inflection_coef,
-    inflection_weights,
-    latest_checkpoint,
-    train_il,
-)
+from navllm.training.checkpoints import latest_checkpoint
+from navllm.training.il import EpisodeStreams, inflection_coef, inflection_weights, train_il
 
 
 COLOURS = np.array([[220, 30, 30], [30, 200, 40], [40, 60, 230]], dtype=np.uint8)

@@ -9,6 +9,7 @@ from transformers.utils import logging
 
 from navllm.models.obs_encoder import (build_obs_encoder, load_obs_encoder, pretrain_obs_encoder,
                                        pretrain_targets, save_obs_encoder)
+from navllm.training.checkpoints import latest_checkpoint
 
 logging.disable_progress_bar()
 logging.set_verbosity_error()
@@ -86,7 +87,7 @@ def test_pretrain_resumes_exactly(tmp_path):
     run = tmp_path / "b"
     pretrain_obs_encoder(frames, sem, depth, SMALL, run)
     shutil.rmtree(run / "obs_encoder")
-    assert (run / "checkpoint.safetensors").is_file()
+    assert latest_checkpoint(run).name == "checkpoint_00000002.safetensors"
     resumed = pretrain_obs_encoder(frames, sem, depth, SMALL, run)
     a, b = load_obs_encoder(straight).state_dict(), load_obs_encoder(resumed).state_dict()
     assert all(torch.equal(a[k], b[k]) for k in a)

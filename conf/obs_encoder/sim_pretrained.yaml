@@ -29,5 +29,5 @@ pretrain:
   grid: 4                  # coarse grid for "where" (category presence) and "how far" (depth)
   depth_weight: 1.0
   val_fraction: 0.1
-  checkpoint_every: 200    # checkpoint.safetensors in the stage workdir (resume)
+  checkpoint_every: 200    # steps between resumable checkpoints in the stage workdir
   log_every: 50

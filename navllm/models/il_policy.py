@@ -37,11 +37,9 @@ import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-from safetensors import safe_open
-from safetensors.torch import load_file, save_file
-
 from navllm.config import to_plain
 from navllm.models.resnet import ResNetEncoder
+from navllm.training.checkpoints import load_weights, read_metadata, save_weights
 
 FORMAT_VERSION = "1"
 BASE_OBS_KEYS = ("rgb", "gps", "compass", "objectgoal")
@@ -304,32 +302,18 @@ class ILPolicy(nn.Module):
         return out.logits, out.hidden
 
 
-# --- checkpoints (safetensors, never pickle) --------------------------------------------
-
-
-def _state_tensors(module: nn.Module, prefix: str = "") -> dict[str, torch.Tensor]:
-    return {prefix + k: v.detach().cpu().contiguous().clone() for k, v in module.state_dict().items()}
+# --- checkpoints (navllm.training.checkpoints: safetensors, never pickle) ----------------
 
 
 def save_policy(path: str | Path, policy: ILPolicy, cfg_dict: Mapping[str, Any] | None = None,
                 extra_metadata: Mapping[str, str] | None = None) -> Path:
     """Write the policy weights (and RunningMeanAndVar statistics) to a safetensors file; the
     policy config (`cfg_dict`, default `policy.cfg`) is stored as JSON in its metadata."""
-    path = Path(path)
     cfg = PolicyConfig.from_dict(cfg_dict if cfg_dict is not None else policy.cfg)
     metadata = {"format": "navllm.il_policy", "format_version": FORMAT_VERSION,
                 "policy_config": json.dumps(cfg.to_dict(), sort_keys=True)}
     metadata.update(extra_metadata or {})
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    save_file(_state_tensors(policy), str(tmp), metadata=metadata)
-    tmp.replace(path)
-    return path
-
-
-def read_metadata(path: str | Path) -> dict[str, str]:
-    with safe_open(str(path), framework="pt") as f:
-        return dict(f.metadata() or {})
+    return save_weights(path, policy.state_dict(), metadata)
 
 
 def load_policy(path: str | Path, device: torch.device | str = "cpu") -> ILPolicy:
@@ -341,7 +325,7 @@ def load_policy(path: str | Path, device: torch.device | str = "cpu") -> ILPolic
     if "policy_config" not in meta:
         raise ValueError(f"{path} has no 'policy_config' metadata: not written by navllm save_policy")
     policy = ILPolicy(json.loads(meta["policy_config"]))
-    tensors = load_file(str(path))
+    tensors = load_weights(path)
     prefix = "model." if any(k.startswith("model.") for k in tensors) else ""
     state = {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
     policy.load_state_dict(state, strict=True)

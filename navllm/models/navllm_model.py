@@ -53,6 +53,7 @@ from navllm.models.decoding import (AnswerTemplate, PrefixCache, answer_length, 
                                     generate_answers, score_actions)
 from navllm.models.prompt import HISTORY_BLOCKS, Prompter, splice
 from navllm.sim.actions import NUM_ACTIONS
+from navllm.training.checkpoints import load_weights, save_weights
 
 OUTPUTS = ("distribution", "action")
 DECODES = ("constrained", "generate")
@@ -280,13 +281,11 @@ class NavLLM(nn.Module):
 
 
 def save_trainable(model: NavLLM, path) -> None:
-    from safetensors.torch import save_file
-    save_file(model.trainable_state_dict(), str(path))
+    save_weights(path, model.trainable_state_dict())
 
 
 def load_trainable(model: NavLLM, path) -> NavLLM:
-    from safetensors.torch import load_file
-    return model.load_trainable(load_file(str(path)))
+    return model.load_trainable(load_weights(path))
 
 
 def build_navllm(cfg, obs_encoder=None, obs_dim=None, history_dim=None, cache_dir=None, log=print) -> NavLLM:

@@ -24,9 +24,11 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-from safetensors.torch import load_file, save_file
 from torch import nn
 
+from navllm.training import checkpoints
+
+OBS_ENCODER_DIR = "obs_encoder"  # what pretrain_obs_encoder writes into its workdir
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)  # BLIP-2's image normalisation
 CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
 N_SEM = 7  # semantic classes supervised: goals 0..5 and OTHER (6); background is not a class
@@ -143,7 +145,7 @@ def save_obs_encoder(enc: ObsEncoder, out_dir) -> Path:
     meta = {"vision_config": enc.vision.config.to_dict(), "qformer_config": enc.qformer.config.to_dict(),
             "image_size": enc.image_size, "mean": enc.mean.flatten().tolist(), "std": enc.std.flatten().tolist()}
     (out_dir / "config.json").write_text(json.dumps(meta, indent=1))
-    save_file({k: v.contiguous() for k, v in enc.state_dict().items()}, str(out_dir / "model.safetensors"))
+    checkpoints.save_weights(out_dir / "model.safetensors", enc.state_dict())
     return out_dir
 
 
@@ -156,7 +158,7 @@ def load_obs_encoder(path) -> ObsEncoder:
     meta = json.loads((path / "config.json").read_text())
     vision = Blip2VisionModel(Blip2VisionConfig(**meta["vision_config"]))
     qformer = Blip2QFormerModel(Blip2QFormerConfig(**meta["qformer_config"]))
-    state = load_file(str(path / "model.safetensors"))
+    state = checkpoints.load_weights(path / "model.safetensors")
     enc = ObsEncoder(vision, qformer, state["query_tokens"], meta["image_size"], meta["mean"], meta["std"])
     enc.load_state_dict(state)
     return enc
@@ -207,41 +209,30 @@ def pretrain_targets(semantic, depth, grid: int, min_fraction: float = 0.02):
     return presence, cells, cell_depth
 
 
-def _save_checkpoint(path: Path, enc, heads, opt, step: int):
-    tensors = {f"enc.{k}": v.contiguous() for k, v in enc.state_dict().items()}
-    tensors.update({f"heads.{k}": v.contiguous() for k, v in heads.state_dict().items()})
-    for i, p in enumerate(p for g in opt.param_groups for p in g["params"]):
-        for k, v in opt.state.get(p, {}).items():
-            tensors[f"opt.{i}.{k}"] = torch.as_tensor(v).clone().contiguous()
-    tmp = path.with_suffix(".tmp")
-    save_file(tensors, str(tmp), metadata={"step": str(step)})
-    os.replace(tmp, path)
+def _save_training_state(workdir: Path, step: int, enc, heads, opt) -> Path:
+    tensors = {f"enc.{k}": v for k, v in enc.state_dict().items()}
+    tensors.update({f"heads.{k}": v for k, v in heads.state_dict().items()})
+    return checkpoints.save_checkpoint(workdir, step, tensors, opt)
 
 
-def _load_checkpoint(path: Path, enc, heads, opt) -> int:
-    from safetensors import safe_open
-    with safe_open(str(path), "pt") as f:
-        step = int(f.metadata()["step"])
-    tensors = load_file(str(path))
-    enc.load_state_dict({k[4:]: v for k, v in tensors.items() if k.startswith("enc.")})
-    heads.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("heads.")})
-    for i, p in enumerate(p for g in opt.param_groups for p in g["params"]):
-        state = {k.split(".", 2)[2]: v for k, v in tensors.items() if k.startswith(f"opt.{i}.")}
-        if state:
-            opt.state[p] = state
-    return step
+def _restore_training_state(path: Path, enc, heads, opt) -> int:
+    """Load `_save_training_state`'s checkpoint in place; returns its step."""
+    saved = checkpoints.load_checkpoint(path, opt)
+    enc.load_state_dict({k[len("enc."):]: v for k, v in saved.tensors.items() if k.startswith("enc.")})
+    heads.load_state_dict({k[len("heads."):]: v for k, v in saved.tensors.items() if k.startswith("heads.")})
+    return saved.step
 
 
 def pretrain_obs_encoder(frames, semantic, depth, cfg, workdir, log_metric=None) -> Path:
     """Pretrain the sim_pretrained encoder on frames (N, H, W, 3) uint8 with their semantic
     (N, H, W, 1) int8 and depth (N, H, W, 1) in [0, 1]; returns the encoder directory
-    (workdir/obs_encoder). Resumes from workdir/checkpoint.safetensors; deterministic by
+    (workdir/OBS_ENCODER_DIR). Resumes from the latest checkpoint in workdir; deterministic by
     obs_encoder.pretrain.seed (minibatch t is drawn from seed and t alone, so a resumed run
     matches an uninterrupted one). `log_metric(name, value, step)` receives loss and metrics
     (train and, on a held-out fraction, val)."""
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
-    final = workdir / "obs_encoder"
+    final = workdir / OBS_ENCODER_DIR
     if (final / "model.safetensors").is_file():
         return final
     pre = _get(cfg, "pretrain", {})
@@ -264,8 +255,8 @@ def pretrain_obs_encoder(frames, semantic, depth, cfg, workdir, log_metric=None)
     params = list(enc.parameters()) + list(heads.parameters())
     lr = float(_get(pre, "lr", 3e-4))
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=float(_get(pre, "weight_decay", 0.01)))
-    ckpt = workdir / "checkpoint.safetensors"
-    start = _load_checkpoint(ckpt, enc, heads, opt) if ckpt.is_file() else 0
+    resume = checkpoints.latest_checkpoint(workdir)
+    start = _restore_training_state(resume, enc, heads, opt) if resume is not None else 0
 
     def losses(idx):
         pl, cl, dl = heads(enc(frames[idx]))
@@ -300,9 +291,9 @@ def pretrain_obs_encoder(frames, semantic, depth, cfg, workdir, log_metric=None)
                 for k, v in vparts.items():
                     log_metric(f"obs_encoder/val_{k}", v, step)
         if (step + 1) % every == 0 and step + 1 < steps:
-            _save_checkpoint(ckpt, enc, heads, opt, step + 1)
+            _save_training_state(workdir, step + 1, enc, heads, opt)
     enc.eval()
-    tmp = workdir / "obs_encoder.partial"
+    tmp = workdir / (OBS_ENCODER_DIR + ".partial")
     save_obs_encoder(enc, tmp)
     os.replace(tmp, final)
     return final

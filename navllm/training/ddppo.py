@@ -24,7 +24,6 @@ import dataclasses
 import datetime
 import logging
 import os
-import shutil
 import socket
 import time
 import traceback
@@ -37,13 +36,11 @@ import torch.distributed as dist
 import torch.multiprocessing as mp
 import torch.nn as nn
 
-from navllm.training.ppo import (
-    POLICY_CHECKPOINT, EpisodeSampler, PPOConfig, PPOTrainer, RolloutCollector, linear_decay_lr,
-)
+from navllm.training.ppo import EpisodeSampler, PPOConfig, PPOTrainer, RolloutCollector, linear_decay_lr
 
 log = logging.getLogger(__name__)
 
-RL_CHECKPOINT = "rl_policy.safetensors"  # the final policy of the train_rl stage (ILAgent loads it)
+RL_CHECKPOINT = "rl_policy.safetensors"  # what train_rl writes into its workdir (ILAgent loads it)
 
 
 # --- the process group ---------------------------------------------------------------------
@@ -218,6 +215,7 @@ class PPOJob:
     sim_cfg: dict              # cfg.sim as a plain dict
     episodes: list             # training Episodes (every worker takes its shard)
     workdir: str
+    final_checkpoint: str      # the trained policy's file name in workdir (rank 0 writes it)
     build: Callable
     build_args: dict
     threads_per_worker: int = 1
@@ -245,8 +243,9 @@ def ppo_worker(rank: int, world_size: int, job: PPOJob, dist_ctx: DistContext | 
                 for i in range(cfg.envs_per_worker)]
     collector = RolloutCollector(envs, samplers, cfg.reward)
     try:
-        trainer = PPOTrainer(policy, optimizer, collector, cfg, schedule, Path(job.workdir), rank=rank,
-                             dist=dist_ctx, log_metric=log_metric, progress=job.progress)
+        trainer = PPOTrainer(policy, optimizer, collector, cfg, schedule, Path(job.workdir),
+                             job.final_checkpoint, rank=rank, dist=dist_ctx, log_metric=log_metric,
+                             progress=job.progress)
         return trainer.train()
     finally:
         collector.close()
@@ -278,10 +277,8 @@ def train_rl(cfg, episodes: list, workdir: Path, log_metric: Callable | None = N
     ppo = PPOConfig.from_dict(cfg.training.ppo)
     policy_cfg = OmegaConf.to_container(cfg.policy, resolve=True)
     job = PPOJob(ppo=ppo.to_dict(), sim_cfg=OmegaConf.to_container(cfg.sim, resolve=True),
-                 episodes=list(episodes), workdir=str(workdir), build=build_rl,
-                 build_args={"policy": policy_cfg},
+                 episodes=list(episodes), workdir=str(workdir), final_checkpoint=RL_CHECKPOINT,
+                 build=build_rl, build_args={"policy": policy_cfg},
                  threads_per_worker=max(1, int(cfg.threads) // ppo.num_workers), progress=progress)
     launch(ppo_worker, ppo.num_workers, job, log_metric)
-    final = Path(workdir) / RL_CHECKPOINT
-    shutil.copyfile(Path(workdir) / POLICY_CHECKPOINT, final)
-    return final
+    return Path(workdir) / RL_CHECKPOINT

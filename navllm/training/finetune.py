@@ -15,6 +15,7 @@ variant and sweep trial; only the targets depend on the mixing weight and collis
 """
 from __future__ import annotations
 
+import json
 import logging
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -26,7 +27,7 @@ from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
 from navllm.models.targets import check_mix_weight, mix_targets
-from navllm.training.checkpoints import load_training_state, save_training_state
+from navllm.training import checkpoints
 
 log = logging.getLogger(__name__)
 
@@ -124,8 +125,7 @@ def make_batch(ex: dict[str, torch.Tensor], idx: torch.Tensor, history: str, win
 # --- training ------------------------------------------------------------------------
 
 
-CHECKPOINT = "finetune_checkpoint.safetensors"
-FINAL = "navllm_trainable.safetensors"
+FINAL = "navllm_trainable.safetensors"  # what finetune writes into its workdir
 
 
 def _lr_at(step: int, cfg: FinetuneConfig) -> float:
@@ -137,9 +137,12 @@ def _lr_at(step: int, cfg: FinetuneConfig) -> float:
 def finetune(model, examples: dict[str, torch.Tensor], ft_cfg: Mapping, model_cfg: Mapping,
              workdir: str | Path, log_metric: Callable[[str, float, int], None] | None = None,
              progress: bool = True) -> Path:
-    """Train `model.trainable_parameters()`; resumes from `workdir/CHECKPOINT`.
+    """Train `model.trainable_parameters()`; returns `workdir/FINAL` (the trainable tensors).
+    Resumes from the latest checkpoint in `workdir`, which is deleted once FINAL is written.
 
-    Minibatch t is drawn from (seed, t) alone, so a resumed run matches an uninterrupted one.
+    Minibatch t is drawn from (seed, t) alone and the checkpoint holds the state of the
+    model's RNG (it draws each training prompt's paraphrase), so a resumed run matches an
+    uninterrupted one.
     """
     cfg = FinetuneConfig.from_dict(ft_cfg)
     workdir = Path(workdir)
@@ -154,9 +157,12 @@ def finetune(model, examples: dict[str, torch.Tensor], ft_cfg: Mapping, model_cf
     optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
 
     start = 0
-    if (workdir / CHECKPOINT).exists():
-        state, start, _ = load_training_state(workdir / CHECKPOINT, optimizer)
-        model.load_trainable(state)
+    resume = checkpoints.latest_checkpoint(workdir)
+    if resume is not None:
+        saved = checkpoints.load_checkpoint(resume, optimizer)
+        model.load_trainable(saved.tensors)
+        model.rng.bit_generator.state = json.loads(saved.metadata["paraphrase_rng"])
+        start = saved.step
         log.info("finetune: resuming at iteration %d", start)
 
     # the steps that are targets (perturbation steps are not; examples without a mask: all)
@@ -188,10 +194,9 @@ def finetune(model, examples: dict[str, torch.Tensor], ft_cfg: Mapping, model_cf
             log_metric("finetune/lr", _lr_at(step, cfg), step)
             bar.set_postfix(loss=f"{running:.3f}")
         if (step + 1) % cfg.checkpoint_every == 0 and step + 1 < cfg.iterations:
-            save_training_state(workdir / CHECKPOINT, model.trainable_state_dict(), optimizer, step + 1)
+            checkpoints.save_checkpoint(workdir, step + 1, model.trainable_state_dict(), optimizer,
+                                        {"paraphrase_rng": json.dumps(model.rng.bit_generator.state)})
     model.eval()
-    tmp = workdir / (FINAL + ".tmp")
-    save_file(model.trainable_state_dict(), str(tmp))
-    tmp.replace(final)
-    (workdir / CHECKPOINT).unlink(missing_ok=True)
+    checkpoints.save_weights(final, model.trainable_state_dict())
+    checkpoints.remove_checkpoints(workdir)
     return final

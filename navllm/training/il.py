@@ -32,11 +32,11 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 import torch
 import torch.nn.functional as F
-from safetensors.torch import load_file, save_file
 from tqdm.auto import tqdm
 
 from navllm.config import to_plain
-from navllm.models.il_policy import ILPolicy, PolicyConfig, read_metadata, save_policy
+from navllm.models.il_policy import ILPolicy, PolicyConfig, save_policy
+from navllm.training import checkpoints
 
 
 @dataclass
@@ -85,8 +85,7 @@ class ILTrainConfig:
         return dataclasses.asdict(self)
 
 
-FINAL_CHECKPOINT = "il_policy.safetensors"
-CHECKPOINT_GLOB = "checkpoint_*.safetensors"
+FINAL_CHECKPOINT = "il_policy.safetensors"  # what train_il writes into its workdir
 
 
 # --- inflection weighting ---------------------------------------------------------------
@@ -252,60 +251,40 @@ def weighted_bc_loss(logits: torch.Tensor, actions: torch.Tensor, weights: torch
     return (w * ce).sum() / w.sum().clamp_min(1e-8)
 
 
-# --- checkpoints ------------------------------------------------------------------------
+# --- checkpoints (navllm.training.checkpoints) ------------------------------------------
 
 
-def _checkpoint_path(workdir: Path, step: int) -> Path:
-    return workdir / f"checkpoint_{step:08d}.safetensors"
-
-
-def latest_checkpoint(workdir: str | Path) -> Path | None:
-    paths = sorted(Path(workdir).glob(CHECKPOINT_GLOB))
-    return paths[-1] if paths else None
-
-
-def save_checkpoint(path: Path, step: int, policy: ILPolicy, optimizer: torch.optim.Optimizer,
-                    streams: EpisodeStreams, hidden: torch.Tensor, meta: Mapping[str, str]) -> None:
-    tensors = {f"model.{k}": v.detach().cpu().contiguous().clone() for k, v in policy.state_dict().items()}
-    opt_state = optimizer.state_dict()
-    for idx, state in opt_state["state"].items():
-        for k, v in state.items():
-            tensors[f"optim.{idx}.{k}"] = (v if torch.is_tensor(v) else torch.tensor(v)).detach().cpu().contiguous().clone()
-    tensors["hidden"] = hidden.detach().cpu().contiguous().clone()
+def _save_training_state(workdir: Path, step: int, policy: ILPolicy, optimizer: torch.optim.Optimizer,
+                         streams: EpisodeStreams, hidden: torch.Tensor, meta: Mapping[str, str],
+                         keep: int) -> Path:
+    """Everything a resumed run needs to continue exactly: the weights, the optimizer, the
+    streams' episode order, the GRU state carried across rollouts and the torch RNG (which
+    drives the augmentation)."""
+    tensors = {f"model.{k}": v for k, v in policy.state_dict().items()}
+    tensors["hidden"] = hidden
     tensors["rng.torch"] = torch.get_rng_state()
-    if torch.cuda.is_available() and hidden.is_cuda:
+    if hidden.is_cuda:
         tensors["rng.cuda"] = torch.cuda.get_rng_state(hidden.device)
-    metadata = dict(meta)
-    metadata.update({
-        "step": str(step),
-        "optim_param_groups": json.dumps(opt_state["param_groups"]),
-        "streams": json.dumps(streams.state_dict()),
-    })
-    tmp = path.with_name(path.name + ".tmp")
-    save_file(tensors, str(tmp), metadata=metadata)
-    tmp.replace(path)
+    metadata = {**meta, "streams": json.dumps(streams.state_dict(), sort_keys=True)}
+    return checkpoints.save_checkpoint(workdir, step, tensors, optimizer, metadata, keep=keep)
 
 
-def load_checkpoint(path: Path, policy: ILPolicy, optimizer: torch.optim.Optimizer,
-                    streams: EpisodeStreams, device: torch.device) -> tuple[int, torch.Tensor]:
-    meta = read_metadata(path)
-    tensors = load_file(str(path))
-    policy.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")}, strict=True)
-    state: dict[int, dict[str, torch.Tensor]] = {}
-    for k, v in tensors.items():
-        if k.startswith("optim."):
-            _, idx, name = k.split(".", 2)
-            state.setdefault(int(idx), {})[name] = v
-    optimizer.load_state_dict({"state": state, "param_groups": json.loads(meta["optim_param_groups"])})
-    streams.load_state_dict(json.loads(meta["streams"]))
+def _restore_training_state(path: Path, policy: ILPolicy, optimizer: torch.optim.Optimizer,
+                            streams: EpisodeStreams, device: torch.device) -> tuple[int, torch.Tensor]:
+    """Load `_save_training_state`'s checkpoint in place; returns (step, GRU state)."""
+    saved = checkpoints.load_checkpoint(path, optimizer)
+    tensors = saved.tensors
+    policy.load_state_dict({k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")},
+                           strict=True)
+    streams.load_state_dict(json.loads(saved.metadata["streams"]))
     torch.set_rng_state(tensors["rng.torch"])
     if "rng.cuda" in tensors and device.type == "cuda":
         torch.cuda.set_rng_state(tensors["rng.cuda"], device)
-    return int(meta["step"]), tensors["hidden"].to(device)
+    return saved.step, tensors["hidden"].to(device)
 
 
 def _check_resumable(path: Path, expected: Mapping[str, str], tcfg: ILTrainConfig) -> None:
-    meta = read_metadata(path)
+    meta = checkpoints.read_metadata(path)
     problems = []
     for key in ("policy_config", "data_fingerprint", "inflection_coef"):
         if meta.get(key) != expected[key]:
@@ -367,10 +346,10 @@ def train_il(episodes: Sequence[Mapping[str, np.ndarray]], cfg: Mapping[str, Any
     streams = EpisodeStreams([len(ep["actions"]) for ep in data], tcfg.batch_episodes, tcfg.seed)
     hidden = policy.initial_hidden(tcfg.batch_episodes, device)
     start = 0
-    resume = latest_checkpoint(workdir)
+    resume = checkpoints.latest_checkpoint(workdir)
     if resume is not None:
         _check_resumable(resume, meta, tcfg)
-        start, hidden = load_checkpoint(resume, policy, optimizer, streams, device)
+        start, hidden = _restore_training_state(resume, policy, optimizer, streams, device)
         print(f"train_il: resuming from {resume.name} (update {start}/{tcfg.updates})", flush=True)
     else:
         log("train/inflection_coef", coef, 0)
@@ -402,9 +381,8 @@ def train_il(episodes: Sequence[Mapping[str, np.ndarray]], cfg: Mapping[str, Any
             accuracy = (((out.logits.argmax(-1) == batch["actions"]).float() * trained).sum()
                         / trained.sum().clamp_min(1.0)).item()
         if step % tcfg.checkpoint_every == 0 or step == tcfg.updates:
-            save_checkpoint(_checkpoint_path(workdir, step), step, policy, optimizer, streams, hidden, meta)
-            for old in sorted(workdir.glob(CHECKPOINT_GLOB))[:-tcfg.keep_checkpoints]:
-                old.unlink()
+            _save_training_state(workdir, step, policy, optimizer, streams, hidden, meta,
+                                 keep=tcfg.keep_checkpoints)
         loss_value = loss.item()
         log("train/loss", loss_value, step)
         log("train/accuracy", accuracy, step)

@@ -31,10 +31,11 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 import numpy as np
 import torch
 import torch.nn as nn
-from safetensors.torch import load_file, save_file
 from torch.distributions import Categorical
 
 from navllm.config import to_plain
+from navllm.models.il_policy import save_policy
+from navllm.training import checkpoints
 from navllm.training.rewards import ObjectNavReward, RewardConfig
 
 POLICY_KEYS = ("rgb", "depth", "semantic", "gps", "compass", "objectgoal")  # what ILPolicy may read
@@ -387,56 +388,27 @@ def collect_rollout(policy: nn.Module, collector: RolloutCollector, storage: Rol
         policy.eval()
 
 
-# --- checkpoints (safetensors) --------------------------------------------------------------
+# --- checkpoints (navllm.training.checkpoints) ----------------------------------------------
 
 
-TRAINER_STATE = "trainer_state.safetensors"
-POLICY_CHECKPOINT = "policy.safetensors"
+def _save_training_state(workdir: Path, policy: nn.Module, optimizer: torch.optim.Optimizer, update: int,
+                         window: Sequence[dict]) -> Path:
+    """The policy, the optimizer and the episode-statistics window after `update` updates;
+    the previous checkpoint is deleted once this one is in place."""
+    return checkpoints.save_checkpoint(workdir, update, policy.state_dict(), optimizer,
+                                       {"window": json.dumps(list(window), sort_keys=True)})
 
 
-def save_trainer_state(workdir: Path, policy: nn.Module, optimizer: torch.optim.Optimizer, update: int,
-                       extra: Mapping[str, Any] | None = None) -> None:
-    """Policy (navllm save_policy format) + optimizer moments + update counter, written atomically."""
-    from navllm.models.il_policy import save_policy
-
-    workdir = Path(workdir)
-    save_policy(workdir / POLICY_CHECKPOINT, policy, extra_metadata={"update": str(update)})
-    sd = optimizer.state_dict()
-    tensors = {}
-    for idx, state in sd["state"].items():
-        for k, v in state.items():
-            tensors[f"state.{idx}.{k}"] = torch.as_tensor(v).detach().cpu().contiguous().clone()
-    groups = [{k: v for k, v in g.items()} for g in sd["param_groups"]]
-    meta = {"update": str(update), "param_groups": json.dumps(groups), "extra": json.dumps(dict(extra or {}))}
-    tmp = workdir / (TRAINER_STATE + ".tmp")
-    save_file(tensors or {"empty": torch.zeros(1)}, str(tmp), metadata=meta)
-    tmp.replace(workdir / TRAINER_STATE)
-
-
-def load_trainer_state(workdir: Path, policy: nn.Module, optimizer: torch.optim.Optimizer) -> tuple[int, dict]:
-    """Restore a `save_trainer_state` checkpoint into `policy` and `optimizer`; returns
-    (update, extra). (0, {}) if the workdir holds none."""
-    from navllm.models.il_policy import read_metadata
-
-    workdir = Path(workdir)
-    state_path, policy_path = workdir / TRAINER_STATE, workdir / POLICY_CHECKPOINT
-    if not (state_path.exists() and policy_path.exists()):
-        return 0, {}
-    meta = read_metadata(state_path)
-    if read_metadata(policy_path).get("update") != meta["update"]:
-        raise RuntimeError(f"{policy_path} and {state_path} come from different updates; delete both "
-                           f"to restart the stage from scratch")
-    tensors = load_file(str(policy_path))
-    policy.load_state_dict(tensors, strict=True)
-    flat = load_file(str(state_path))
-    state: dict[int, dict] = {}
-    for key, v in flat.items():
-        if key == "empty":
-            continue
-        _, idx, name = key.split(".", 2)
-        state.setdefault(int(idx), {})[name] = v
-    optimizer.load_state_dict({"state": state, "param_groups": json.loads(meta["param_groups"])})
-    return int(meta["update"]), json.loads(meta.get("extra", "{}"))
+def _restore_training_state(workdir: Path, policy: nn.Module, optimizer: torch.optim.Optimizer
+                            ) -> tuple[int, list[dict]]:
+    """Load the latest checkpoint in `workdir` into `policy` and `optimizer`; returns
+    (updates done, the episode-statistics window); (0, []) if there is none."""
+    path = checkpoints.latest_checkpoint(workdir)
+    if path is None:
+        return 0, []
+    saved = checkpoints.load_checkpoint(path, optimizer)
+    policy.load_state_dict(saved.tensors, strict=True)
+    return saved.step, json.loads(saved.metadata["window"])
 
 
 # --- the training loop ----------------------------------------------------------------------
@@ -454,7 +426,11 @@ def linear_decay_lr(cfg: PPOConfig) -> Callable[[int], dict[str, float]]:
 class PPOTrainer:
     """One worker's PPO loop. `lr_schedule(update) -> {group name: lr}`; a group whose lr is 0
     is frozen for that update. `dist` (navllm.training.ddppo.DistContext or None) syncs
-    gradients, buffers and episode statistics across workers."""
+    gradients, buffers and episode statistics across workers.
+
+    Rank 0 writes a resumable checkpoint into `workdir` every `checkpoint_every` updates and,
+    at the end, the trained policy (ILPolicy format) as `workdir / final_checkpoint`; every
+    rank resumes from the latest checkpoint there."""
 
     policy: nn.Module
     optimizer: torch.optim.Optimizer
@@ -462,6 +438,7 @@ class PPOTrainer:
     cfg: PPOConfig
     lr_schedule: Callable[[int], dict[str, float]]
     workdir: Path
+    final_checkpoint: str
     rank: int = 0
     dist: Any = None
     log_metric: Callable[[str, float, int], None] | None = None
@@ -469,10 +446,10 @@ class PPOTrainer:
 
     def train(self) -> dict[str, float]:
         cfg, policy = self.cfg, self.policy
-        start_update, extra = load_trainer_state(self.workdir, policy, self.optimizer)
+        start_update, window_records = _restore_training_state(self.workdir, policy, self.optimizer)
         if self.dist is not None:
             self.dist.broadcast_module(policy)
-        window: deque = deque(extra.get("window", []), maxlen=cfg.stats_window)
+        window: deque = deque(window_records, maxlen=cfg.stats_window)
         storage = RolloutStorage.like(cfg.rollout_steps, self.collector.observations(),
                                       policy.num_recurrent_layers, policy.hidden_size)
         storage.set_inputs(0, self.collector.observations(),
@@ -515,8 +492,7 @@ class PPOTrainer:
                         if math.isfinite(v):
                             self.log_metric(f"train/{k}", v, update)
                 if (update + 1) % cfg.checkpoint_every == 0 or update + 1 == cfg.updates:
-                    save_trainer_state(self.workdir, policy, self.optimizer, update + 1,
-                                       {"window": list(window)})
+                    _save_training_state(self.workdir, policy, self.optimizer, update + 1, window)
             if self.dist is not None:
                 self.dist.barrier()  # no rank races ahead of a checkpoint being written
             if bar is not None:
@@ -525,6 +501,9 @@ class PPOTrainer:
                                 succ=f"{stats.get('success', float('nan')):.2f}")
         if bar is not None:
             bar.close()
+        if self.rank == 0:
+            save_policy(self.workdir / self.final_checkpoint, policy,
+                        extra_metadata={"update": str(max(start_update, cfg.updates))})
         return stats
 
 

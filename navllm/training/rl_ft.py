@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping
@@ -29,10 +28,10 @@ import torch.nn as nn
 
 from navllm.training.ddppo import PPOJob, launch, ppo_worker
 from navllm.config import to_plain
-from navllm.training.ppo import POLICY_CHECKPOINT, PPOConfig
+from navllm.training.ppo import PPOConfig
 from navllm.training.rewards import RewardConfig
 
-RL_FT_CHECKPOINT = "rl_ft_policy.safetensors"
+RL_FT_CHECKPOINT = "rl_ft_policy.safetensors"  # what train_rl_ft writes into its workdir
 FROZEN_MODULES = ("visual_encoder", "gps_embedding", "compass_embedding", "goal_embedding",
                   "prev_action_embedding", "extra_embedding")  # extra_embedding: None without extra_inputs
 ACTOR_MODULES = ("actor", "rnn")
@@ -128,11 +127,9 @@ def train_rl_ft(cfg, il_checkpoint: Path, episodes: list, workdir: Path,
 
     ft = RLFtConfig.from_dict(cfg.training.rl_ft)
     job = PPOJob(ppo=dataclasses.asdict(ft), sim_cfg=OmegaConf.to_container(cfg.sim, resolve=True),
-                 episodes=list(episodes), workdir=str(workdir), build=build_rl_ft,
-                 build_args={"il_checkpoint": str(il_checkpoint)},
+                 episodes=list(episodes), workdir=str(workdir), final_checkpoint=RL_FT_CHECKPOINT,
+                 build=build_rl_ft, build_args={"il_checkpoint": str(il_checkpoint)},
                  threads_per_worker=max(1, int(cfg.threads) // ft.num_workers), progress=progress,
                  config_cls=RLFtConfig)
     launch(ppo_worker, ft.num_workers, job, log_metric)
-    final = Path(workdir) / RL_FT_CHECKPOINT
-    shutil.copyfile(Path(workdir) / POLICY_CHECKPOINT, final)
-    return final
+    return Path(workdir) / RL_FT_CHECKPOINT
