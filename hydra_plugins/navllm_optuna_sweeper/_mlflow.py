@@ -14,13 +14,12 @@ params, and after every trial (step = trial number):
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import json
 import logging
 import time
-from pathlib import Path
 from typing import Any, Dict, Iterator
 
+from navllm.locks import file_lock
 from navllm.sweep.study import redact, sqlite_path
 
 log = logging.getLogger(__name__)
@@ -34,13 +33,8 @@ def _first_writer_lock(uri: str) -> Iterator[None]:
     if path is None or path == ":memory:":
         yield
         return
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    with open(path + ".lock", "a") as fh:
-        fcntl.flock(fh, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(fh, fcntl.LOCK_UN)
+    with file_lock(path + ".lock"):
+        yield
 
 
 class ParentRun:
@@ -49,19 +43,13 @@ class ParentRun:
         params: Dict[str, Any],
     ) -> None:
         from mlflow.entities import Param
-        from mlflow.exceptions import MlflowException
         from mlflow.tracking import MlflowClient
+
+        from navllm.tracking.mlflow_store import get_or_create_experiment
 
         self.client = MlflowClient(tracking_uri=uri)
         with _first_writer_lock(uri):
-            found = self.client.get_experiment_by_name(experiment)
-            if found is not None:
-                experiment_id = found.experiment_id
-            else:
-                try:
-                    experiment_id = self.client.create_experiment(experiment)
-                except MlflowException:  # another worker created it meanwhile
-                    experiment_id = self.client.get_experiment_by_name(experiment).experiment_id
+            experiment_id = get_or_create_experiment(self.client, experiment)
         run = self.client.create_run(experiment_id, run_name=f"sweep/{study_name}", tags=tags)
         self.run_id = run.info.run_id
         self.client.log_batch(

@@ -25,7 +25,7 @@ from navllm.report import tables
 from navllm.report.paper import ALL_VARIANTS, METHODS, OURS, TABLE1, TABLE2
 from navllm.report.store import SELECTION_RULE, Selection, default_mix_weight, select_runs
 from navllm.report.tables import MethodResult
-from navllm.tracking.mlflow_store import code_version
+from navllm.tracking.mlflow_store import code_version, get_or_create_experiment
 
 log = logging.getLogger(__name__)
 
@@ -213,7 +213,7 @@ def render_latex(sel: Selection, results: dict[str, MethodResult], figures: dict
 
 def _start_report_run(sel: Selection, profile: str) -> tuple[MlflowClient, str]:
     client = MlflowClient(tracking_uri=sel.tracking_uri)
-    experiment_id = client.get_experiment_by_name(sel.experiment).experiment_id
+    experiment_id = get_or_create_experiment(client, sel.experiment)
     tags = {
         "navllm.stage": "report", "navllm.profile": profile, "navllm.variant": "report",
         "mlflow.runName": "report", **code_version(),

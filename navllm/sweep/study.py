@@ -5,8 +5,8 @@
   so jobs running elsewhere (joblib workers, SLURM nodes sharing the filesystem) open the
   same file.
 - `study_lock(url, study_name)`: a lock shared by every process that uses the study:
-  `pg_advisory_lock` on PostgreSQL, `GET_LOCK` on MySQL, `flock` on a `<db>.lock` file
-  beside a sqlite database. The sweeper holds it while it counts the study's trials and
+  `pg_advisory_lock` on PostgreSQL, `GET_LOCK` on MySQL, `navllm.locks.file_lock` on a
+  `<db>.lock` file beside a sqlite database. The sweeper holds it while it counts the study's trials and
   creates the next one, which makes `n_trials` exact with any number of workers.
 - `make_sampler(spec, trial_number)`, `make_pruner(spec)`: from the sweeper's config.
 """
@@ -19,6 +19,8 @@ import os
 import threading
 from pathlib import Path
 from typing import Any, Iterator, Mapping
+
+from navllm.locks import file_lock
 
 log = logging.getLogger(__name__)
 
@@ -69,9 +71,7 @@ def study_lock(url: str, study_name: str) -> Iterator[None]:
     """Mutual exclusion among every process working on `study_name` in storage `url`."""
     path = sqlite_path(url)
     if path is not None and path != ":memory:":
-        from navllm.tracking.stages import file_lock
-
-        with file_lock(Path(path + ".lock")):
+        with file_lock(path + ".lock"):
             yield
         return
     if url.startswith(("postgresql", "mysql", "mariadb")):

@@ -2,7 +2,9 @@
 
 Every stage run carries what is needed to trace a number back to its inputs: the resolved
 config (artifact `config.yaml`), the stage's own config as params, the code version, the
-seed, and the run ids of its upstream stages as tags.
+seed, and the run ids of its upstream stages as tags. A stage stopped by the sweep's pruner
+(`navllm.sweep.TrialPruned`) ends KILLED with tag `navllm.pruned`; navllm.sweep never imports
+navllm.tracking, so the two packages form no import cycle.
 """
 from __future__ import annotations
 
@@ -18,6 +20,8 @@ import mlflow
 from mlflow.entities import Param
 from mlflow.tracking import MlflowClient
 from omegaconf import OmegaConf
+
+from navllm.sweep import TrialPruned
 
 if TYPE_CHECKING:
     from navllm.tracking.stages import RunContext, StageOutput
@@ -46,18 +50,21 @@ def code_version() -> dict[str, str]:
     return {"navllm.git_commit": commit, "navllm.git_dirty": str(dirty).lower()}
 
 
-def setup(tracking_uri: str, experiment: str) -> str:
-    """Point MLflow at the store and create the experiment once; returns its id."""
-    mlflow.set_tracking_uri(tracking_uri)
-    client = MlflowClient()
-    found = client.get_experiment_by_name(experiment)
+def get_or_create_experiment(client: MlflowClient, name: str) -> str:
+    """The id of the MLflow experiment `name`, created if it does not exist yet."""
+    found = client.get_experiment_by_name(name)
     if found is not None:
-        experiment_id = found.experiment_id
-    else:
-        try:
-            experiment_id = client.create_experiment(experiment)
-        except mlflow.exceptions.MlflowException:  # another process created it meanwhile
-            experiment_id = client.get_experiment_by_name(experiment).experiment_id
+        return found.experiment_id
+    try:
+        return client.create_experiment(name)
+    except mlflow.exceptions.MlflowException:  # another process created it meanwhile
+        return client.get_experiment_by_name(name).experiment_id
+
+
+def setup(tracking_uri: str, experiment: str) -> str:
+    """Point MLflow at the store and make `experiment` the active one; returns its id."""
+    mlflow.set_tracking_uri(tracking_uri)
+    experiment_id = get_or_create_experiment(MlflowClient(), experiment)
     mlflow.set_experiment(experiment_id=experiment_id)
     return experiment_id
 
@@ -101,8 +108,6 @@ def start_stage_run(ctx: "RunContext", name: str, tags: dict, previous_run_id: s
         yield run
         mlflow.end_run("FINISHED")
     except BaseException as exc:
-        from navllm.sweep import TrialPruned
-
         if isinstance(exc, TrialPruned):
             mlflow.set_tag("navllm.pruned", "true")
         stopped = isinstance(exc, (KeyboardInterrupt, TrialPruned))

@@ -10,13 +10,11 @@ trials share the world, demonstrations and the IL checkpoint).
 """
 from __future__ import annotations
 
-import fcntl
 import hashlib
 import json
 import logging
 import shutil
 import time
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -25,6 +23,7 @@ import mlflow
 from omegaconf import DictConfig
 
 from navllm.config import to_plain
+from navllm.locks import file_lock
 from navllm.tracking import mlflow_store
 
 log = logging.getLogger(__name__)
@@ -75,18 +74,6 @@ def stage_key(name: str, version: int, config: Any, upstream: dict[str, StageOut
     }
     canonical = json.dumps(payload, sort_keys=True, separators=(",", ":"), default=str)
     return hashlib.sha256(canonical.encode()).hexdigest()[:16]
-
-
-@contextmanager
-def file_lock(lock_path: Path):
-    """An exclusive flock on `lock_path` (created if missing), held for the `with` block."""
-    lock_path.parent.mkdir(parents=True, exist_ok=True)
-    with open(lock_path, "a") as fh:
-        fcntl.flock(fh, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(fh, fcntl.LOCK_UN)
 
 
 def _load_finished(final_dir: Path, name: str, key: str) -> StageOutput | None:
