@@ -4,7 +4,7 @@ import pytest
 
 from navllm.models.answers import (FALLBACK_ACTION, follows_template, format_action, format_distribution,
                                    parse_action, parse_answers, parse_distribution, round_hundredths)
-from navllm.models.targets import check_mix_weight, mix_targets, target_answers
+from navllm.models.targets import check_mix_weight, mix_targets
 
 P_SOTA = np.array([[0.05, 0.40, 0.25, 0.20, 0.05, 0.05]])
 
@@ -73,8 +73,6 @@ def test_parser_round_trip():
         np.testing.assert_allclose(parse_distribution(text), round_hundredths(p) / 100, atol=1e-12)
     for a in range(6):
         assert parse_action(format_action(a)) == a
-    texts = target_answers(P_SOTA, "action")
-    assert texts == ["move forward"]
 
 
 def test_parser_tolerates_spacing_and_case():

@@ -13,7 +13,7 @@ import numpy as np
 
 from navllm.demos.mapping import GridFrame
 from navllm.sim.agent import AgentKinematics, Pose
-from navllm.sim.home import Home, generate_home
+from navllm.sim.home import Home
 from navllm.sim.navgrid import NavGrid
 
 
@@ -43,10 +43,6 @@ class SimDemoWorld:
         self.success_distance = float(sim_cfg["success_distance"])
         self.max_steps = int(sim_cfg["max_steps"])
         self._object_cells: dict[int, np.ndarray] = {}
-
-    @classmethod
-    def for_scene(cls, scene_seed: int, sim_cfg) -> "SimDemoWorld":
-        return cls(generate_home(int(scene_seed), sim_cfg["home"]), sim_cfg)
 
     def object_cells(self, category: int) -> np.ndarray:
         if category not in self._object_cells:

@@ -86,14 +86,6 @@ def format_action(action: int) -> str:
     return ACTION_NAMES[int(action)]
 
 
-def format_answer(p_or_action, form: str) -> str:
-    if form == "distribution":
-        return format_distribution(p_or_action)
-    if form == "action":
-        return format_action(p_or_action)
-    raise ValueError(f"unknown model.output {form!r}; expected one of {OUTPUT_FORMS}")
-
-
 def parse_distribution(text: str) -> np.ndarray | None:
     """The normalised distribution in `text`, or None when it is malformed.
 

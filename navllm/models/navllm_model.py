@@ -37,7 +37,6 @@ API:
        or `generate` (transformers' generate + the text parser)
   .soft_tokens(batch), .prompts(batch, training), .splice(batch, answers, padding_side)  building blocks
   .trainable_state_dict() / .load_trainable(state); save_trainable(model, path) / load_trainable(model, path)
-  build_navllm(cfg, obs_encoder=None, obs_dim=None, history_dim=None, cache_dir) -- from the root config
   ObsWindow: the per-env rolling buffer the evaluation agent feeds consecutive_obs with.
 """
 from __future__ import annotations
@@ -286,15 +285,6 @@ def save_trainable(model: NavLLM, path) -> None:
 
 def load_trainable(model: NavLLM, path) -> NavLLM:
     return model.load_trainable(load_weights(path))
-
-
-def build_navllm(cfg, obs_encoder=None, obs_dim=None, history_dim=None, cache_dir=None, log=print) -> NavLLM:
-    """NavLLM from the root config (keys `model`, `llm`, optional `prompt`): loads the LLM
-    through navllm.models.llm.load_llm (llm.trainable applied)."""
-    from navllm.models.llm import load_llm
-    cache_dir = cache_dir or _get(cfg, "cache_dir", ".navllm_cache")
-    llm, tokenizer = load_llm(cfg["llm"], cache_dir, log)
-    return NavLLM(cfg["model"], llm, tokenizer, obs_encoder, obs_dim, history_dim, _get(cfg, "prompt"))
 
 
 class ObsWindow:

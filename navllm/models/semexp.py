@@ -10,8 +10,8 @@
     long-term goal (every `goal_interval` = 25 steps, or when reached / unreachable):
       - the goal category's cells, as soon as it is on the map;
       - else a frontier (explored free cells next to unknown ones), the `nearest` (geodesic)
-        or `largest` cluster (`goal_policy: frontier`), or the cell picked by a PPO-trained
-        policy over the map (`goal_policy: learned`, navllm.training.semexp);
+        or `largest` cluster (`goal_policy: frontier`; SemExp's PPO-trained policy over the
+        map, `goal_policy: learned`, is not implemented yet);
     local planner (deterministic): Dijkstra (8-connected, no corner cutting) on the obstacle +
       collision map inflated by the agent radius, unknown cells optimistic; a waypoint
       `lookahead_m` down the distance field; turn if it is off by more than 15 deg, else forward.

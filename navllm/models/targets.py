@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from navllm.models.answers import format_action, format_distribution
 from navllm.sim.actions import NUM_ACTIONS
 
 
@@ -63,17 +62,3 @@ def mix_targets(p_sota, actions, collision_mask=None, mix_weight: float = 0.8,
         free = ~blocked[t]
         out[t] = free / free.sum() if free.any() else mix[t]  # see the module docstring
     return out / out.sum(axis=1, keepdims=True)
-
-
-def target_answers(targets, form: str = "distribution") -> list[str]:
-    """The answer sentences for target distributions (T, 6).
-
-    `distribution`: the paper's sentence; `action`: the phrase of the target's most likely
-    action (for the direct_action variant the same P decides the action, so the two variants
-    differ only in the output form)."""
-    targets = np.asarray(targets)
-    if form == "distribution":
-        return [format_distribution(p) for p in targets]
-    if form == "action":
-        return [format_action(int(np.argmax(p))) for p in targets]
-    raise ValueError(f"unknown model.output {form!r}; expected 'distribution' or 'action'")

@@ -5,7 +5,6 @@ as booktabs LaTeX (laid out like the paper's tables) for report.tex.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 from navllm.report.paper import METHODS, OURS, PAPER, TABLE3
@@ -63,12 +62,6 @@ def compute_results(chosen: dict[str, EvalRun | None], resamples: int, seed: int
 
 
 # --- formatting ---------------------------------------------------------------------------
-
-
-def fmt_value(value: float | None, metric: str = "success") -> str:
-    if value is None or (isinstance(value, float) and math.isnan(value)):
-        return "-"
-    return f"{value:.{DIGITS.get(metric, 3)}f}"
 
 
 def fmt_est(est: Estimate | None, metric: str, signed: bool = False) -> str:

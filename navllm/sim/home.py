@@ -89,10 +89,6 @@ class Home:
         return self._cache["obstacles"]
 
     @property
-    def wall_boxes(self) -> np.ndarray:
-        return self.obstacles[: len(self.walls)]
-
-    @property
     def bounds(self) -> AABB:
         boxes = [w.bounds for w in self.walls] + [r.bounds for r in self.rooms]
         b = np.asarray(boxes, dtype=np.float64)
@@ -104,14 +100,6 @@ class Home:
     def categories(self) -> list[int]:
         """Goal categories (0..5) present in the home, sorted."""
         return sorted({o.category for o in self.objects if 0 <= o.category < OTHER})
-
-    def room_at(self, x: float, y: float) -> int:
-        """Index of the room whose interior contains (x, y), or -1 (walls, doorways, outside)."""
-        for r in self.rooms:
-            x0, y0, x1, y1 = r.bounds
-            if x0 <= x <= x1 and y0 <= y <= y1:
-                return r.index
-        return -1
 
 
 # ----------------------------------------------------------------------------- hand-built helpers

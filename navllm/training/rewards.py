@@ -8,10 +8,6 @@ Habitat's ObjectNav reward (used by `rl`, DD-PPO from scratch):
 
 PIRLNav's RL fine-tuning (`rl_ft`) uses the sparse success reward only: the same formula with
 `distance_coef = 0` and `slack_reward = 0` (`kind: success`).
-
-SemExp's learned long-term-goal policy is trained on exploration reward: the increase of the
-explored area of its own map (m^2) between two goal choices, times `explore_coef`
-(`exploration_reward` below).
 """
 from __future__ import annotations
 
@@ -67,8 +63,3 @@ class ObjectNavReward:
             reward += c.slack_reward
         self.prev_distance[env] = d
         return float(reward)
-
-
-def exploration_reward(explored_before_m2: float, explored_after_m2: float, explore_coef: float = 1.0) -> float:
-    """SemExp's long-term-goal reward: newly explored area (m^2) scaled by `explore_coef`."""
-    return float(explore_coef * (explored_after_m2 - explored_before_m2))
