@@ -228,9 +228,9 @@ def obs_encoder_stage(ctx: RunContext, world: StageOutput, demos: StageOutput) -
 
 
 def load_obs_encoder_of(cfg: DictConfig, obs_enc: StageOutput | None):
-    from navllm.models.obs_encoder import PRETRAINED_DIR, build_obs_encoder
+    from navllm.models.obs_encoder import OBS_ENCODER_DIR, build_obs_encoder
 
-    checkpoint = obs_enc.path(PRETRAINED_DIR) if obs_enc is not None else None
+    checkpoint = obs_enc.path(OBS_ENCODER_DIR) if obs_enc is not None else None
     return build_obs_encoder(cfg.obs_encoder, checkpoint)
 
 
@@ -376,9 +376,9 @@ def policy_checkpoint(stage: StageOutput) -> Path:
     if stage.name == "train_il":
         from navllm.training.il import FINAL_CHECKPOINT
     elif stage.name == "train_rl":
-        from navllm.training.ddppo import FINAL_CHECKPOINT
+        from navllm.training.ddppo import RL_CHECKPOINT as FINAL_CHECKPOINT
     elif stage.name == "train_rl_ft":
-        from navllm.training.rl_ft import FINAL_CHECKPOINT
+        from navllm.training.rl_ft import RL_FT_CHECKPOINT as FINAL_CHECKPOINT
     else:
         raise ValueError(f"stage {stage.name!r} holds no policy checkpoint")
     return stage.path(FINAL_CHECKPOINT)
