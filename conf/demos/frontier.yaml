@@ -16,6 +16,7 @@ promising_size_weight: 0.0
 promising_heading_weight: 0.0
 goal_margin: 0.15
 replan_every: 4
+recovery_spin_turns: 11     # look around once more (twice at most) when nothing is left to explore
 imperfection:
   extra_look_around_prob: 0.0
   extra_look_around_turns: [2, 4]

@@ -18,7 +18,9 @@ promising_heading_weight: 0.3
 goal_margin: 0.35           # aim (and with stop_inside, stop) this far inside the view-point region
 stop_inside: true           # stop goal_margin inside it, not on entering the success zone: a learner
                             # that stops a step early still succeeds (see README, "What stands in")
+settle_steps: 6             # stop_inside: stop where it stands after this many steps in the zone
 replan_every: 4             # steps between routine replans (also replans on events)
+recovery_spin_turns: 11     # look around once more (twice at most) when nothing is left to explore
 imperfection:
   extra_look_around_prob: 0.03    # per step while exploring: turn 2-4 steps to look around
   extra_look_around_turns: [2, 4]

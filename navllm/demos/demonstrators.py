@@ -44,7 +44,6 @@ from navllm.demos.mapping import (
 from navllm.sim.actions import LOOK_DOWN, LOOK_UP, MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT
 
 SOURCES = ("human_like", "shortest_path", "frontier")
-SETTLE_STEPS = 6  # steps in the success zone before stopping short of the inner view points
 
 
 class DemoWorld(Protocol):
@@ -168,7 +167,9 @@ class ExplorerParams:
     promising_heading_weight: float = 0.3  # metres of path traded per radian of turning
     goal_margin: float = 0.15  # aim this far inside the view-point region
     stop_inside: bool = False  # stop goal_margin inside it too (else on entering the success zone)
+    settle_steps: int = 6  # stop_inside: stop where it stands after this many steps in the zone
     replan_every: int = 4  # steps between routine replans (also replans on events)
+    recovery_spin_turns: int = 11  # turns of the look-around when nothing is left to explore
     imperfection: Imperfection = field(default_factory=Imperfection)
     perturbation: Perturbation = field(default_factory=Perturbation)
 
@@ -177,8 +178,9 @@ class ExplorerParams:
             raise ValueError(
                 f"demos.frontier_choice={self.frontier_choice!r}; expected 'nearest' or 'promising'"
             )
-        if self.initial_spin_turns < 0:
-            raise ValueError(f"demos.initial_spin_turns={self.initial_spin_turns} must be >= 0")
+        for key in ("initial_spin_turns", "recovery_spin_turns", "settle_steps"):
+            if getattr(self, key) < 0:
+                raise ValueError(f"demos.{key}={getattr(self, key)} must be >= 0")
         if self.replan_every < 1:
             raise ValueError(f"demos.replan_every={self.replan_every} must be >= 1")
 
@@ -395,7 +397,7 @@ class MapExplorerPolicy:
             if self.recovery_spins < 2:  # nothing left to explore: look around once more
                 self.recovery_spins += 1
                 self.blacklist[:] = False
-                self.queue.extend([TURN_LEFT] * 11)
+                self.queue.extend([TURN_LEFT] * self.params.recovery_spin_turns)
                 return self.queue.popleft()
             self.gave_up = True
             return STOP
@@ -405,14 +407,14 @@ class MapExplorerPolicy:
     def _stop_here(self, pose: np.ndarray) -> bool:
         """Stop on entering the success zone, or with `stop_inside` once inside the inner view
         points (a learner that stops a step early then still succeeds), stopping where it stands
-        after SETTLE_STEPS steps in the zone without reaching them."""
+        after `settle_steps` steps in the zone without reaching them."""
         in_zone = self.world.distance_to_goal(pose[:2], self.goal) < self.world.success_distance
         if not (in_zone and self.params.stop_inside):
             self.steps_in_zone = 0
             return in_zone
         self.steps_in_zone += 1
         iy, ix = (int(v) for v in self.world.frame.to_cell(pose[:2]))
-        return bool(self.inner_view_points[iy, ix]) or self.steps_in_zone > SETTLE_STEPS
+        return bool(self.inner_view_points[iy, ix]) or self.steps_in_zone > self.params.settle_steps
 
     def _target_field(self) -> np.ndarray:
         """Geodesic distance to the current target over the cells seen when it was planned."""

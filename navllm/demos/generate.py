@@ -23,7 +23,8 @@ from navllm.sim.home import cached_home
 _PARAM_KEYS = (
     "initial_spin_turns", "turn_threshold_deg", "waypoint_lookahead", "frontier_min_cells",
     "frontier_min_distance", "frontier_reached_distance", "frontier_choice",
-    "promising_size_weight", "promising_heading_weight", "goal_margin", "stop_inside", "replan_every",
+    "promising_size_weight", "promising_heading_weight", "goal_margin", "stop_inside", "settle_steps",
+    "replan_every", "recovery_spin_turns",
 )
 
 
