@@ -1,14 +1,17 @@
-# Hydra root config. Components are config groups mirroring navllm/<subpackage>;
-# a profile (tiny | small | paper) sizes them all; +variant=NAME picks the method.
+# Hydra root config. Components are config groups mirroring navllm/<subpackage>
+# (conf/models/llm configures navllm/models/llm.py); each file's `# @package` line names the
+# key it fills (cfg.llm), and typed components merge their schema first (navllm/config.py).
+# A profile (tiny | small | paper) sizes them all; +variant=NAME picks the method.
 defaults:
   - sim: default
   - demos: human_like
-  - policy: pirlnav
-  - training: [il, finetune, ppo, rl_ft, semexp]
-  - model: navllm
-  - llm: tiny
-  - obs_encoder: sim_pretrained
-  - prompt: default
+  - models/policy: pirlnav            # cfg.policy: the IL policy, also the NavLLM history collector
+  - models/navllm: default            # cfg.model: NavLLM (history, output, targets)
+  - models/llm: tiny                  # cfg.llm: its LLM backbone (models/llm=hf llm.path=DIR)
+  - models/obs_encoder: sim_pretrained  # cfg.obs_encoder: its observation encoder
+  - models/prompt: default            # cfg.prompt: its text prompt
+  - models/semexp: default            # cfg.semexp: the SemExp baseline's map, goals and planner
+  - training: [il, finetune, ppo, rl_ft]  # cfg.training.<name>
   - eval: default
   - tracking: default
   - report: default

@@ -95,7 +95,7 @@ def run_rl_ft(cfg: DictConfig) -> dict:
 
 
 def semexp_agent_factory(cfg: DictConfig) -> Callable:
-    agent_cfg = OmegaConf.to_container(_training(cfg, "semexp").agent, resolve=True)
+    agent_cfg = OmegaConf.to_container(cfg.semexp, resolve=True)
     sim_cfg = OmegaConf.to_container(cfg.sim, resolve=True)
 
     def make():
@@ -108,11 +108,8 @@ def semexp_agent_factory(cfg: DictConfig) -> Callable:
 
 def run_semexp(cfg: DictConfig) -> dict:
     """No training stage: the frontier goal policy and the planner are deterministic."""
-    from navllm.models.semexp import SemExpConfig
-
     ctx = setup_run(cfg)
-    agent = OmegaConf.to_container(_training(cfg, "semexp").agent, resolve=True)
-    SemExpConfig.from_dict(agent)  # fail on a bad key before any stage runs
+    agent = OmegaConf.to_container(cfg.semexp, resolve=True)
     world = world_stage(ctx)
     agent_config = {"kind": "semexp", "agent": agent}
     return eval_metrics(eval_stage(ctx, world, None, semexp_agent_factory(cfg), agent_config))

@@ -1,22 +1,45 @@
-"""Where the configs live, and composing them outside of `@hydra.main`.
+"""Where the configs live, the schemas that type them, and composing them outside of `@hydra.main`.
 
 The configs ship beside the package (`<repo>/conf`, with `sweeps/` linked in as the
 `sweep` group), located from this file rather than the working directory, so every entry
-point works from anywhere.
+point works from anywhere. `conf/<group>` mirrors `navllm/<subpackage>` (`conf/models/llm`
+configures `navllm/models/llm.py`); `conf/profile` and `conf/variant` are experiment configs
+that set keys anywhere.
+
+Schemas (structured configs, as in habitat-lab): every component that code reads as typed has
+a dataclass beside its code, e.g. `PPOConfig` in navllm/training/ppo.py, whose defaults equal
+its YAML file's values (tests/test_config.py checks it). `register_schemas()` stores each one
+in Hydra's ConfigStore as `<group>/<name>_schema`, and the component's YAML file merges it
+first through its defaults list:
+
+    # conf/training/ppo.yaml
+    # @package training.ppo
+    defaults:
+      - ppo_schema
+      - _self_
+    updates: 2000
+    ...
+
+so composing fails on an unknown key or a wrong type, naming the key. Range checks live in each
+dataclass's `__post_init__`, which runs when code builds the dataclass (`to_dataclass`);
+`typed_configs(cfg)` builds all of them, which `navllm.run` does before any stage runs.
 """
 from __future__ import annotations
 
+import dataclasses
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
-
-from typing import Any
+from typing import Any, Sequence, TypeVar
 
 from hydra import compose, initialize_config_dir
-from omegaconf import DictConfig, OmegaConf
+from hydra.core.config_store import ConfigStore
+from omegaconf import MISSING, DictConfig, OmegaConf
 
 CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
 VARIANT_DIR = CONF_DIR / "variant"
 PROFILES = ("tiny", "small", "paper")
+
+T = TypeVar("T")
 
 
 def available_variants() -> list[str]:
@@ -25,6 +48,7 @@ def available_variants() -> list[str]:
 
 def load_config(overrides: Sequence[str] = ()) -> DictConfig:
     """Compose the root config with Hydra overrides, e.g. ["+variant=il", "profile=tiny"]."""
+    register_schemas()
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
         return compose(config_name="config", overrides=list(overrides))
 
@@ -34,3 +58,85 @@ def to_plain(config: Any) -> Any:
     if OmegaConf.is_config(config):
         return OmegaConf.to_container(config, resolve=True)
     return config
+
+
+# --- schemas ---------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Schema:
+    key: str          # where the component sits in the composed config: cfg.training.ppo
+    group: str        # the config group of its YAML files: conf/training/
+    dataclass: type   # the dataclass that types it
+
+    @property
+    def name(self) -> str:
+        """Its name in the ConfigStore, which the YAML file's defaults list uses: ppo_schema."""
+        return self.key.rsplit(".", 1)[-1] + "_schema"
+
+
+def schemas() -> list[Schema]:
+    """Every typed component. The dataclasses are imported here, not at the top of this
+    module, because their modules import this one (`to_plain`, `to_dataclass`)."""
+    from navllm.models.il_policy import PolicyConfig
+    from navllm.models.semexp import SemExpConfig
+    from navllm.training.finetune import FinetuneConfig
+    from navllm.training.il import ILTrainConfig
+    from navllm.training.ppo import PPOConfig
+    from navllm.training.rl_ft import RLFtConfig
+
+    return [
+        Schema("policy", "models/policy", PolicyConfig),           # conf/models/policy/pirlnav.yaml
+        Schema("semexp", "models/semexp", SemExpConfig),           # conf/models/semexp/default.yaml
+        Schema("training.il", "training", ILTrainConfig),          # conf/training/il.yaml
+        Schema("training.finetune", "training", FinetuneConfig),   # conf/training/finetune.yaml
+        Schema("training.ppo", "training", PPOConfig),             # conf/training/ppo.yaml
+        Schema("training.rl_ft", "training", RLFtConfig),          # conf/training/rl_ft.yaml
+    ]
+
+
+def register_schemas() -> None:
+    """Store every schema in Hydra's ConfigStore; call before composing (storing again is harmless).
+    `load_config` does; so do the `@hydra.main` entry points (navllm.run, navllm.report)."""
+    store = ConfigStore.instance()
+    for schema in schemas():
+        store.store(group=schema.group, name=schema.name, node=_schema_node(schema.dataclass))
+
+
+def _schema_node(schema: type) -> DictConfig:
+    """The node a YAML file merges in before its values: the dataclass's keys, types and defaults.
+
+    A schema that subclasses another (RLFtConfig of PPOConfig) types a YAML file that extends
+    the other's file (rl_ft.yaml: `defaults: [ppo@_here_, rl_ft_schema, _self_]`). It must come
+    after ppo.yaml there, as OmegaConf refuses to merge a PPOConfig onto an RLFtConfig; so the
+    keys it inherits are left MISSING, which a merge never writes over a value: it adds its own
+    keys and its type and keeps the values ppo.yaml set."""
+    node = OmegaConf.structured(schema)
+    for base in schema.__mro__[1:]:
+        if dataclasses.is_dataclass(base):
+            for inherited in dataclasses.fields(base):
+                node[inherited.name] = MISSING
+    return node
+
+
+def to_dataclass(schema: type[T], config: Any) -> T:
+    """`config` as a `schema` instance: a config node, a plain mapping (e.g. a config read back
+    from a checkpoint) or None (all defaults); an instance passes through. Unknown keys and wrong
+    types fail as at composition, missing keys take the defaults, and `__post_init__` checks
+    the ranges."""
+    if isinstance(config, schema):
+        return config
+    node = OmegaConf.merge(OmegaConf.structured(schema), to_plain(config) or {})
+    return OmegaConf.to_object(node)
+
+
+def typed_configs(cfg: DictConfig) -> dict[str, Any]:
+    """Every typed component of the composed `cfg`, built (so range-checked): key -> dataclass."""
+    typed = {}
+    for schema in schemas():
+        node = OmegaConf.select(cfg, schema.key)
+        if node is None:
+            raise KeyError(f"cfg.{schema.key} is missing: conf/config.yaml's defaults list composes it "
+                           f"from conf/{schema.group}/")
+        typed[schema.key] = to_dataclass(schema.dataclass, node)
+    return typed

@@ -239,7 +239,7 @@ def llm_stage(ctx: RunContext) -> StageOutput | None:
     if llm_cfg.get("path") is not None:
         return None
     if llm_cfg.name != "tiny":
-        raise SystemExit(f"llm={llm_cfg.name} needs llm.path=DIR (a local save_pretrained checkpoint)")
+        raise SystemExit(f"models/llm={llm_cfg.name} needs llm.path=DIR (a local save_pretrained checkpoint)")
     build_cfg = {k: v for k, v in to_plain(llm_cfg).items() if k not in BUILD_ONLY_LLM_KEYS}
 
     def compute(workdir: Path) -> dict:
@@ -271,7 +271,7 @@ def obs_encoder_stage(ctx: RunContext, world: StageOutput, demos: StageOutput) -
 
     cfg = ctx.cfg
     if cfg.obs_encoder.name != "sim_pretrained" or cfg.obs_encoder.get("path") is not None:
-        return None  # a real BLIP-2 (obs_encoder=blip2 obs_encoder.path=DIR) or a given checkpoint
+        return None  # a real BLIP-2 (models/obs_encoder=blip2 obs_encoder.path=DIR) or a given checkpoint
 
     def compute(workdir: Path) -> dict:
         subset = demo_subset(demos, cfg.obs_encoder.pretrain.episodes)

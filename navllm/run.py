@@ -11,9 +11,10 @@ import logging
 import hydra
 from omegaconf import DictConfig
 
-from navllm.config import CONF_DIR, available_variants
+from navllm.config import CONF_DIR, available_variants, register_schemas, typed_configs
 
 log = logging.getLogger("navllm")
+register_schemas()  # before @hydra.main composes: conf/ YAML files name them in their defaults lists
 
 
 def run(cfg: DictConfig) -> dict[str, float]:
@@ -28,6 +29,7 @@ def run(cfg: DictConfig) -> dict[str, float]:
     pipelines = pipeline.all_pipelines()
     if kind not in pipelines:
         raise SystemExit(f"variant.kind={kind!r} has no pipeline; known kinds: {', '.join(sorted(pipelines))}")
+    typed_configs(cfg)  # a value out of range fails here, naming its key, before any stage runs
     metrics = pipelines[kind](cfg)
     log.info(
         "%s on %s: success %.3f  spl %.3f  soft_spl %.3f  collisions %.2f  (%d episodes)",

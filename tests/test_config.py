@@ -1,10 +1,15 @@
-"""Every profile composes with every variant and baseline, and bad input is refused clearly."""
+"""Every profile composes with every variant and baseline, the schemas agree with the YAML
+files, and bad input is refused clearly."""
+import dataclasses
+
 import pytest
+from hydra.errors import ConfigCompositionException
 from omegaconf import OmegaConf
 
-from navllm.config import PROFILES, available_variants, load_config
+from navllm.config import CONF_DIR, PROFILES, available_variants, load_config, schemas, typed_configs
 
 VARIANTS = available_variants()
+EXPERIMENT_GROUPS = {"profile", "variant", "sweep", "hydra"}  # set keys anywhere; no navllm counterpart
 
 
 def test_the_papers_variants_and_baselines_exist():
@@ -19,6 +24,58 @@ def test_every_profile_composes_with_every_variant(profile, variant):
     cfg = load_config([f"+variant={variant}", f"profile={profile}"])
     assert cfg.variant.name == variant and cfg.profile.name == profile
     OmegaConf.to_yaml(cfg, resolve=True)  # every interpolation resolves
+    typed = typed_configs(cfg)  # every typed component builds (its range checks pass)
+    assert {s.key for s in schemas()} == set(typed)
+
+
+@pytest.mark.parametrize("schema", schemas(), ids=lambda s: s.key)
+def test_dataclass_defaults_are_the_base_yaml_values(schema):
+    """The dataclass and its YAML file never disagree: no profile, no variant, no override."""
+    base = load_config(["~profile"])
+    yaml_values = OmegaConf.to_container(OmegaConf.select(base, schema.key), resolve=True)
+    assert dataclasses.asdict(schema.dataclass()) == yaml_values
+
+
+def test_config_groups_mirror_navllm_subpackages():
+    package = CONF_DIR.parent / "navllm"
+    for group in CONF_DIR.iterdir():
+        if group.is_dir() and group.name not in EXPERIMENT_GROUPS and any(group.rglob("*.yaml")):
+            assert (package / group.name).is_dir() or (package / f"{group.name}.py").is_file(), group
+
+
+@pytest.mark.parametrize("override, key", [
+    ("training.ppo.updatez=3", "updatez"),                  # unknown key
+    ("training.il.updates=many", "updates"),                # wrong type
+    ("semexp.map_size_m=[40]", "map_size_m"),
+    ("policy.visual.backbone_size=3", "backbone_size"),
+])
+def test_unknown_keys_and_wrong_types_fail_at_composition(override, key):
+    with pytest.raises(ConfigCompositionException, match=key):
+        load_config(["+variant=il", "profile=tiny", override])
+
+
+@pytest.mark.parametrize("override, message", [
+    ("training.il.lr=0", r"training.il.lr=0.0: must be > 0"),
+    ("training.ppo.num_minibatches=99", r"training.ppo.num_minibatches=99 exceeds"),
+    ("training.rl_ft.actor_frozen_updates=-1", r"training.rl_ft.actor_frozen_updates=-1: must be >= 0"),
+    ("training.rl_ft.reward.kind=dense", r"reward.kind='dense'"),
+    ("training.finetune.batch_size=0", r"training.finetune.batch_size=0: must be a positive integer"),
+    ("semexp.frontier=random", r"semexp.frontier='random'"),
+    ("policy.extra_inputs=[sound]", r"policy.extra_inputs=\['sound'\]"),
+])
+def test_values_out_of_range_name_the_key_and_value(override, message):
+    cfg = load_config(["+variant=il", "profile=tiny", override])  # composes: the types are right
+    with pytest.raises(ValueError, match=message):
+        typed_configs(cfg)
+
+
+def test_rl_ft_extends_ppo():
+    """rl_ft.yaml states only what differs from ppo.yaml; the rest is ppo.yaml's."""
+    cfg = load_config(["~profile"]).training
+    differs = {k for k in cfg.ppo if cfg.ppo[k] != cfg.rl_ft[k]}
+    assert differs == {"num_workers", "update_obs_norm", "reward"}
+    assert set(cfg.rl_ft) - set(cfg.ppo) == {"critic_lr", "critic_warmup_updates", "actor_lr",
+                                             "actor_frozen_updates", "actor_warmup_updates"}
 
 
 def test_paper_profile_is_the_papers_scale():

@@ -2,7 +2,9 @@
 import numpy as np
 import pytest
 import torch
+from omegaconf.errors import ConfigKeyError
 
+from navllm.config import to_dataclass
 from navllm.models.il_policy import ILAgent, ILPolicy, PolicyConfig, load_policy, save_policy
 from navllm.models.resnet import BACKBONES, ColorJitterShift, GroupNormResNet, ResNetEncoder, RunningMeanAndVar
 
@@ -53,8 +55,8 @@ def test_bad_groups_and_sizes_are_explained():
     enc = ResNetEncoder([16, 16], backbone="resnet10", layers=[1], base_planes=8, groups=4)
     with pytest.raises(ValueError, match="policy.image_size"):
         enc(torch.zeros(1, 32, 32, 3, dtype=torch.uint8))
-    with pytest.raises(ValueError, match="unknown key"):
-        PolicyConfig.from_dict({**TINY, "hiden_size": 3})
+    with pytest.raises(ConfigKeyError, match="hiden_size"):
+        to_dataclass(PolicyConfig, {**TINY, "hiden_size": 3})
 
 
 def test_running_mean_and_var_matches_batch_statistics():

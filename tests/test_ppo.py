@@ -4,7 +4,9 @@ import math
 import numpy as np
 import pytest
 import torch
+from omegaconf.errors import ConfigKeyError
 
+from navllm.config import to_dataclass
 from navllm.models.il_policy import ILPolicy
 from navllm.training.ppo import PPOConfig, RolloutStorage, clipped_surrogate, compute_gae, ppo_update
 from navllm.training.rl_ft import RLFtConfig, learning_rates, prepare_policy
@@ -117,12 +119,14 @@ def test_rl_ft_learning_rate_schedule():
 
 
 def test_rl_ft_config_defaults_follow_pirlnav():
-    c = RLFtConfig.from_dict({})
+    c = to_dataclass(RLFtConfig, {})
     assert (c.clip, c.epochs, c.num_minibatches, c.value_coef, c.entropy_coef, c.max_grad_norm,
             c.rollout_steps, c.gamma, c.gae_lambda) == (0.2, 4, 2, 0.5, 0.01, 0.2, 64, 0.99, 0.95)
     assert c.reward.kind == "success" and c.actor_frozen_updates == 50
-    with pytest.raises(ValueError, match="actor_lr_typo"):
-        RLFtConfig.from_dict({"actor_lr_typo": 1.0})
+    with pytest.raises(ConfigKeyError, match="actor_lr_typo"):
+        to_dataclass(RLFtConfig, {"actor_lr_typo": 1.0})
+    with pytest.raises(ValueError, match="training.rl_ft.update_obs_norm=true"):
+        RLFtConfig(update_obs_norm=True)
 
 
 def test_habitat_reward_and_success_reward():

@@ -3,7 +3,9 @@ import math
 
 import numpy as np
 import pytest
+from omegaconf.errors import ConfigKeyError
 
+from navllm.config import to_dataclass
 from navllm.models.semexp import (
     Camera, LocalPlanner, SemanticMap, SemExpAgent, SemExpConfig, depth_to_points, distance_field, steer,
 )
@@ -167,9 +169,9 @@ def test_never_stops_when_the_goal_is_absent(monkeypatch):
 
 
 def test_config_errors_name_the_key():
-    with pytest.raises(ValueError, match="goal_policy"):
-        SemExpConfig.from_dict({"goal_policy": "random"})
-    with pytest.raises(ValueError, match="map_cel_size"):
-        SemExpConfig.from_dict({"map_cel_size": 0.1})
+    with pytest.raises(ValueError, match="semexp.goal_policy='random'"):
+        to_dataclass(SemExpConfig, {"goal_policy": "random"})
+    with pytest.raises(ConfigKeyError, match="map_cel_size"):
+        to_dataclass(SemExpConfig, {"map_cel_size": 0.1})
     with pytest.raises(KeyError, match="hfov_deg"):
         Camera.from_sim({k: v for k, v in SIM.items() if k != "hfov_deg"})

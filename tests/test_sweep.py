@@ -501,6 +501,9 @@ def test_sweep_tracks_to_an_mlflow_server(work, mlflow_server):
 def _compose(overrides: list[str]):
     from hydra import compose, initialize_config_dir
 
+    from navllm.config import register_schemas
+
+    register_schemas()  # the conf/ YAML files name them in their defaults lists
     with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
         return compose("config", overrides=overrides, return_hydra_config=True)
 

@@ -2,8 +2,8 @@
 defaults:
   # The paper's backbones from local checkpoints: set llm.path=/models/llama-13b and
   # obs_encoder.path=/models/blip2 (both are required; a missing one is a clear error).
-  - override /llm: hf
-  - override /obs_encoder: blip2
+  - override /models/llm: hf
+  - override /models/obs_encoder: blip2
 # The paper's scale (80 train / 20 val scenes, 2k val episodes, ResNet-50, GRU 2048,
 # LLaMA-13B + BLIP-2 from local paths, 80k iterations of batch 6). For a GPU cluster.
 profile:
@@ -22,4 +22,5 @@ training:
   il: {updates: 40000, batch_episodes: 32}  # PIRLNav: 20k updates x 2 mini-batches of 32 envs x 64 steps
   ppo: {updates: 100000, num_workers: 8, envs_per_worker: 4}   # DD-PPO: ~200M frames (64 x 4 x 8 per update)
   rl_ft: {updates: 150000, num_workers: 8, envs_per_worker: 4}  # PIRLNav RL-FT: ~300M frames; 50 critic-only updates
-  semexp: {agent: {map_size_m: 64.0}}    # homes of up to 7 rooms: the map must hold twice their extent
+semexp:
+  map_size_m: 64.0            # homes of up to 7 rooms: the map must hold twice their extent

@@ -40,7 +40,7 @@ import torch.nn.functional as F
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
-from navllm.config import to_plain
+from navllm.config import to_dataclass
 from navllm.models.resnet import ResNetEncoder
 
 FORMAT_VERSION = "1"
@@ -48,7 +48,7 @@ BASE_OBS_KEYS = ("rgb", "gps", "compass", "objectgoal")
 EXTRA_INPUTS = {"goal_mask": "semantic", "depth": "depth"}  # extra input -> the sensor it reads
 
 
-# --- configuration (mirrors conf/policy/pirlnav.yaml) ------------------------------------
+# --- configuration (the schema of conf/models/policy/pirlnav.yaml, cfg.policy) -------------
 
 
 @dataclass
@@ -93,7 +93,7 @@ class PolicyConfig:
     def __post_init__(self):
         unknown = [x for x in self.extra_inputs if x not in EXTRA_INPUTS]
         if unknown:
-            raise ValueError(f"policy.extra_inputs has {unknown}; known: {list(EXTRA_INPUTS)}")
+            raise ValueError(f"policy.extra_inputs={self.extra_inputs} has {unknown}; known: {list(EXTRA_INPUTS)}")
         if self.extra_grid < 1:
             raise ValueError(f"policy.extra_grid={self.extra_grid}: need at least 1 cell per side")
 
@@ -102,29 +102,8 @@ class PolicyConfig:
         """The observation keys the policy reads."""
         return BASE_OBS_KEYS + tuple(EXTRA_INPUTS[x] for x in self.extra_inputs)
 
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any] | "PolicyConfig") -> "PolicyConfig":
-        if isinstance(d, PolicyConfig):
-            return d
-        d = to_plain(d)
-        return _build_dataclass(cls, d, "policy")
-
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
-
-
-def _build_dataclass(cls, d: Mapping[str, Any], where: str):
-    if not isinstance(d, Mapping):
-        raise TypeError(f"{where} must be a mapping, got {type(d).__name__}")
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(d) - set(fields))
-    if unknown:
-        raise ValueError(f"unknown key(s) {unknown} in {where}; known keys: {sorted(fields)}")
-    kwargs = {}
-    for name, value in d.items():
-        sub = {"visual": VisualConfig, "augment": AugmentConfig}.get(name) if cls is PolicyConfig else None
-        kwargs[name] = _build_dataclass(sub, value, f"{where}.{name}") if sub is not None else value
-    return cls(**kwargs)
 
 
 # --- the policy -------------------------------------------------------------------------
@@ -140,7 +119,7 @@ class PolicyOutput(NamedTuple):
 class ILPolicy(nn.Module):
     def __init__(self, cfg: PolicyConfig | Mapping[str, Any]):
         super().__init__()
-        cfg = PolicyConfig.from_dict(cfg)
+        cfg = to_dataclass(PolicyConfig, cfg)
         self.cfg = cfg
         v, a = cfg.visual, cfg.augment
         side = min(cfg.image_size) // max(1, v.downsample)
@@ -316,7 +295,7 @@ def save_policy(path: str | Path, policy: ILPolicy, cfg_dict: Mapping[str, Any] 
     """Write the policy weights (and RunningMeanAndVar statistics) to a safetensors file; the
     policy config (`cfg_dict`, default `policy.cfg`) is stored as JSON in its metadata."""
     path = Path(path)
-    cfg = PolicyConfig.from_dict(cfg_dict if cfg_dict is not None else policy.cfg)
+    cfg = to_dataclass(PolicyConfig, cfg_dict if cfg_dict is not None else policy.cfg)
     metadata = {"format": "navllm.il_policy", "format_version": FORMAT_VERSION,
                 "policy_config": json.dumps(cfg.to_dict(), sort_keys=True)}
     metadata.update(extra_metadata or {})

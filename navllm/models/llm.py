@@ -2,8 +2,8 @@
 
     model = AutoModelForCausalLM.from_pretrained(path); tokenizer = AutoTokenizer.from_pretrained(path)
 
-`llm=hf llm.path=DIR` points at any local checkpoint (the paper profile: LLaMA-13B).
-`llm=tiny` (the default) is a small Llama-architecture model and a byte-level BPE tokenizer
+`models/llm=hf llm.path=DIR` points at any local checkpoint (the paper profile: LLaMA-13B).
+`models/llm=tiny` (the default) is a small Llama-architecture model and a byte-level BPE tokenizer
 that the project builds itself (`build_tiny_llm`): the tokenizer is trained on the prompt /
 answer corpus with digits split one per token (so constrained decoding can pick digits), the
 model is randomly initialised from `llm.seed` and, when `llm.pretrain.steps > 0`, given a
@@ -177,7 +177,7 @@ def lm_pretrain(model, seqs: list[list[int]], steps: int, batch_size: int, lr: f
 # --------------------------------------------------------------------------- loading
 
 def resolve_llm_path(cfg, cache_dir=".navllm_cache", log=print) -> Path:
-    """The directory from_pretrained reads: llm.path, or for llm=tiny with no path a
+    """The directory from_pretrained reads: llm.path, or for models/llm=tiny with no path a
     content-addressed build under <cache_dir>/llm_tiny/<key> (built on first use)."""
     name = _get(cfg, "name", "tiny")
     path = _get(cfg, "path")
@@ -187,10 +187,10 @@ def resolve_llm_path(cfg, cache_dir=".navllm_cache", log=print) -> Path:
             raise FileNotFoundError(
                 f"llm.path={str(path)!r} is not a transformers checkpoint directory (no config.json). "
                 "Set llm.path to a local directory saved with save_pretrained (e.g. LLaMA-13B), "
-                "or use llm=tiny to build the small local model.")
+                "or use models/llm=tiny to build the small local model.")
         return path
     if name != "tiny":
-        raise ValueError(f"llm={name} needs llm.path: set llm.path=DIR to a local causal-LM checkpoint "
+        raise ValueError(f"models/llm={name} needs llm.path: set llm.path=DIR to a local causal-LM checkpoint "
                          "(a directory with config.json, weights and tokenizer files)")
     out = Path(cache_dir) / "llm_tiny" / tiny_config_key(cfg)
     if not (out / "config.json").is_file():

@@ -4,7 +4,7 @@ into 32 query features (B, 32, Dq). It is frozen during fine-tuning (paper Sec. 
 Two sources (`obs_encoder.name`):
 
 - `sim_pretrained` (embedded default): transformers' Blip2VisionModel + Blip2QFormerModel at
-  small sizes (conf/obs_encoder/sim_pretrained.yaml), pretrained by `pretrain_obs_encoder` on
+  small sizes (conf/models/obs_encoder/sim_pretrained.yaml), pretrained by `pretrain_obs_encoder` on
   simulator frames with what the simulator knows: which categories are in view (from the
   semantic image), where (a coarse grid x grid map of category presence) and how far (the
   mean depth of each grid cell). The pretraining heads read the flattened 32 query outputs,

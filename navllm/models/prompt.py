@@ -12,7 +12,7 @@ collector's distribution in the answer sentence format); `<ImageHere>` and `<His
 stay as placeholders and become soft tokens at splicing time. History sources decide which
 blocks a prompt has (`HISTORY_BLOCKS`): `collector` image+history+probs, `consecutive_obs`
 image+history (the history tokens then come from the last 15 observations), `none` image.
-The paraphrases live in conf/prompt/default.yaml (>= 10); `Prompter.sample_index(rng)`
+The paraphrases live in conf/models/prompt/default.yaml (>= 10); `Prompter.sample_index(rng)`
 draws one for training, evaluation uses index 0.
 
 Splicing (`splice`): the prompt is split at each soft placeholder; text parts are embedded
@@ -33,7 +33,7 @@ import torch
 from navllm.models.answers import format_distribution
 from navllm.sim.categories import CATEGORIES
 
-PROMPT_CONF = Path(__file__).resolve().parents[2] / "conf" / "prompt" / "default.yaml"
+PROMPT_CONF = Path(__file__).resolve().parents[2] / "conf" / "models" / "prompt" / "default.yaml"
 HISTORY_BLOCKS = {"collector": ("image", "history", "probs"),
                   "consecutive_obs": ("image", "history"),
                   "none": ("image",)}
@@ -49,7 +49,7 @@ def goal_text(category: int) -> str:
 
 
 def load_prompt_config(cfg=None) -> dict:
-    """The prompt config as a plain dict (conf/prompt/default.yaml when cfg is None)."""
+    """The prompt config as a plain dict (conf/models/prompt/default.yaml when cfg is None)."""
     from omegaconf import OmegaConf
     cfg = OmegaConf.load(PROMPT_CONF) if cfg is None else cfg
     if not OmegaConf.is_config(cfg):

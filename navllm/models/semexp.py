@@ -11,7 +11,7 @@
       - the goal category's cells, as soon as it is on the map;
       - else a frontier (explored free cells next to unknown ones), the `nearest` (geodesic)
         or `largest` cluster (`goal_policy: frontier`), or the cell picked by a PPO-trained
-        policy over the map (`goal_policy: learned`, navllm.training.semexp);
+        policy over the map (`goal_policy: learned`, not implemented yet);
     local planner (deterministic): Dijkstra (8-connected, no corner cutting) on the obstacle +
       collision map inflated by the agent radius, unknown cells optimistic; a waypoint
       `lookahead_m` down the distance field; turn if it is off by more than 15 deg, else forward.
@@ -25,7 +25,6 @@ baseline's perception is perfect and its failures are exploration and planning f
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any, Mapping
@@ -35,6 +34,7 @@ from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
+from navllm.config import to_dataclass, to_plain
 from navllm.sim.actions import MOVE_FORWARD, NUM_ACTIONS, STOP, TURN_LEFT, TURN_RIGHT
 from navllm.sim.categories import NUM_CATEGORIES
 
@@ -42,11 +42,13 @@ GOAL_POLICIES = ("frontier",)  # "learned" (PPO on exploration reward) is not im
 FRONTIER_MODES = ("nearest", "largest")
 
 
-# --- configuration (mirrors conf/training/semexp.yaml's `agent` section) ---------------------
+# --- configuration (the schema of conf/models/semexp/default.yaml, cfg.semexp) ---------------
 
 
 @dataclass
 class SemExpConfig:
+    """Defaults are conf/models/semexp/default.yaml's values."""
+
     goal_policy: str = "frontier"       # frontier (learned: PPO on exploration reward, not implemented yet)
     frontier: str = "nearest"           # nearest (geodesic) | largest cluster
     goal_interval: int = 25             # steps between long-term goal choices (SemExp: 25)
@@ -64,37 +66,19 @@ class SemExpConfig:
     initial_spin: bool = True           # look around (360 deg) at the start of an episode
     plan_margin_m: float = 1.0          # planning window = known map bbox + this margin
 
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any] | "SemExpConfig | None", where: str = "training.semexp.agent"):
-        if isinstance(d, cls):
-            return d
-        d = dict(_plain(d) or {})
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValueError(f"unknown key(s) {unknown} in {where}; known keys: {sorted(names)}")
-        c = cls(**d)
-        if c.goal_policy == "learned":
-            raise ValueError(f"{where}.goal_policy=learned: the PPO-trained long-term-goal policy is not "
-                             f"implemented yet; use goal_policy=frontier (with frontier=nearest|largest)")
-        if c.goal_policy not in GOAL_POLICIES:
-            raise ValueError(f"{where}.goal_policy={c.goal_policy!r}: expected one of {GOAL_POLICIES}")
-        if c.frontier not in FRONTIER_MODES:
-            raise ValueError(f"{where}.frontier={c.frontier!r}: expected one of {FRONTIER_MODES}")
-        if c.goal_interval < 1 or c.map_cell_size <= 0 or c.map_size_m <= 0:
-            raise ValueError(f"{where}: goal_interval >= 1, map_cell_size > 0 and map_size_m > 0 are required")
-        return c
-
-
-def _plain(d: Any) -> Any:
-    try:
-        from omegaconf import DictConfig, OmegaConf
-
-        if isinstance(d, DictConfig):
-            return OmegaConf.to_container(d, resolve=True)
-    except ImportError:  # pragma: no cover
-        pass
-    return d
+    def __post_init__(self) -> None:
+        if self.goal_policy == "learned":
+            raise ValueError("semexp.goal_policy=learned: the PPO-trained long-term-goal policy is not "
+                             "implemented yet; use semexp.goal_policy=frontier (with semexp.frontier=nearest|largest)")
+        if self.goal_policy not in GOAL_POLICIES:
+            raise ValueError(f"semexp.goal_policy={self.goal_policy!r}: expected one of {GOAL_POLICIES}")
+        if self.frontier not in FRONTIER_MODES:
+            raise ValueError(f"semexp.frontier={self.frontier!r}: expected one of {FRONTIER_MODES}")
+        if self.goal_interval < 1:
+            raise ValueError(f"semexp.goal_interval={self.goal_interval}: must be a positive integer")
+        for key in ("map_cell_size", "map_size_m"):
+            if not getattr(self, key) > 0:
+                raise ValueError(f"semexp.{key}={getattr(self, key)}: must be > 0")
 
 
 @dataclass
@@ -114,7 +98,7 @@ class Camera:
 
     @classmethod
     def from_sim(cls, sim: Mapping[str, Any]) -> "Camera":
-        sim = _plain(sim)
+        sim = to_plain(sim)
         try:
             h, w = (int(v) for v in sim["image_size"])
             return cls(h, w, float(sim["hfov_deg"]), float(sim["sensor_height"]), float(sim["depth_min"]),
@@ -494,7 +478,7 @@ class SemExpAgent:
 
     def __init__(self, cfg: SemExpConfig | Mapping[str, Any] | None, sim_cfg: Mapping[str, Any],
                  goal_policy=None):
-        self.cfg = SemExpConfig.from_dict(cfg)
+        self.cfg = to_dataclass(SemExpConfig, cfg)
         self.cam = Camera.from_sim(sim_cfg)
         self.planner = LocalPlanner(self.cfg)
         if goal_policy is None:

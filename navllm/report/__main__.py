@@ -9,9 +9,10 @@ import logging
 import hydra
 from omegaconf import DictConfig
 
-from navllm.config import CONF_DIR
+from navllm.config import CONF_DIR, register_schemas
 
 log = logging.getLogger("navllm.report")
+register_schemas()  # before @hydra.main composes: conf/ YAML files name them in their defaults lists
 
 
 @hydra.main(config_path=str(CONF_DIR), config_name="config", version_base="1.3")

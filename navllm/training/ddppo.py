@@ -37,6 +37,7 @@ import torch.distributed as dist
 import torch.multiprocessing as mp
 import torch.nn as nn
 
+from navllm.config import to_dataclass
 from navllm.training.ppo import (
     POLICY_CHECKPOINT, EpisodeSampler, PPOConfig, PPOTrainer, RolloutCollector, linear_decay_lr,
 )
@@ -222,7 +223,7 @@ class PPOJob:
     build_args: dict
     threads_per_worker: int = 1
     progress: bool = False
-    config_cls: type = PPOConfig  # PPOConfig or a subclass (RLFtConfig) that parses `ppo`
+    config_cls: type = PPOConfig  # PPOConfig or a subclass (RLFtConfig) that types `ppo`
 
 
 def make_envs(sim_cfg: Mapping, n: int) -> list:
@@ -234,7 +235,7 @@ def make_envs(sim_cfg: Mapping, n: int) -> list:
 def ppo_worker(rank: int, world_size: int, job: PPOJob, dist_ctx: DistContext | None,
                log_metric: Callable | None) -> dict:
     """One DD-PPO worker: its envs, its episode shards, the shared update."""
-    cfg = job.config_cls.from_dict(job.ppo)
+    cfg = to_dataclass(job.config_cls, job.ppo)
     previous_threads = torch.get_num_threads()
     torch.set_num_threads(max(1, int(job.threads_per_worker)))
     torch.manual_seed(cfg.seed + rank)
@@ -258,7 +259,7 @@ def build_rl(job: PPOJob, rank: int):
     0's weights are broadcast anyway), one Adam param group."""
     from navllm.models.il_policy import ILPolicy
 
-    cfg = PPOConfig.from_dict(job.ppo)
+    cfg = to_dataclass(PPOConfig, job.ppo)
     torch.manual_seed(cfg.seed)
     policy = ILPolicy(job.build_args["policy"])
     policy.eval()
@@ -275,7 +276,7 @@ def train_rl(cfg, episodes: list, workdir: Path, log_metric: Callable | None = N
     (`workdir/rl_policy.safetensors`, ILPolicy format). Resumes from `workdir`."""
     from omegaconf import OmegaConf
 
-    ppo = PPOConfig.from_dict(cfg.training.ppo)
+    ppo = to_dataclass(PPOConfig, cfg.training.ppo)
     policy_cfg = OmegaConf.to_container(cfg.policy, resolve=True)
     job = PPOJob(ppo=ppo.to_dict(), sim_cfg=OmegaConf.to_container(cfg.sim, resolve=True),
                  episodes=list(episodes), workdir=str(workdir), build=build_rl,

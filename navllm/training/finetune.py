@@ -16,7 +16,7 @@ variant and sweep trial; only the targets depend on the mixing weight and collis
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Mapping, Sequence
 
@@ -25,6 +25,7 @@ import torch
 from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
+from navllm.config import to_dataclass
 from navllm.models.targets import check_mix_weight, mix_targets
 from navllm.training.checkpoints import load_training_state, save_training_state
 
@@ -32,7 +33,9 @@ log = logging.getLogger(__name__)
 
 
 @dataclass
-class FinetuneConfig:  # mirrors conf/training/finetune.yaml
+class FinetuneConfig:
+    """The schema of conf/training/finetune.yaml (cfg.training.finetune); defaults are its values."""
+
     episodes: int = 9600          # demonstrations whose steps form the training set
     iterations: int = 80_000      # the paper: 80k iterations ...
     batch_size: int = 6           # ... of 6 observation-action pairs
@@ -44,13 +47,16 @@ class FinetuneConfig:  # mirrors conf/training/finetune.yaml
     log_every: int = 50
     seed: int = 0
 
-    @classmethod
-    def from_dict(cls, d: Mapping) -> "FinetuneConfig":
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"unknown key(s) {unknown} in training.finetune; known: {sorted(known)}")
-        return cls(**dict(d))
+    def __post_init__(self) -> None:
+        for key in ("episodes", "iterations", "batch_size", "checkpoint_every", "log_every"):
+            if getattr(self, key) < 1:
+                raise ValueError(f"training.finetune.{key}={getattr(self, key)}: must be a positive integer; "
+                                 f"set training.finetune.{key}=1 or more")
+        if self.warmup < 0:
+            raise ValueError(f"training.finetune.warmup={self.warmup}: must be >= 0 (0: no warm-up)")
+        for key in ("lr", "max_grad_norm"):
+            if not getattr(self, key) > 0:
+                raise ValueError(f"training.finetune.{key}={getattr(self, key)}: must be > 0")
 
 
 # --- examples ------------------------------------------------------------------------
@@ -141,7 +147,7 @@ def finetune(model, examples: dict[str, torch.Tensor], ft_cfg: Mapping, model_cf
 
     Minibatch t is drawn from (seed, t) alone, so a resumed run matches an uninterrupted one.
     """
-    cfg = FinetuneConfig.from_dict(ft_cfg)
+    cfg = to_dataclass(FinetuneConfig, ft_cfg)
     workdir = Path(workdir)
     final = workdir / FINAL
     if final.exists():

@@ -35,18 +35,18 @@ import torch.nn.functional as F
 from safetensors.torch import load_file, save_file
 from tqdm.auto import tqdm
 
-from navllm.config import to_plain
+from navllm.config import to_dataclass, to_plain
 from navllm.models.il_policy import ILPolicy, PolicyConfig, read_metadata, save_policy
 
 
 @dataclass
 class ILTrainConfig:
-    """Mirrors conf/training/il.yaml (cfg.training.il)."""
+    """The schema of conf/training/il.yaml (cfg.training.il); defaults are its values."""
 
     updates: int = 20000                 # optimizer updates; each sees rollout_length x batch_episodes steps
     batch_episodes: int = 8              # episodes played in parallel (streams)
     rollout_length: int = 64             # truncated-BPTT window (PIRLNav: 64)
-    lr: float = 1e-3                     # AdamW learning rate, decayed linearly to 0
+    lr: float = 2.5e-3                   # AdamW learning rate, decayed linearly to 0 (PIRLNav: 1e-3)
     eps: float = 1e-5                    # AdamW epsilon
     weight_decay: float = 0.0            # PIRLNav: IL.BehaviorCloning.wd 0.0
     max_grad_norm: float = 0.2
@@ -60,26 +60,17 @@ class ILTrainConfig:
     # Keys that may change between an interrupted run and its resumption.
     RESUMABLE_CHANGES = ("checkpoint_every", "keep_checkpoints", "device")
 
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any] | "ILTrainConfig") -> "ILTrainConfig":
-        if isinstance(d, ILTrainConfig):
-            return d
-        d = to_plain(d)
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValueError(f"unknown key(s) {unknown} in training.il; known keys: {sorted(names)}")
-        c = cls(**d)
+    def __post_init__(self) -> None:
         for key in ("updates", "batch_episodes", "rollout_length", "checkpoint_every", "keep_checkpoints"):
-            if int(getattr(c, key)) < 1:
-                raise ValueError(f"training.il.{key} must be a positive integer, got {getattr(c, key)}")
-        if not c.lr > 0 or not c.eps > 0 or not c.max_grad_norm > 0:
-            raise ValueError(f"training.il lr, eps and max_grad_norm must be > 0, got lr={c.lr}, "
-                             f"eps={c.eps}, max_grad_norm={c.max_grad_norm}")
-        if c.inflection_coef is not None and not c.inflection_coef >= 1.0:
-            raise ValueError(f"training.il.inflection_coef must be >= 1 or null (from the data), "
-                             f"got {c.inflection_coef}")
-        return c
+            if getattr(self, key) < 1:
+                raise ValueError(f"training.il.{key}={getattr(self, key)}: must be a positive integer; "
+                                 f"set training.il.{key}=1 or more")
+        for key in ("lr", "eps", "max_grad_norm"):
+            if not getattr(self, key) > 0:
+                raise ValueError(f"training.il.{key}={getattr(self, key)}: must be > 0")
+        if self.inflection_coef is not None and not self.inflection_coef >= 1.0:
+            raise ValueError(f"training.il.inflection_coef={self.inflection_coef}: must be >= 1, or null "
+                             f"for 1 / the inflection rate of the demos")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -339,8 +330,8 @@ def train_il(episodes: Sequence[Mapping[str, np.ndarray]], cfg: Mapping[str, Any
     latest `checkpoint_*.safetensors` in `workdir`. `log_metric(name, value, step)` receives
     train/loss, train/accuracy, train/lr, train/grad_norm per update."""
     root = to_plain(cfg)
-    pcfg = PolicyConfig.from_dict(root["policy"])
-    tcfg = ILTrainConfig.from_dict(root["training"]["il"])
+    pcfg = to_dataclass(PolicyConfig, root["policy"])
+    tcfg = to_dataclass(ILTrainConfig, root["training"]["il"])
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     log = log_metric or (lambda name, value, step: None)

@@ -34,18 +34,21 @@ import torch.nn as nn
 from safetensors.torch import load_file, save_file
 from torch.distributions import Categorical
 
-from navllm.config import to_plain
 from navllm.training.rewards import ObjectNavReward, RewardConfig
 
 POLICY_KEYS = ("rgb", "depth", "semantic", "gps", "compass", "objectgoal")  # what ILPolicy may read
 
 
-# --- hyper-parameters (mirror conf/training/ppo.yaml, cfg.training.ppo) ---------------------
+# --- hyper-parameters (the schema of conf/training/ppo.yaml, cfg.training.ppo) -----------------
 
 
 @dataclass
 class PPOConfig:
-    updates: int = 10                  # PPO updates (each = one rollout per worker)
+    """Defaults are conf/training/ppo.yaml's values (habitat-baselines' DD-PPO ObjectNav settings)."""
+
+    KEY = "training.ppo"               # where it sits in the composed config (for error messages)
+
+    updates: int = 2000                # PPO updates (each = one rollout per worker)
     num_workers: int = 2               # DD-PPO processes (gloo on CPU); 1 = no torch.distributed
     envs_per_worker: int = 2           # environments each worker steps (in its own process)
     rollout_steps: int = 64            # T
@@ -69,31 +72,23 @@ class PPOConfig:
     seed: int = 0
     reward: RewardConfig = field(default_factory=RewardConfig)
 
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any] | "PPOConfig", where: str = "training.ppo") -> "PPOConfig":
-        if isinstance(d, cls):
-            return d
-        d = dict(to_plain(d))
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValueError(f"unknown key(s) {unknown} in {where}; known keys: {sorted(names)}")
-        d["reward"] = RewardConfig.from_dict(d.get("reward"), f"{where}.reward")
-        c = cls(**d)
+    def __post_init__(self) -> None:
+        where = self.KEY
         for key in ("updates", "num_workers", "envs_per_worker", "rollout_steps", "epochs",
                     "num_minibatches", "checkpoint_every", "log_every", "stats_window"):
-            if int(getattr(c, key)) < 1:
-                raise ValueError(f"{where}.{key} must be a positive integer, got {getattr(c, key)}")
-        if c.num_minibatches > max(c.envs_per_worker, c.rollout_steps):
-            raise ValueError(f"{where}.num_minibatches={c.num_minibatches} exceeds both envs_per_worker="
-                             f"{c.envs_per_worker} and rollout_steps={c.rollout_steps}; lower it")
+            if getattr(self, key) < 1:
+                raise ValueError(f"{where}.{key}={getattr(self, key)}: must be a positive integer; "
+                                 f"set {where}.{key}=1 or more")
+        if self.num_minibatches > max(self.envs_per_worker, self.rollout_steps):
+            raise ValueError(f"{where}.num_minibatches={self.num_minibatches} exceeds both envs_per_worker="
+                             f"{self.envs_per_worker} and rollout_steps={self.rollout_steps}; lower it")
         for key in ("clip", "lr", "eps", "max_grad_norm"):
-            if not getattr(c, key) > 0:
-                raise ValueError(f"{where}.{key} must be > 0, got {getattr(c, key)}")
-        if not (0 < c.gamma <= 1 and 0 <= c.gae_lambda <= 1):
-            raise ValueError(f"{where}: need 0 < gamma <= 1 and 0 <= gae_lambda <= 1, "
-                             f"got gamma={c.gamma}, gae_lambda={c.gae_lambda}")
-        return c
+            if not getattr(self, key) > 0:
+                raise ValueError(f"{where}.{key}={getattr(self, key)}: must be > 0")
+        if not 0 < self.gamma <= 1:
+            raise ValueError(f"{where}.gamma={self.gamma}: must be in (0, 1]")
+        if not 0 <= self.gae_lambda <= 1:
+            raise ValueError(f"{where}.gae_lambda={self.gae_lambda}: must be in [0, 1]")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -15,41 +15,35 @@ explored area of its own map (m^2) between two goal choices, times `explore_coef
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any, Mapping
+
+from navllm.config import to_dataclass
 
 KINDS = ("habitat", "success")
 
 
 @dataclass
 class RewardConfig:
+    """`reward` of conf/training/ppo.yaml (Habitat's, the defaults) and rl_ft.yaml (sparse success)."""
+
     kind: str = "habitat"          # habitat (success + shaping + slack) | success (sparse)
     success_reward: float = 2.5
     slack_reward: float = -0.01
     distance_coef: float = 1.0     # weight of the DistanceToGoal reduction (habitat only)
 
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any] | "RewardConfig | None", where: str = "reward") -> "RewardConfig":
-        if isinstance(d, RewardConfig):
-            return d
-        d = dict(d or {})
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValueError(f"unknown key(s) {unknown} in {where}; known keys: {sorted(names)}")
-        c = cls(**d)
-        if c.kind not in KINDS:
-            raise ValueError(f"{where}.kind={c.kind!r}: expected one of {KINDS}")
-        return c
+    def __post_init__(self) -> None:
+        if self.kind not in KINDS:
+            raise ValueError(f"reward.kind={self.kind!r} (training.ppo.reward / training.rl_ft.reward): "
+                             f"expected one of {KINDS}")
 
 
 class ObjectNavReward:
     """Stateful per-env reward: remembers the previous DistanceToGoal of every env."""
 
     def __init__(self, cfg: RewardConfig | Mapping[str, Any] | None = None, num_envs: int = 1):
-        self.cfg = RewardConfig.from_dict(cfg)
+        self.cfg = to_dataclass(RewardConfig, cfg)
         self.prev_distance = [math.nan] * num_envs
 
     def reset(self, env: int, info: Mapping[str, Any]) -> None:

@@ -22,13 +22,13 @@ import math
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Callable
 
 import torch
 import torch.nn as nn
 
 from navllm.training.ddppo import PPOJob, launch, ppo_worker
-from navllm.config import to_plain
+from navllm.config import to_dataclass
 from navllm.training.ppo import POLICY_CHECKPOINT, PPOConfig
 from navllm.training.rewards import RewardConfig
 
@@ -41,35 +41,34 @@ CRITIC_MODULES = ("critic",)
 
 @dataclass
 class RLFtConfig(PPOConfig):
-    """Mirrors conf/training/rl_ft.yaml (cfg.training.rl_ft): PPOConfig plus the schedules."""
+    """PPOConfig plus the actor/critic schedules; defaults are conf/training/rl_ft.yaml's values
+    (ppo.yaml's, with the differences rl_ft.yaml states). `lr`, PPO's single rate, is unused:
+    `learning_rates` sets the param groups' rates."""
+
+    KEY = "training.rl_ft"
 
     num_workers: int = 1
-    critic_lr: float = 2.5e-4
-    actor_lr: float = 1.5e-5
-    critic_warmup_updates: int = 0     # critic lr ramps 0 -> critic_lr over these updates
-    actor_frozen_updates: int = 50     # critic-only phase (PIRLNav: 50 updates)
-    actor_warmup_updates: int = 50     # then actor lr ramps 0 -> actor_lr over these updates
     update_obs_norm: bool = False      # the visual encoder (and its statistics) stay frozen
     reward: RewardConfig = field(default_factory=lambda: RewardConfig(kind="success", slack_reward=0.0,
                                                                        distance_coef=0.0))
+    critic_lr: float = 2.5e-4
+    critic_warmup_updates: int = 0     # critic lr ramps 0 -> critic_lr over these updates
+    actor_lr: float = 1.5e-5
+    actor_frozen_updates: int = 50     # critic-only phase (PIRLNav: 50 updates)
+    actor_warmup_updates: int = 50     # then actor lr ramps 0 -> actor_lr over these updates
 
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any] | "RLFtConfig", where: str = "training.rl_ft") -> "RLFtConfig":
-        if isinstance(d, cls):
-            return d
-        d = dict(to_plain(d))
-        if "reward" not in d:
-            d["reward"] = dataclasses.asdict(cls().reward)
-        c = super().from_dict(d, where)
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        where = self.KEY
         for key in ("critic_lr", "actor_lr"):
-            if not getattr(c, key) > 0:
-                raise ValueError(f"{where}.{key} must be > 0, got {getattr(c, key)}")
+            if not getattr(self, key) > 0:
+                raise ValueError(f"{where}.{key}={getattr(self, key)}: must be > 0")
         for key in ("critic_warmup_updates", "actor_frozen_updates", "actor_warmup_updates"):
-            if int(getattr(c, key)) < 0:
-                raise ValueError(f"{where}.{key} must be >= 0, got {getattr(c, key)}")
-        if c.update_obs_norm:
-            raise ValueError(f"{where}.update_obs_norm must be false: RL_Ft freezes the visual encoder")
-        return c
+            if getattr(self, key) < 0:
+                raise ValueError(f"{where}.{key}={getattr(self, key)}: must be >= 0")
+        if self.update_obs_norm:
+            raise ValueError(f"{where}.update_obs_norm=true: RL_Ft freezes the visual encoder and its "
+                             f"input statistics; set {where}.update_obs_norm=false")
 
 
 def _ramp(update: int, start: int, length: int) -> float:
@@ -113,7 +112,7 @@ def prepare_policy(policy: nn.Module, seed: int) -> list[dict]:
 def build_rl_ft(job: PPOJob, rank: int):
     from navllm.models.il_policy import load_policy
 
-    cfg = RLFtConfig.from_dict(job.ppo)
+    cfg = to_dataclass(RLFtConfig, job.ppo)
     policy = load_policy(job.build_args["il_checkpoint"])
     groups = prepare_policy(policy, cfg.seed)
     policy.eval()
@@ -126,7 +125,7 @@ def train_rl_ft(cfg, il_checkpoint: Path, episodes: list, workdir: Path,
     """Fine-tune the IL checkpoint; returns `workdir/rl_ft_policy.safetensors` (ILPolicy format)."""
     from omegaconf import OmegaConf
 
-    ft = RLFtConfig.from_dict(cfg.training.rl_ft)
+    ft = to_dataclass(RLFtConfig, cfg.training.rl_ft)
     job = PPOJob(ppo=dataclasses.asdict(ft), sim_cfg=OmegaConf.to_container(cfg.sim, resolve=True),
                  episodes=list(episodes), workdir=str(workdir), build=build_rl_ft,
                  build_args={"il_checkpoint": str(il_checkpoint)},

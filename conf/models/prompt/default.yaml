@@ -1,3 +1,4 @@
+# @package prompt
 # The text prompt (navllm/models/prompt.py). Each paraphrase is a sentence with {goal} and
 # {inputs}; {inputs} lists the soft-token / text blocks the variant has, each introduced by
 # that paraphrase's own noun:

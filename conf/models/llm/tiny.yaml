@@ -1,3 +1,4 @@
+# @package llm
 # The embedded default LLM: a small Llama-architecture model + byte-level BPE tokenizer that
 # the project builds itself (navllm.models.llm.build_tiny_llm), saved with save_pretrained and
 # loaded back with AutoModelForCausalLM / AutoTokenizer.from_pretrained like any checkpoint.

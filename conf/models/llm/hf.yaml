@@ -1,6 +1,7 @@
+# @package llm
 # Any local causal-LM checkpoint (a directory written by save_pretrained: config.json,
 # weights, tokenizer files), loaded with AutoModelForCausalLM / AutoTokenizer.from_pretrained.
-# The paper profile points it at LLaMA-13B: llm=hf llm.path=/models/llama-13b
+# The paper profile points it at LLaMA-13B: models/llm=hf llm.path=/models/llama-13b
 name: hf
 path: null                 # required: llm.path=DIR (a missing path is an error naming llm.path)
 trainable: projections     # projections (the paper: LLM frozen) | lora | all

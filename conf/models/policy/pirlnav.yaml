@@ -1,6 +1,11 @@
-# PIRLNav's IL policy (navllm/models/il_policy.py: PolicyConfig mirrors these keys).
+# @package policy
+# PIRLNav's IL policy (navllm/models/il_policy.py; PolicyConfig there is the schema).
 # Defaults are the paper's (ResNet-50 with base planes 32 and 16 GroupNorm groups, visual
 # features 512, 32-d embeddings, 2-layer GRU 2048); conf/profile/*.yaml shrink it.
+defaults:
+  - policy_schema
+  - _self_
+
 name: pirlnav
 image_size: ${sim.image_size}   # [H, W] of the rgb frames the policy sees
 n_actions: 6

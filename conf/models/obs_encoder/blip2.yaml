@@ -1,5 +1,6 @@
+# @package obs_encoder
 # A real BLIP-2's ViT + query tokens + Q-Former (the paper), from a local checkpoint:
-# obs_encoder=blip2 obs_encoder.path=/models/blip2-opt-2.7b  (loaded with
+# models/obs_encoder=blip2 obs_encoder.path=/models/blip2-opt-2.7b  (loaded with
 # Blip2Model.from_pretrained; its language model is dropped). Frozen during fine-tuning.
 name: blip2
 path: null                 # required: obs_encoder.path=DIR

@@ -1,3 +1,4 @@
+# @package obs_encoder
 # The embedded default observation encoder: a small ViT (Blip2VisionModel) + Q-Former
 # (Blip2QFormerModel, 32 queries) pretrained on simulator frames by the obs_encoder stage
 # (navllm.models.obs_encoder.pretrain_obs_encoder), supervised by the semantic image (which

@@ -1,4 +1,5 @@
-# NavLLM (navllm/models/navllm_model.py). Variants override history / output /
+# @package model
+# NavLLM (navllm/models/navllm_model.py), at cfg.model. Variants override history / output /
 # collision_check; the trainer reads mix_weight and collision_check for the targets.
 name: navllm
 history: collector         # collector (IL policy GRU features) | consecutive_obs | none (no_ft)

@@ -1,0 +1,26 @@
+# @package semexp
+# SemExp, the modular baseline (navllm/models/semexp.py; SemExpConfig there is the schema).
+# Perception: the simulator's ground-truth semantic image stands in for SemExp's Mask R-CNN
+# (one map channel per goal category), so the baseline's failures are exploration and
+# planning failures, not recognition ones. Nothing trains: the goal policy and the planner
+# are deterministic.
+defaults:
+  - semexp_schema
+  - _self_
+
+goal_policy: frontier       # frontier (learned, SemExp's PPO goal policy, is not implemented yet)
+frontier: nearest           # frontier option: nearest (geodesic) | largest cluster
+goal_interval: 25           # steps between long-term goal choices (SemExp: 25)
+map_cell_size: 0.05         # m (SemExp: 5 cm)
+map_size_m: 40.0            # square map centred on the episode start (twice the largest home extent)
+obstacle_min_height: 0.15   # m: lower depth points are floor
+obstacle_max_height: 1.5    # m: higher points (ceiling) are ignored
+explore_range_m: 3.0        # free-space rays are trusted up to this range
+inflate_m: 0.0              # obstacle inflation beyond sim.agent_radius
+stop_distance: 0.8          # m from the goal's map cells (around obstacles) to call stop; < sim.view_point_radius
+turn_threshold_deg: 15.0    # turn if the waypoint is off by more, else move forward
+lookahead_m: 0.5            # waypoint distance along the planned path
+min_frontier_cells: 4
+frontier_reached_m: 0.5
+initial_spin: true          # a 360 deg look-around at the start of each episode
+plan_margin_m: 1.0          # planning window = known part of the map + this margin
