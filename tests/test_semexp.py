@@ -173,5 +173,7 @@ def test_config_errors_name_the_key():
         to_dataclass(SemExpConfig, {"goal_policy": "random"})
     with pytest.raises(ConfigKeyError, match="map_cel_size"):
         to_dataclass(SemExpConfig, {"map_cel_size": 0.1})
+    with pytest.raises(ValueError, match="semexp.inflations"):
+        SemExpConfig(inflations=[])
     with pytest.raises(KeyError, match="hfov_deg"):
         Camera.from_sim({k: v for k, v in SIM.items() if k != "hfov_deg"})

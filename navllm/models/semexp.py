@@ -46,6 +46,14 @@ FRONTIER_MODES = ("nearest", "largest")
 
 
 @dataclass
+class Inflation:
+    """One obstacle inflation the planner and the frontier choice try (see `inflations`)."""
+
+    scale: float = 1.0        # of the inflation radius (sim.agent_radius + inflate_m)
+    collisions: bool = True   # also block the cells marked by forward steps that did not move
+
+
+@dataclass
 class SemExpConfig:
     """Defaults are conf/models/semexp/default.yaml's values."""
 
@@ -58,6 +66,9 @@ class SemExpConfig:
     obstacle_max_height: float = 1.5    # m: higher points (ceiling) are ignored
     explore_range_m: float = 3.0        # free-space rays are trusted up to this range
     inflate_m: float = 0.0              # obstacle inflation beyond the agent radius
+    # Inflations tried in turn when no goal cell is reachable: map noise or a collision mark can
+    # close a doorway at full inflation (SemExp does the same).
+    inflations: list[Inflation] = field(default_factory=lambda: [Inflation(1.0, True), Inflation(0.6, True)])
     stop_distance: float = 0.8          # m to the nearest goal cell to call stop (< view_point_radius)
     turn_threshold_deg: float = 15.0    # turn if the waypoint is off by more, else forward
     lookahead_m: float = 0.5            # waypoint distance along the planned path
@@ -79,6 +90,8 @@ class SemExpConfig:
         for key in ("map_cell_size", "map_size_m"):
             if not getattr(self, key) > 0:
                 raise ValueError(f"semexp.{key}={getattr(self, key)}: must be > 0")
+        if not self.inflations:
+            raise ValueError("semexp.inflations=[]: list at least one, e.g. [{scale: 1.0, collisions: true}]")
 
 
 @dataclass
@@ -327,11 +340,6 @@ def steer(pose, waypoint_xy: np.ndarray, turn_threshold_deg: float) -> int:
     return TURN_LEFT if err > 0 else TURN_RIGHT
 
 
-# Map inflations tried in turn when the goal is unreachable: (radius scale, use collision map).
-# Map noise or a collision mark can close a doorway at full inflation (SemExp does the same).
-INFLATIONS = ((1.0, True), (0.6, True))
-
-
 class LocalPlanner:
     """Deterministic: Dijkstra to the goal cells on the inflated map, then steer to a waypoint."""
 
@@ -342,8 +350,8 @@ class LocalPlanner:
         """(action, distance field over the window) towards `goal_cells` (K, 2) [iy, ix] of the
         full map; action None when no goal cell is reachable, even with a thinner inflation."""
         field_ = None
-        for scale, collisions in INFLATIONS:
-            action, field_ = self._plan(m, pose, goal_cells, scale, collisions)
+        for inflation in self.cfg.inflations:
+            action, field_ = self._plan(m, pose, goal_cells, inflation.scale, inflation.collisions)
             if action is not None:
                 return action, field_
         return None, field_
@@ -410,8 +418,8 @@ class FrontierGoalPolicy:
 
     def choose(self, m: SemanticMap, pose, avoid: list[np.ndarray] = ()) -> np.ndarray:
         """Goal cells (K, 2) [iy, ix] of the chosen frontier cluster; empty if none is reachable."""
-        for scale, collisions in INFLATIONS:
-            cells = self._choose(m, pose, avoid, scale, collisions)
+        for inflation in self.cfg.inflations:
+            cells = self._choose(m, pose, avoid, inflation.scale, inflation.collisions)
             if len(cells):
                 return cells
         return cells

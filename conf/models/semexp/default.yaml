@@ -17,6 +17,9 @@ obstacle_min_height: 0.15   # m: lower depth points are floor
 obstacle_max_height: 1.5    # m: higher points (ceiling) are ignored
 explore_range_m: 3.0        # free-space rays are trusted up to this range
 inflate_m: 0.0              # obstacle inflation beyond sim.agent_radius
+inflations:                 # tried in turn when no goal is reachable: map noise or a collision mark
+  - {scale: 1.0, collisions: true}   # can close a doorway at full inflation (SemExp does the same);
+  - {scale: 0.6, collisions: true}   # scale: of the inflation radius, collisions: block collision marks
 stop_distance: 0.8          # m from the goal's map cells (around obstacles) to call stop; < sim.view_point_radius
 turn_threshold_deg: 15.0    # turn if the waypoint is off by more, else move forward
 lookahead_m: 0.5            # waypoint distance along the planned path
