@@ -2,6 +2,7 @@
 import numpy as np
 import pytest
 import torch
+from omegaconf.errors import ConfigKeyError
 from safetensors.torch import load_file
 
 from navllm.models.il_policy import load_policy
@@ -165,7 +166,9 @@ def test_bad_inputs_are_explained(tmp_path):
         train_il([], config(), tmp_path)
     with pytest.raises(ValueError, match="policy.image_size"):
         train_il(synthetic_episodes(n=2, size=8), config(), tmp_path)
-    with pytest.raises(ValueError, match="unknown key"):
+    with pytest.raises(ConfigKeyError, match="iterations"):
         bad = config()
         bad["training"]["il"]["iterations"] = 3
         train_il(episodes, bad, tmp_path)
+    with pytest.raises(ValueError, match=r"training.il.updates=0: must be a positive integer"):
+        train_il(episodes, config(updates=0), tmp_path)
