@@ -38,6 +38,10 @@ from omegaconf import MISSING, DictConfig, OmegaConf
 CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
 VARIANT_DIR = CONF_DIR / "variant"
 PROFILES = ("tiny", "small", "paper")
+# The model components' keys and the groups under conf/models/ that fill them: `models/llm=hf`
+# picks conf/models/llm/hf.yaml for cfg.llm.
+MODEL_GROUPS = {"policy": "models/policy", "model": "models/navllm", "llm": "models/llm",
+                "obs_encoder": "models/obs_encoder", "prompt": "models/prompt", "semexp": "models/semexp"}
 
 T = TypeVar("T")
 
@@ -128,6 +132,16 @@ def to_dataclass(schema: type[T], config: Any) -> T:
         return config
     node = OmegaConf.merge(OmegaConf.structured(schema), to_plain(config) or {})
     return OmegaConf.to_object(node)
+
+
+def check_model_groups(cfg: DictConfig) -> None:
+    """`llm=hf`, the override of the days before conf/models/, is no longer a group choice: Hydra
+    sets the key itself, replacing the whole cfg.llm by the string "hf". Refuse it, naming the fix."""
+    for key, group in MODEL_GROUPS.items():
+        value = cfg.get(key)
+        if value is not None and not OmegaConf.is_dict(value):
+            raise SystemExit(f"{key}={value} replaced the whole cfg.{key} by {value!r}: choose its file with "
+                             f"{group}={value} (conf/{group}/{value}.yaml)")
 
 
 def typed_configs(cfg: DictConfig) -> dict[str, Any]:

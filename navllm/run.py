@@ -11,7 +11,7 @@ import logging
 import hydra
 from omegaconf import DictConfig
 
-from navllm.config import CONF_DIR, available_variants, register_schemas, typed_configs
+from navllm.config import CONF_DIR, available_variants, check_model_groups, register_schemas, typed_configs
 
 log = logging.getLogger("navllm")
 register_schemas()  # before @hydra.main composes: conf/ YAML files name them in their defaults lists
@@ -29,6 +29,7 @@ def run(cfg: DictConfig) -> dict[str, float]:
     pipelines = pipeline.all_pipelines()
     if kind not in pipelines:
         raise SystemExit(f"variant.kind={kind!r} has no pipeline; known kinds: {', '.join(sorted(pipelines))}")
+    check_model_groups(cfg)
     typed_configs(cfg)  # a value out of range fails here, naming its key, before any stage runs
     metrics = pipelines[kind](cfg)
     log.info(

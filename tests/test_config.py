@@ -69,6 +69,13 @@ def test_values_out_of_range_name_the_key_and_value(override, message):
         typed_configs(cfg)
 
 
+def test_the_old_group_spelling_names_the_new_one():
+    from navllm.run import run
+
+    with pytest.raises(SystemExit, match="models/llm=hf"):
+        run(load_config(["+variant=il", "profile=tiny", "llm=hf"]))
+
+
 def test_rl_ft_extends_ppo():
     """rl_ft.yaml states only what differs from ppo.yaml; the rest is ppo.yaml's."""
     cfg = load_config(["~profile"]).training
