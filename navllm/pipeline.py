@@ -52,7 +52,7 @@ def run_rl_ft(cfg: DictConfig) -> dict:
 def run_semexp(cfg: DictConfig) -> dict:
     ctx = setup_run(cfg)
     world = world_stage(ctx)
-    agent_config = {"kind": "semexp", "agent": to_plain(cfg.training.semexp.agent)}
+    agent_config = {"kind": "semexp", "agent": to_plain(cfg.semexp)}
     return eval_metrics(eval_stage(ctx, world, None, semexp_agent_factory(cfg), agent_config))
 
 

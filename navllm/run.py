@@ -11,10 +11,11 @@ import logging
 import hydra
 from omegaconf import DictConfig
 
-from navllm.config import CONF_DIR
+from navllm.config import CONF_DIR, register_schemas
 from navllm.validate import check_config, exit_on_config_error
 
 log = logging.getLogger("navllm")
+register_schemas()  # before @hydra.main composes: conf/ YAML files name them in their defaults lists
 
 
 def run(cfg: DictConfig) -> dict[str, float]:

@@ -181,7 +181,7 @@ def llm_stage(ctx: RunContext) -> StageOutput | None:
     if llm_cfg.get("path") is not None:
         return None
     if llm_cfg.name != "tiny":
-        raise SystemExit(f"llm={llm_cfg.name} needs llm.path=DIR (a local save_pretrained checkpoint)")
+        raise SystemExit(f"models/llm={llm_cfg.name} needs llm.path=DIR (a local save_pretrained checkpoint)")
     build_cfg = {k: v for k, v in to_plain(llm_cfg).items() if k not in BUILD_ONLY_LLM_KEYS}
 
     def compute(workdir: Path) -> dict:
@@ -213,7 +213,7 @@ def obs_encoder_stage(ctx: RunContext, world: StageOutput, demos: StageOutput) -
 
     cfg = ctx.cfg
     if cfg.obs_encoder.name != "sim_pretrained" or cfg.obs_encoder.get("path") is not None:
-        return None  # a real BLIP-2 (obs_encoder=blip2 obs_encoder.path=DIR) or a given checkpoint
+        return None  # a real BLIP-2 (models/obs_encoder=blip2 obs_encoder.path=DIR) or a given checkpoint
 
     def compute(workdir: Path) -> dict:
         subset = demo_subset(demos, cfg.obs_encoder.pretrain.episodes)
@@ -420,7 +420,7 @@ def navllm_agent_factory(cfg: DictConfig, llm, obs_enc, il, finetuned: StageOutp
 
 
 def semexp_agent_factory(cfg: DictConfig) -> Callable:
-    agent_cfg = OmegaConf.to_container(cfg.training.semexp.agent, resolve=True)
+    agent_cfg = OmegaConf.to_container(cfg.semexp, resolve=True)
     sim_cfg = OmegaConf.to_container(cfg.sim, resolve=True)
 
     def make():

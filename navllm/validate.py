@@ -22,11 +22,15 @@ from omegaconf import DictConfig, OmegaConf
 
 
 class ConfigError(ValueError):
-    """A config value that cannot work: `key=value: problem. Fix: ...` on one line."""
+    """A config value that cannot work, as one line that names the key, the value and the fix."""
 
-    def __init__(self, key: str, value: Any, problem: str, fix: str):
-        self.key, self.value, self.problem, self.fix = key, value, problem, fix
-        super().__init__(f"{key}={value!r}: {problem}. Fix: {fix}")
+    def __init__(self, key: str, message: str):
+        self.key = key
+        super().__init__(message)
+
+
+def bad_value(key: str, value: Any, problem: str, fix: str) -> ConfigError:
+    return ConfigError(key, f"{key}={value!r}: {problem}. Fix: {fix}")
 
 
 def check_config(cfg: DictConfig) -> None:
@@ -34,7 +38,7 @@ def check_config(cfg: DictConfig) -> None:
     if cfg.get("variant") is None:
         from navllm.config import available_variants
 
-        raise ConfigError("variant", None, "no variant chosen",
+        raise bad_value("variant", None, "no variant chosen",
                           f"add +variant=NAME with NAME one of {', '.join(available_variants())}")
     check_schemas(cfg)
     check_mix_weight(cfg)
@@ -44,17 +48,20 @@ def check_config(cfg: DictConfig) -> None:
     check_devices(cfg)
     for key in ("threads", "workers"):
         if int(cfg[key]) < (1 if key == "threads" else 0):
-            raise ConfigError(key, cfg[key], "must be >= 1" if key == "threads" else "must be >= 0",
+            raise bad_value(key, cfg[key], "must be >= 1" if key == "threads" else "must be >= 0",
                               f"set {key}=1")
 
 
 def check_schemas(cfg: DictConfig) -> None:
-    """Build every structured component config, so that its `__post_init__` range checks run."""
+    """Build every structured component config, so that its `__post_init__` range checks run
+    (their messages name the key, the value and the fix)."""
+    from navllm.config import check_model_groups, typed_configs
+
     try:
-        from navllm.config import build_schemas
-    except ImportError:  # TEMPORARY until the structured configs land (same session)
-        return
-    build_schemas(cfg)
+        check_model_groups(cfg)
+        typed_configs(cfg)
+    except ValueError as error:
+        raise ConfigError(str(error).split("=", 1)[0], str(error)) from None
 
 
 def check_mix_weight(cfg: DictConfig) -> None:
@@ -63,7 +70,7 @@ def check_mix_weight(cfg: DictConfig) -> None:
     try:
         check(cfg.model.mix_weight)
     except ValueError as error:
-        raise ConfigError("model.mix_weight", cfg.model.mix_weight, "not a weight in [0, 1]",
+        raise bad_value("model.mix_weight", cfg.model.mix_weight, "not a weight in [0, 1]",
                           str(error).split("; ", 1)[-1]) from None
 
 
@@ -71,19 +78,19 @@ def check_eval(cfg: DictConfig) -> None:
     split = str(cfg.eval.split)
     splits = cfg.sim.splits
     if split not in splits:
-        raise ConfigError("eval.split", split, f"no such split (sim.splits has {', '.join(splits)})",
+        raise bad_value("eval.split", split, f"no such split (sim.splits has {', '.join(splits)})",
                           f"set eval.split to one of {', '.join(splits)}")
     available = int(splits[split].episodes)
     episodes = cfg.eval.episodes
     if not isinstance(episodes, int) or isinstance(episodes, bool) or not 1 <= episodes <= available:
-        raise ConfigError("eval.episodes", episodes,
+        raise bad_value("eval.episodes", episodes,
                           f"must be a whole number from 1 to the {available} episodes split {split!r} holds",
                           f"set eval.episodes between 1 and {available}, or raise "
                           f"sim.splits.{split}.episodes")
     for key, low in (("num_envs", 1), ("block_size", 1), ("max_steps", 1)):
         value = cfg.eval[key]
         if not isinstance(value, int) or value < low:
-            raise ConfigError(f"eval.{key}", value, f"must be an integer >= {low}", f"set eval.{key}={low} or more")
+            raise bad_value(f"eval.{key}", value, f"must be an integer >= {low}", f"set eval.{key}={low} or more")
 
 
 def check_checkpoint_path(cfg: DictConfig, group: str, what: str) -> None:
@@ -93,20 +100,20 @@ def check_checkpoint_path(cfg: DictConfig, group: str, what: str) -> None:
     path = node.get("path") if node is not None else None
     if path is None:
         if node is not None and node.name in ("hf", "blip2"):
-            raise ConfigError(f"{group}.path", None, f"{group}={node.name} loads {what}",
+            raise bad_value(f"{group}.path", None, f"{group}={node.name} loads {what}",
                               f"set {group}.path=DIR")
         return
     directory = Path(str(path)).expanduser()
     if not directory.is_dir():
-        raise ConfigError(f"{group}.path", str(path), "no such directory", f"point {group}.path at {what}")
+        raise bad_value(f"{group}.path", str(path), "no such directory", f"point {group}.path at {what}")
     if group == "obs_encoder" and node.name == "sim_pretrained":
         return  # an obs_encoder stage's own output directory (navllm's format, safetensors)
     if not (directory / "config.json").is_file():
-        raise ConfigError(f"{group}.path", str(path), "not a transformers checkpoint (no config.json)",
+        raise bad_value(f"{group}.path", str(path), "not a transformers checkpoint (no config.json)",
                           f"point {group}.path at {what}")
     if not any(directory.glob("*.safetensors")):
         found = sorted(p.name for p in directory.glob("*.bin"))
-        raise ConfigError(f"{group}.path", str(path),
+        raise bad_value(f"{group}.path", str(path),
                           "holds no *.safetensors weights" + (f" (only {', '.join(found[:3])})" if found else ""),
                           "navllm loads safetensors only, never pickled weights: convert the checkpoint "
                           "(load it once yourself and save_pretrained(DIR, safe_serialization=True))")
@@ -135,15 +142,15 @@ def check_devices(cfg: DictConfig) -> None:
         if device in ("auto", "cpu"):
             continue
         if device != "cuda" and not (device.startswith("cuda:") and device[5:].isdigit()):
-            raise ConfigError(key, device, "not a device", f"set {key} to auto, cpu, cuda or cuda:N")
+            raise bad_value(key, device, "not a device", f"set {key} to auto, cpu, cuda or cuda:N")
         import torch  # only when a GPU is asked for: torch takes seconds to import
 
         if not torch.cuda.is_available():
-            raise ConfigError(key, device, "this machine has no CUDA device",
+            raise bad_value(key, device, "this machine has no CUDA device",
                               f"set {key}=auto (CUDA when present, else the CPU) or {key}=cpu")
         index = int(device[5:]) if ":" in device else 0
         if index >= torch.cuda.device_count():
-            raise ConfigError(key, device, f"this machine has {torch.cuda.device_count()} CUDA device(s)",
+            raise bad_value(key, device, f"this machine has {torch.cuda.device_count()} CUDA device(s)",
                               f"set {key}=cuda:0 .. cuda:{torch.cuda.device_count() - 1}")
 
 

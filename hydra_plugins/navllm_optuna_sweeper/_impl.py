@@ -219,9 +219,10 @@ class OptunaSweeperImpl(Sweeper):
                 try:
                     check_config(job)
                 except ConfigError as error:
-                    raise ConfigError(f"hydra.sweeper.params.{dim.name}", dim.describe(),
-                                      f"at {value!r} a trial's config fails ({error.problem})",
-                                      f"keep the range inside what {error.key} accepts") from None
+                    key = f"hydra.sweeper.params.{dim.name}"
+                    raise ConfigError(key, f"{key}={dim.describe()}: a trial at {dim.name}={value!r} "
+                                           f"could not run ({error}). Fix: keep the range inside what "
+                                           f"{error.key} accepts") from None
 
     # --- study ----------------------------------------------------------------------
 

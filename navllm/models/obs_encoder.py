@@ -4,7 +4,7 @@ into 32 query features (B, 32, Dq). It is frozen during fine-tuning (paper Sec. 
 Two sources (`obs_encoder.name`):
 
 - `sim_pretrained` (embedded default): transformers' Blip2VisionModel + Blip2QFormerModel at
-  small sizes (conf/obs_encoder/sim_pretrained.yaml), pretrained by `pretrain_obs_encoder` on
+  small sizes (conf/models/obs_encoder/sim_pretrained.yaml), pretrained by `pretrain_obs_encoder` on
   simulator frames with what the simulator knows: which categories are in view (from the
   semantic image), where (a coarse grid x grid map of category presence) and how far (the
   mean depth of each grid cell). The pretraining heads read the flattened 32 query outputs,
@@ -126,7 +126,7 @@ def load_blip2(path) -> ObsEncoder:
         raise FileNotFoundError(
             f"obs_encoder.path={str(path) if path else None!r} is not a BLIP-2 checkpoint directory "
             "(no config.json). Set obs_encoder.path=DIR to a local BLIP-2 model saved with save_pretrained "
-            "(e.g. Salesforce/blip2-opt-2.7b), or use obs_encoder=sim_pretrained.")
+            "(e.g. Salesforce/blip2-opt-2.7b), or use models/obs_encoder=sim_pretrained.")
     model = Blip2Model.from_pretrained(path, dtype=torch.float32)
     mean, std = CLIP_MEAN, CLIP_STD
     pre = path / "preprocessor_config.json"
@@ -174,7 +174,7 @@ def build_obs_encoder(cfg, checkpoint=None) -> ObsEncoder:
         raise ValueError(f"unknown obs_encoder.name {name!r}; expected sim_pretrained or blip2")
     checkpoint = checkpoint or _get(cfg, "path")
     if checkpoint is None:
-        raise ValueError("obs_encoder=sim_pretrained needs its pretrained checkpoint: run the obs_encoder "
+        raise ValueError("models/obs_encoder=sim_pretrained needs its pretrained checkpoint: run the obs_encoder "
                          "stage (pretrain_obs_encoder) and pass its directory, or set obs_encoder.path")
     return load_obs_encoder(checkpoint).freeze()
 

@@ -25,7 +25,6 @@ baseline's perception is perfect and its failures are exploration and planning f
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any, Mapping
@@ -33,6 +32,7 @@ from typing import Any, Mapping
 import numpy as np
 from scipy import ndimage
 
+from navllm.config import to_dataclass, to_plain
 from navllm.sim.actions import MOVE_FORWARD, NUM_ACTIONS, STOP, TURN_LEFT, TURN_RIGHT
 from navllm.sim.categories import NUM_CATEGORIES
 from navllm.sim.grid import descend, distance_field, wrap_angle
@@ -41,11 +41,21 @@ GOAL_POLICIES = ("frontier",)  # "learned" (PPO on exploration reward) is not im
 FRONTIER_MODES = ("nearest", "largest")
 
 
-# --- configuration (mirrors conf/training/semexp.yaml's `agent` section) ---------------------
+# --- configuration (the schema of conf/models/semexp/default.yaml, cfg.semexp) ---------------
+
+
+@dataclass
+class Inflation:
+    """One obstacle inflation the planner and the frontier choice try (see `inflations`)."""
+
+    scale: float = 1.0        # of the inflation radius (sim.agent_radius + inflate_m)
+    collisions: bool = True   # also block the cells marked by forward steps that did not move
 
 
 @dataclass
 class SemExpConfig:
+    """Defaults are conf/models/semexp/default.yaml's values."""
+
     goal_policy: str = "frontier"       # frontier (learned: PPO on exploration reward, not implemented yet)
     frontier: str = "nearest"           # nearest (geodesic) | largest cluster
     goal_interval: int = 25             # steps between long-term goal choices (SemExp: 25)
@@ -55,6 +65,9 @@ class SemExpConfig:
     obstacle_max_height: float = 1.5    # m: higher points (ceiling) are ignored
     explore_range_m: float = 3.0        # free-space rays are trusted up to this range
     inflate_m: float = 0.0              # obstacle inflation beyond the agent radius
+    # Inflations tried in turn when no goal cell is reachable: map noise or a collision mark can
+    # close a doorway at full inflation (SemExp does the same).
+    inflations: list[Inflation] = field(default_factory=lambda: [Inflation(1.0, True), Inflation(0.6, True)])
     stop_distance: float = 0.8          # m to the nearest goal cell to call stop (< view_point_radius)
     turn_threshold_deg: float = 15.0    # turn if the waypoint is off by more, else forward
     lookahead_m: float = 0.5            # waypoint distance along the planned path
@@ -63,37 +76,21 @@ class SemExpConfig:
     initial_spin: bool = True           # look around (360 deg) at the start of an episode
     plan_margin_m: float = 1.0          # planning window = known map bbox + this margin
 
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any] | "SemExpConfig | None", where: str = "training.semexp.agent"):
-        if isinstance(d, cls):
-            return d
-        d = dict(_plain(d) or {})
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValueError(f"unknown key(s) {unknown} in {where}; known keys: {sorted(names)}")
-        c = cls(**d)
-        if c.goal_policy == "learned":
-            raise ValueError(f"{where}.goal_policy=learned: the PPO-trained long-term-goal policy is not "
-                             f"implemented yet; use goal_policy=frontier (with frontier=nearest|largest)")
-        if c.goal_policy not in GOAL_POLICIES:
-            raise ValueError(f"{where}.goal_policy={c.goal_policy!r}: expected one of {GOAL_POLICIES}")
-        if c.frontier not in FRONTIER_MODES:
-            raise ValueError(f"{where}.frontier={c.frontier!r}: expected one of {FRONTIER_MODES}")
-        if c.goal_interval < 1 or c.map_cell_size <= 0 or c.map_size_m <= 0:
-            raise ValueError(f"{where}: goal_interval >= 1, map_cell_size > 0 and map_size_m > 0 are required")
-        return c
-
-
-def _plain(d: Any) -> Any:
-    try:
-        from omegaconf import DictConfig, OmegaConf
-
-        if isinstance(d, DictConfig):
-            return OmegaConf.to_container(d, resolve=True)
-    except ImportError:  # pragma: no cover
-        pass
-    return d
+    def __post_init__(self) -> None:
+        if self.goal_policy == "learned":
+            raise ValueError("semexp.goal_policy=learned: the PPO-trained long-term-goal policy is not "
+                             "implemented yet; use semexp.goal_policy=frontier (with semexp.frontier=nearest|largest)")
+        if self.goal_policy not in GOAL_POLICIES:
+            raise ValueError(f"semexp.goal_policy={self.goal_policy!r}: expected one of {GOAL_POLICIES}")
+        if self.frontier not in FRONTIER_MODES:
+            raise ValueError(f"semexp.frontier={self.frontier!r}: expected one of {FRONTIER_MODES}")
+        if self.goal_interval < 1:
+            raise ValueError(f"semexp.goal_interval={self.goal_interval}: must be a positive integer")
+        for key in ("map_cell_size", "map_size_m"):
+            if not getattr(self, key) > 0:
+                raise ValueError(f"semexp.{key}={getattr(self, key)}: must be > 0")
+        if not self.inflations:
+            raise ValueError("semexp.inflations=[]: list at least one, e.g. [{scale: 1.0, collisions: true}]")
 
 
 @dataclass
@@ -113,7 +110,7 @@ class Camera:
 
     @classmethod
     def from_sim(cls, sim: Mapping[str, Any]) -> "Camera":
-        sim = _plain(sim)
+        sim = to_plain(sim)
         try:
             h, w = (int(v) for v in sim["image_size"])
             return cls(h, w, float(sim["hfov_deg"]), float(sim["sensor_height"]), float(sim["depth_min"]),
@@ -288,11 +285,6 @@ def steer(pose, waypoint_xy: np.ndarray, turn_threshold_deg: float) -> int:
     return TURN_LEFT if err > 0 else TURN_RIGHT
 
 
-# Map inflations tried in turn when the goal is unreachable: (radius scale, use collision map).
-# Map noise or a collision mark can close a doorway at full inflation (SemExp does the same).
-INFLATIONS = ((1.0, True), (0.6, True))
-
-
 class LocalPlanner:
     """Deterministic: Dijkstra to the goal cells on the inflated map, then steer to a waypoint."""
 
@@ -303,8 +295,8 @@ class LocalPlanner:
         """(action, distance field over the window) towards `goal_cells` (K, 2) [iy, ix] of the
         full map; action None when no goal cell is reachable, even with a thinner inflation."""
         field_ = None
-        for scale, collisions in INFLATIONS:
-            action, field_ = self._plan(m, pose, goal_cells, scale, collisions)
+        for inflation in self.cfg.inflations:
+            action, field_ = self._plan(m, pose, goal_cells, inflation.scale, inflation.collisions)
             if action is not None:
                 return action, field_
         return None, field_
@@ -371,8 +363,8 @@ class FrontierGoalPolicy:
 
     def choose(self, m: SemanticMap, pose, avoid: list[np.ndarray] = ()) -> np.ndarray:
         """Goal cells (K, 2) [iy, ix] of the chosen frontier cluster; empty if none is reachable."""
-        for scale, collisions in INFLATIONS:
-            cells = self._choose(m, pose, avoid, scale, collisions)
+        for inflation in self.cfg.inflations:
+            cells = self._choose(m, pose, avoid, inflation.scale, inflation.collisions)
             if len(cells):
                 return cells
         return cells
@@ -439,7 +431,7 @@ class SemExpAgent:
 
     def __init__(self, cfg: SemExpConfig | Mapping[str, Any] | None, sim_cfg: Mapping[str, Any],
                  goal_policy=None):
-        self.cfg = SemExpConfig.from_dict(cfg)
+        self.cfg = to_dataclass(SemExpConfig, cfg)
         self.cam = Camera.from_sim(sim_cfg)
         self.planner = LocalPlanner(self.cfg)
         if goal_policy is None:
