@@ -16,6 +16,7 @@ is 1 already), so the jobs share the cores instead of fighting over them.
 from __future__ import annotations
 
 import logging
+import shlex
 import subprocess
 import sys
 import time
@@ -26,6 +27,7 @@ from omegaconf import DictConfig
 from tqdm import tqdm
 
 from navllm.config import load_config
+from navllm.validate import ConfigError, bad_value, check_config, exit_on_config_error
 
 log = logging.getLogger("navllm.ablate")
 SWEEP_PREFIX = "sweep:"
@@ -55,13 +57,36 @@ def _tail(path: Path, lines: int = 15) -> str:
     return "\n".join("    " + line for line in text[-lines:])
 
 
+def job_config(job: str, overrides: list[str]) -> DictConfig:
+    """The composed config the job's `navllm.run` process will see (its sweep's base config for a
+    sweep job)."""
+    choice = f"+sweep={job[len(SWEEP_PREFIX):]}" if job.startswith(SWEEP_PREFIX) else f"+variant={job}"
+    return load_config([choice, *overrides])
+
+
+def check_jobs(cfg: DictConfig, jobs_order: list[str], overrides: list[str]) -> None:
+    """Every job's config passes navllm.validate before the first job starts: a bad override
+    fails the ablation in seconds, not after the jobs before the one it breaks."""
+    if int(cfg.ablate.jobs) < 1:
+        raise bad_value("ablate.jobs", cfg.ablate.jobs, "run at least 1 job at a time", "set ablate.jobs=1 or more")
+    for job in jobs_order:
+        try:
+            check_config(job_config(job, overrides))
+        except ConfigError as error:
+            raise ConfigError(error.key, f"job {job}: {error}") from None
+
+
 def main(overrides: list[str]) -> int:
     logging.basicConfig(level=logging.INFO, format="[%(asctime)s][%(name)s] %(message)s")
-    cfg = load_config(overrides)
+    cfg = exit_on_config_error(lambda: load_config(overrides))
     jobs_order = [str(j) for j in cfg.ablate.jobs_order]
+    exit_on_config_error(lambda: check_jobs(cfg, jobs_order, overrides))
     n_jobs = int(cfg.ablate.jobs)
-    if n_jobs < 1:
-        raise ValueError(f"ablate.jobs={n_jobs}: run at least 1 job at a time")
+    if cfg.ablate.dry_run:  # the jobs' commands, each config checked; nothing runs
+        job_overrides = [o for o in overrides if not o.startswith("ablate.dry_run")]
+        for job in jobs_order:
+            print("python " + " ".join(shlex.quote(a) for a in job_command(cfg, job, job_overrides, None)[1:]))
+        return 0
     threads = max(1, int(cfg.threads) // n_jobs) if n_jobs > 1 and int(cfg.threads) > 1 else None
     log_dir = Path(str(cfg.ablate.log_dir)).expanduser().resolve()
     log_dir.mkdir(parents=True, exist_ok=True)

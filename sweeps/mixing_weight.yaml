@@ -32,7 +32,7 @@ hydra:
       n_warmup_steps: 0
       interval_steps: 1
     params:                     # nested keys = dotted override keys (model.mix_weight), so
-      model:                    # hydra.sweeper.params.model.mix_weight='float(0.2, 0.9)'
+      model:                    # "hydra.sweeper.params.model.mix_weight='float(0.2, 0.9)'"
         mix_weight: float(0.0, 1.0)   # narrows it from the command line
     enqueue:                    # the paper's w first: its stages are the full variant's (cached)
       - model: {mix_weight: 0.8}

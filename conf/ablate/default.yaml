@@ -13,3 +13,4 @@ jobs: 2                  # jobs at once; the laptop has 2 cores (each job then g
 sweep_trials: 4          # the study's total trials (relaunching adds none once reached)
 log_dir: ablate_logs/${profile.name}   # one <job>.log each; relative to the launch directory
 report: true
+dry_run: false          # true: check every job's config and print its command; run nothing
