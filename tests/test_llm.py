@@ -69,3 +69,24 @@ def test_trainable_modes(tiny_dir):
     loss = lora(input_ids=ids, labels=ids).loss
     loss.backward()
     assert all(p.grad is not None for n, p in lora.named_parameters() if "lora_B" in n)
+
+
+def test_pickled_weights_are_refused(tiny_dir, tmp_path):
+    """A checkpoint of .bin (pickle) weights is never loaded: the loader and the up-front check
+    both say safetensors only."""
+    import shutil
+
+    from omegaconf import OmegaConf
+
+    from navllm.validate import ConfigError, check_checkpoint_path
+
+    pickled = tmp_path / "pickled"  # the same checkpoint with its weights as a pickle
+    shutil.copytree(tiny_dir, pickled)
+    (pickled / "model.safetensors").unlink()
+    torch.save(AutoModelForCausalLM.from_pretrained(tiny_dir).state_dict(), pickled / "pytorch_model.bin")
+    assert not list(pickled.glob("*.safetensors")) and list(pickled.glob("*.bin"))
+    with pytest.raises(ValueError, match="safetensors only"):
+        load_llm({**TINY, "path": str(pickled)})
+    cfg = OmegaConf.create({"llm": {"name": "hf", "path": str(pickled)}})
+    with pytest.raises(ConfigError, match=r"llm.path=.*no \*.safetensors weights.*pytorch_model.bin"):
+        check_checkpoint_path(cfg, "llm", "a checkpoint")

@@ -206,8 +206,15 @@ def load_llm(cfg, cache_dir=".navllm_cache", log=print):
     from transformers import AutoModelForCausalLM, AutoTokenizer
     path = resolve_llm_path(cfg, cache_dir, log)
     dtype = getattr(torch, str(_get(cfg, "dtype", "float32")))
-    model = AutoModelForCausalLM.from_pretrained(path, dtype=dtype)
-    tokenizer = AutoTokenizer.from_pretrained(path)
+    # safetensors only (a .bin checkpoint would be unpickled) and never a hub download
+    try:
+        model = AutoModelForCausalLM.from_pretrained(path, dtype=dtype, use_safetensors=True,
+                                                     local_files_only=True)
+    except OSError as error:
+        raise ValueError(f"llm.path={str(path)!r}: no safetensors weights could be loaded ({error}). navllm "
+                         "loads safetensors only, never pickled .bin weights: convert the checkpoint "
+                         "(save_pretrained(DIR, safe_serialization=True)) and point llm.path at it") from None
+    tokenizer = AutoTokenizer.from_pretrained(path, local_files_only=True)
     if tokenizer.pad_token_id is None:
         tokenizer.pad_token = tokenizer.unk_token if tokenizer.unk_token is not None else tokenizer.eos_token
     if tokenizer.eos_token_id is None:

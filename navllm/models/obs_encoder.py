@@ -127,7 +127,13 @@ def load_blip2(path) -> ObsEncoder:
             f"obs_encoder.path={str(path) if path else None!r} is not a BLIP-2 checkpoint directory "
             "(no config.json). Set obs_encoder.path=DIR to a local BLIP-2 model saved with save_pretrained "
             "(e.g. Salesforce/blip2-opt-2.7b), or use models/obs_encoder=sim_pretrained.")
-    model = Blip2Model.from_pretrained(path, dtype=torch.float32)
+    # safetensors only (a .bin checkpoint would be unpickled) and never a hub download
+    try:
+        model = Blip2Model.from_pretrained(path, dtype=torch.float32, use_safetensors=True, local_files_only=True)
+    except OSError as error:
+        raise ValueError(f"obs_encoder.path={str(path)!r}: no safetensors weights could be loaded ({error}). "
+                         "navllm loads safetensors only, never pickled .bin weights: convert the checkpoint "
+                         "(save_pretrained(DIR, safe_serialization=True)) and point obs_encoder.path at it") from None
     mean, std = CLIP_MEAN, CLIP_STD
     pre = path / "preprocessor_config.json"
     if pre.is_file():
