@@ -545,3 +545,24 @@ def test_launcher_configs_compose():
     assert slurm._target_.endswith("SlurmLauncher")
     assert slurm.partition and slurm.timeout_min and slurm.gpus_per_node == 1
     assert slurm.cpus_per_task and slurm.array_parallelism == 4
+
+
+def test_a_sweep_without_a_complete_trial_fails(work):
+    proc = run_sweep(work, "hydra.sweeper.n_trials=1", "fail_trial=0", ok=False)
+    assert proc.returncode != 0 and "no COMPLETE trial" in proc.stdout + proc.stderr
+    assert [t.state for t in load(f"sqlite:///{work / 'quad.optuna.db'}").trials] == [TrialState.FAIL]
+
+
+def test_a_range_outside_the_parameters_domain_fails_before_any_trial(tmp_path):
+    """navllm's sweeper composes a job at each edge of the range and checks it (navllm.validate)."""
+    started = time.time()
+    proc = subprocess.run(
+        [sys.executable, "-m", "navllm.run", "-m", "+sweep=mixing_weight", "profile=tiny",
+         "hydra.sweeper.params.model.mix_weight='float(0.5, 1.5)'", f"cache_dir={tmp_path}/cache",
+         f"tracking.uri=sqlite:///{tmp_path}/mlflow.db"],
+        cwd=tmp_path, env={**env(), "HYDRA_FULL_ERROR": "0"}, capture_output=True, text=True, timeout=TIMEOUT)
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == 2, out
+    assert "hydra.sweeper.params.model.mix_weight=float(0.5, 1.5)" in out and "model.mix_weight=1.5" in out
+    assert "Traceback" not in out and time.time() - started < 60
+    assert not list(tmp_path.glob("*.optuna.db")) and not (tmp_path / "cache").exists()

@@ -16,6 +16,7 @@ See navllm.sweep for what the jobs receive and must do.
 """
 from __future__ import annotations
 
+import importlib
 import logging
 import math
 import os
@@ -36,7 +37,7 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 from optuna.trial import TrialState
 
 from navllm.sweep.space import Dimension, flatten, parse_space, quote
-from navllm.validate import ConfigError, check_config, exit_on_config_error
+from navllm.validate import ConfigError, exit_on_config_error
 from navllm.sweep.study import (
     make_pruner,
     make_sampler,
@@ -71,6 +72,7 @@ class OptunaSweeperImpl(Sweeper):
         params: Any,
         enqueue: Any = (),
         mlflow: bool = True,
+        config_check: Optional[str] = "navllm.validate.check_config",
     ) -> None:
         def plain(node: Any) -> Dict[str, Any]:
             if isinstance(node, DictConfig):
@@ -103,6 +105,7 @@ class OptunaSweeperImpl(Sweeper):
         make_sampler(self.sampler_spec)  # fail now on a bad sampler / pruner name
         make_pruner(self.pruner_spec)
         self.use_mlflow = bool(mlflow)
+        self.config_check = config_check
         self.tracking_uri_override: Optional[str] = None
 
         self.hydra_context: Optional[HydraContext] = None
@@ -150,7 +153,8 @@ class OptunaSweeperImpl(Sweeper):
         # n_trials FAIL trials.
         example = {d.name: d.example() for d in self.dims}
         self.validate_batch_is_legal([self._job_overrides(0, example, parent_run_id="check")])
-        exit_on_config_error(lambda: self._check_space_extremes(example))
+        if self.config_check:
+            exit_on_config_error(lambda: self._check_space_extremes(example))
 
         study = self._open_study()
         sweep_dir = Path(self.config.hydra.sweep.dir)
@@ -212,6 +216,8 @@ class OptunaSweeperImpl(Sweeper):
     def _check_space_extremes(self, example: Dict[str, Any]) -> None:
         """Compose a job at each edge of each searched range and run navllm's config check on
         it: a range outside its parameter's domain fails here, not as n_trials FAIL trials."""
+        module, _, name = str(self.config_check).rpartition(".")
+        check_config = getattr(importlib.import_module(module), name)
         for dim in self.dims:
             for value in dim.extremes():
                 overrides = self._job_overrides(0, {**example, dim.name: value}, parent_run_id="check")

@@ -62,6 +62,10 @@ class NavllmOptunaSweeperConf:
     # Log a parent run per launch to MLflow (tracking.uri / tracking.experiment of the
     # composed config) and pass ++tracking.parent_run_id to every job.
     mlflow: bool = True
+    # A function (dotted path) that checks a job's composed config and raises on a value that
+    # cannot work; the sweeper runs it on a job at each edge of each searched range before any
+    # trial exists. null: no check (an app that is not navllm's).
+    config_check: Optional[str] = "navllm.validate.check_config"
 
 
 ConfigStore.instance().store(

@@ -6,6 +6,7 @@ defaults:
 hydra:
   sweeper:
     study_name: quad
+    config_check: null        # the test app is not navllm: no navllm config check
     direction: maximize
     objective: success
     n_trials: 3
