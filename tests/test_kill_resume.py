@@ -1,0 +1,90 @@
+"""Kill -9 in the middle of every long stage of a NavLLM run, then the same command again: each
+run resumes (trainers from their last checkpoint in the `.partial` entry, the others from the
+start of the stage) and the finished entries are byte-identical to an uninterrupted run's.
+
+The stage record lists every file's size and BLAKE2b digest (`stage.json`), so "identical" is
+a comparison of those lists. Not here: train_rl resumes from its last checkpoint but not bit
+for bit (the environments' mid-episode state is not checkpointed), and a sweep trial's kill is
+tests/test_sweep.py's."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+
+# A NavLLM full run small enough to be killed seven times: every stage has checkpoints to
+# resume from every 2 steps.
+FAST = [
+    "+variant=full", "profile=tiny", "sim.splits.train.scenes=4", "sim.splits.train.episodes=16",
+    "sim.splits.val.episodes=3", "sim.max_steps=40", "training.il.updates=6",
+    "training.il.checkpoint_every=2", "llm.pretrain.steps=40", "obs_encoder.pretrain.steps=6",
+    "obs_encoder.pretrain.checkpoint_every=2", "obs_encoder.pretrain.episodes=4",
+    "training.finetune.episodes=4", "training.finetune.iterations=6",
+    "training.finetune.checkpoint_every=2", "training.finetune.warmup=2",
+]
+# run_navllm's stage order; trainers are killed once their first checkpoint is written
+STAGES = ["demos", "llm", "obs_encoder", "train_il", "examples", "finetune", "eval"]
+TRAINERS = {"obs_encoder", "train_il", "finetune"}
+
+
+def command(root: Path) -> list[str]:
+    return [sys.executable, "-m", "navllm.run", *FAST, f"cache_dir={root}/cache",
+            f"tracking.uri=sqlite:///{root}/mlflow.db"]
+
+
+def partial_of(root: Path, stage: str) -> Path | None:
+    found = list((root / "cache" / stage).glob("*.partial"))
+    return found[0] if found else None
+
+
+def run(root: Path, kill_in: str | None = None) -> int:
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    with open(root / "log.txt", "a") as log:
+        proc = subprocess.Popen(command(root), cwd=root, env=env, stdout=log, stderr=subprocess.STDOUT)
+        if kill_in is not None:
+            ready_since = None
+            while proc.poll() is None:
+                partial = partial_of(root, kill_in)
+                ready = partial is not None and (
+                    any(partial.glob("checkpoint_*.safetensors")) if kill_in in TRAINERS else True)
+                if ready and ready_since is None:
+                    ready_since = time.time()
+                if ready_since is not None and time.time() - ready_since >= (0.0 if kill_in in TRAINERS else 1.0):
+                    proc.send_signal(signal.SIGKILL)
+                    break
+                time.sleep(0.02)
+        return proc.wait(timeout=900)
+
+
+def entries(root: Path) -> dict[str, dict]:
+    """stage name -> {key: the files its record lists} of every finished entry."""
+    out: dict[str, dict] = {}
+    for record in (root / "cache").glob("*/*/stage.json"):
+        data = json.loads(record.read_text())
+        out.setdefault(data["name"], {})[data["key"]] = data["files"]
+    return out
+
+
+@pytest.mark.slow
+def test_kill_9_in_every_long_stage_resumes_to_identical_entries(tmp_path):
+    straight, killed = tmp_path / "straight", tmp_path / "killed"
+    straight.mkdir(), killed.mkdir()
+    assert run(straight) == 0, (straight / "log.txt").read_text()[-3000:]
+
+    for stage in STAGES:
+        code = run(killed, kill_in=stage)
+        log = (killed / "log.txt").read_text()[-3000:]
+        assert code == -signal.SIGKILL, f"the run was to be killed in {stage}:\n{log}"
+        assert partial_of(killed, stage) is not None, f"{stage} finished before the kill landed"
+    assert run(killed) == 0, (killed / "log.txt").read_text()[-3000:]
+    assert "resuming" in (killed / "log.txt").read_text()
+
+    want, got = entries(straight), entries(killed)
+    assert set(want) >= set(STAGES) and want == got
+    assert not any((killed / "cache").glob("*/*.partial"))
