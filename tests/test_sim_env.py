@@ -282,6 +282,39 @@ def test_vector_env_next_step_autoreset_and_errors(tiny):
         venv.close()
 
 
+def test_vector_env_steps_and_resets_a_subset(tiny):
+    """What evaluation uses: autoreset disabled, `step(actions, active=)` and a masked reset."""
+    from navllm.sim.vector import make_vector_env
+
+    eps = make_episodes("val", tiny)
+    per_env = [eps[0:2], eps[2:3], eps[3:5]]
+    venv = make_vector_env(3, num_processes=2, sim_cfg=tiny, episodes_per_env=per_env, autoreset_mode="disabled")
+    try:
+        obs, _ = venv.reset()
+        _, _, terminated, _, infos = venv.step(np.array([STOP, TURN_LEFT, STOP]))
+        assert list(terminated) == [True, False, True]
+        # envs 0 and 2 (caller and worker) are done: step env 1 alone, then reset 0 and 2
+        before = {k: v.copy() for k, v in venv._obs.items()}
+        obs, rewards, terminated, truncated, infos = venv.step(np.array([0, TURN_LEFT, 0]),
+                                                               active=np.array([False, True, False]))
+        assert not terminated.any() and list(rewards) == [0.0, 0.0, 0.0]
+        assert list(infos["_steps"]) == [False, True, False] and infos["steps"][1] == 2
+        for i in (0, 2):
+            np.testing.assert_array_equal(obs["rgb"][i], before["rgb"][i])
+        stepped = obs["rgb"][1]
+        obs, infos = venv.reset(options={"reset_mask": np.array([True, False, True])})
+        assert list(infos["_episode_id"]) == [True, False, True]
+        assert (infos["episode_id"][0], infos["episode_id"][2]) == (eps[1].episode_id, eps[4].episode_id)
+        np.testing.assert_array_equal(obs["rgb"][1], stepped)  # env 1 was not reset
+        single = ObjectNavEnv(sim_cfg=tiny, episodes=[eps[4]])
+        np.testing.assert_array_equal(obs["rgb"][2], single.reset()[0]["rgb"])
+        single.close()
+        _, _, _, _, infos = venv.step(np.array([TURN_LEFT] * 3))
+        assert list(infos["steps"]) == [1, 3, 1]
+    finally:
+        venv.close()
+
+
 def test_bench_sim_prints_the_three_rates(capsys):
     import json
 

@@ -23,6 +23,12 @@ info are in `infos["final_obs"][i]` / `infos["final_info"][...][i]` (valid where
 `infos["_final_info"][i]`). So `episode_start = terminated | truncated` for the next `act`.
 "next_step" is gymnasium's default (the step after the end resets instead); "disabled" never
 resets (the caller does). Each env cycles through its own episode list in order.
+
+Subsets: `reset(options={"reset_mask": mask})` resets only the envs where mask is True
+(gymnasium's convention), and `step(actions, active=mask)` steps only those (the others keep
+their observation and are absent from the infos). Evaluation (navllm/eval/evaluate.py) runs
+with autoreset "disabled": each env plays its own queue of episodes once, reset by the caller
+when one ends, and an env whose queue is empty is no longer stepped.
 Workers start with `spawn` (no pybullet or torch state inherited from the parent).
 
 Every process polls its pipe for `spin_s` seconds (yielding the core) before blocking on it: a
@@ -36,6 +42,7 @@ from __future__ import annotations
 import ctypes
 import multiprocessing as mp
 import os
+import sys
 import time
 import traceback
 
@@ -50,10 +57,10 @@ AUTORESET_MODES = {"same_step": AutoresetMode.SAME_STEP, "next_step": AutoresetM
                    "disabled": AutoresetMode.DISABLED}
 
 
-def _make_env(kwargs: dict):
-    from navllm.sim.env import ObjectNavEnv
-
-    return ObjectNavEnv(**kwargs)
+def _make_env(kwargs: dict, env_factory=None):
+    if env_factory is None:
+        from navllm.sim.env import ObjectNavEnv as env_factory
+    return env_factory(**kwargs)
 
 
 def _recv(conn, spin_s: float):
@@ -72,6 +79,8 @@ def _obs_views(buffers: dict, space: gym.spaces.Dict, num_envs: int) -> dict[str
 def info_columns(env_infos: list[dict]) -> dict | None:
     """One array per key for flat infos with the same keys (a step's infos are), the arrays that
     gymnasium's per-env `_add_info` builds; None when the infos are not alike."""
+    if any(info is None for info in env_infos):  # an env not reset yet
+        return None
     keys = env_infos[0].keys()
     if any(info.keys() != keys for info in env_infos) or any(isinstance(v, dict) for v in env_infos[0].values()):
         return None
@@ -92,46 +101,56 @@ class EnvShare:
     """Envs first .. first+len(envs)-1 of a vector env, stepped in turn in one process (a worker's,
     or the caller's own share); their observations go to the shared buffers."""
 
-    def __init__(self, env_kwargs: list[dict], first: int, buffers: dict, num_envs: int, autoreset_mode: str):
-        self.envs = [_make_env(kw) for kw in env_kwargs]
+    def __init__(self, env_kwargs: list[dict], first: int, buffers: dict, num_envs: int, autoreset_mode: str,
+                 env_factory=None):
+        self.envs = [_make_env(kw, env_factory) for kw in env_kwargs]
         self.first, self.autoreset_mode = first, autoreset_mode
         self.obs_buf = _obs_views(buffers, self.envs[0].observation_space, num_envs)
-        self.needs_reset, self.last_infos = [False] * len(self.envs), []
+        self.needs_reset = [False] * len(self.envs)
+        self.last_infos: list = [None] * len(self.envs)  # each env's latest info (reset or step)
+        self.stepped: list = []  # which envs the last step stepped
 
     def _write(self, j: int, obs: dict) -> None:
         for key, value in obs.items():
             self.obs_buf[key][self.first + j] = value
 
-    def reset(self, seeds: list, options) -> list[dict]:
+    def reset(self, seeds: list, options, mask: list) -> list[tuple[int, dict]]:
+        """Reset the envs where mask[j]; returns their (j, info)."""
         infos = []
         for j, env in enumerate(self.envs):
-            obs, info = env.reset(seed=seeds[j], options=options)
-            self._write(j, obs)
-            infos.append(info)
-            self.needs_reset[j] = False
+            if mask[j]:
+                obs, info = env.reset(seed=seeds[j], options=options)
+                self._write(j, obs)
+                infos.append((j, info))
+                self.needs_reset[j], self.last_infos[j] = False, info
         return infos
 
-    def step(self, actions: list[int]) -> tuple:
-        """(rewards, terminated, truncated, info columns or None, [(j, final obs and info)])."""
-        rewards, terminated, truncated, infos, finals = [], [], [], [], []
+    def step(self, actions: list[int], active: list[bool]) -> tuple:
+        """(rewards, terminated, truncated, info columns or None, [(j, final obs and info)]); an env
+        that is not `active` is not stepped (reward 0, flags False, its last info as a placeholder)."""
+        rewards, terminated, truncated, finals = [], [], [], []
         for j, (env, action) in enumerate(zip(self.envs, actions)):
-            if self.autoreset_mode == "next_step" and self.needs_reset[j]:
+            reward, term, trunc = 0.0, False, False
+            if not active[j]:  # left as it is
+                pass
+            elif self.autoreset_mode == "next_step" and self.needs_reset[j]:
                 obs, info = env.reset()
-                reward, term, trunc = 0.0, False, False
+                self._write(j, obs)
+                self.needs_reset[j], self.last_infos[j] = False, info
             else:
                 obs, reward, term, trunc, info = env.step(action)
                 if self.autoreset_mode == "same_step" and (term or trunc):
                     finals.append((j, {"final_obs": obs, "final_info": info}))
                     obs, info = env.reset()
-            self.needs_reset[j] = term or trunc
-            self._write(j, obs)
+                self.needs_reset[j] = term or trunc
+                self._write(j, obs)
+                self.last_infos[j] = info
             rewards.append(reward)
             terminated.append(term)
             truncated.append(trunc)
-            infos.append(info)
-        self.last_infos = infos
+        self.stepped = list(active)
         # the infos as columns, built by each process for its own share, in parallel
-        return rewards, terminated, truncated, info_columns(infos), finals
+        return rewards, terminated, truncated, info_columns(self.last_infos), finals
 
     def close(self) -> None:
         for env in self.envs:
@@ -139,22 +158,25 @@ class EnvShare:
 
 
 def _worker(conn, env_kwargs: list[dict], first: int, buffers: dict, num_envs: int, autoreset_mode: str,
-            spin_s: float) -> None:
+            spin_s: float, env_factory) -> None:
     """Serves an EnvShare: commands come from `conn`, replies go back on it."""
-    import torch
-
-    torch.set_num_threads(1)  # rendering is the work here; leave the cores to the caller
+    # rendering is the work here: leave the cores to the caller. The envs do not use torch, and
+    # importing it only to set its threads would cost each worker ~2 s of start-up; an env that
+    # imports it later reads OMP_NUM_THREADS.
+    os.environ["OMP_NUM_THREADS"] = "1"
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(1)
     share = None
     try:
-        share = EnvShare(env_kwargs, first, buffers, num_envs, autoreset_mode)
+        share = EnvShare(env_kwargs, first, buffers, num_envs, autoreset_mode, env_factory)
         while True:
             cmd, arg = _recv(conn, spin_s)
-            if cmd == "reset":  # arg: (seeds, options)
+            if cmd == "reset":  # arg: (seeds, options, which envs)
                 conn.send(("ok", share.reset(*arg)))
-            elif cmd == "step":  # arg: this worker's actions
-                conn.send(("ok", share.step(arg)))
+            elif cmd == "step":  # arg: this worker's (actions, which envs)
+                conn.send(("ok", share.step(*arg)))
             elif cmd == "infos":  # the last step's infos one by one (when they were not alike)
-                conn.send(("ok", share.last_infos))
+                conn.send(("ok", (share.last_infos, share.stepped)))
             elif cmd == "close":
                 break
     except (EOFError, KeyboardInterrupt):
@@ -187,8 +209,8 @@ class ObjectNavVectorEnv(gym.vector.VectorEnv):
     `num_processes - 1` workers' (see the module docstring)."""
 
     def __init__(self, env_kwargs: list[dict], num_processes: int, autoreset_mode: str = "same_step",
-                 spin_s: float = 0.002, context: str = "spawn"):
-        probe = _make_env(env_kwargs[0])  # builds no pybullet world until its first reset
+                 spin_s: float = 0.002, context: str = "spawn", env_factory=None):
+        probe = _make_env(env_kwargs[0], env_factory)  # builds no pybullet world until its first reset
         self.num_envs = len(env_kwargs)
         self.single_observation_space, self.single_action_space = probe.observation_space, probe.action_space
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
@@ -204,13 +226,14 @@ class ObjectNavVectorEnv(gym.vector.VectorEnv):
         bounds = np.linspace(0, self.num_envs, num_processes + 1).round().astype(int)
         self._slices = [slice(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]
         # the caller steps the first share itself: it would only wait for the workers otherwise
-        self._own = EnvShare(env_kwargs[self._slices[0]], 0, self._buffers, self.num_envs, autoreset_mode)
+        self._own = EnvShare(env_kwargs[self._slices[0]], 0, self._buffers, self.num_envs, autoreset_mode,
+                             env_factory)
         self._conns, self._procs = [], []
         for part in self._slices[1:]:
             parent, child = ctx.Pipe()
             proc = ctx.Process(target=_worker, daemon=True, name=f"navllm-env-{part.start}-{part.stop - 1}",
                                args=(child, env_kwargs[part], part.start, self._buffers, self.num_envs,
-                                     autoreset_mode, self.spin_s))
+                                     autoreset_mode, self.spin_s, env_factory))
             proc.start()
             child.close()
             self._conns.append(parent)
@@ -247,26 +270,40 @@ class ObjectNavVectorEnv(gym.vector.VectorEnv):
         return {k: v.copy() for k, v in self._obs.items()}  # the buffers are overwritten by the next step
 
     def reset(self, *, seed: int | list[int | None] | None = None, options: dict | None = None):
+        """All envs, or (gymnasium's convention) only those where `options["reset_mask"]` is True:
+        the others keep their observation, and the infos hold the reset envs only (`_key` masks)."""
         if seed is None or isinstance(seed, int):
             seeds = [None if seed is None else seed + i for i in range(self.num_envs)]
         else:
             seeds = list(seed)
         if len(seeds) != self.num_envs:
             raise ValueError(f"reset(seed=...) got {len(seeds)} seeds for {self.num_envs} envs")
-        shares = self._run("reset", [(seeds[part], options) for part in self._slices[1:]],
-                           lambda: self._own.reset(seeds[self._slices[0]], options))
+        options = dict(options or {})
+        mask = options.pop("reset_mask", None)
+        mask = np.ones(self.num_envs, bool) if mask is None else np.asarray(mask)
+        if mask.shape != (self.num_envs,) or mask.dtype != np.bool_:
+            raise ValueError(f"options['reset_mask'] must be a bool array of shape ({self.num_envs},), "
+                             f"got {mask.dtype} {mask.shape}")
+        shares = self._run("reset", [(seeds[part], options, mask[part].tolist()) for part in self._slices[1:]],
+                           lambda: self._own.reset(seeds[self._slices[0]], options, mask[self._slices[0]].tolist()))
         infos = {}
         for part, env_infos in zip(self._slices, shares):
-            for j, info in enumerate(env_infos):
+            for j, info in env_infos:
                 infos = self._add_info(infos, info, part.start + j)
         return self._observations(), infos
 
-    def step(self, actions):
+    def step(self, actions, active=None):
+        """Step every env, or only those where `active` (bool, one per env) is True: the others are
+        left as they are (observation unchanged, reward 0, flags False, absent from the infos:
+        their `_key` masks are False), e.g. envs with no episode left to play."""
         actions = np.asarray(actions)
         if actions.shape != (self.num_envs,):
             raise ValueError(f"step() needs one action per env: shape ({self.num_envs},), got {actions.shape}")
-        shares = self._run("step", [actions[part].tolist() for part in self._slices[1:]],
-                           lambda: self._own.step(actions[self._slices[0]].tolist()))
+        active = np.ones(self.num_envs, bool) if active is None else np.asarray(active, bool)
+        if active.shape != (self.num_envs,):
+            raise ValueError(f"step(active=...) needs one flag per env: shape ({self.num_envs},), got {active.shape}")
+        shares = self._run("step", [(actions[part].tolist(), active[part].tolist()) for part in self._slices[1:]],
+                           lambda: self._own.step(actions[self._slices[0]].tolist(), active[self._slices[0]].tolist()))
         rewards = np.zeros(self.num_envs)
         terminated = np.zeros(self.num_envs, bool)
         truncated = np.zeros(self.num_envs, bool)
@@ -275,24 +312,28 @@ class ObjectNavVectorEnv(gym.vector.VectorEnv):
             rewards[part], terminated[part], truncated[part] = r, term, trunc
             columns.append(cols)
             finals += [(part.start + j, final) for j, final in share_finals]
-        infos = self._merge_columns(columns)
+        infos = self._merge_columns(columns, active)
         for i, final in finals:
             infos = self._add_info(infos, final, i)
         return self._observations(), rewards, terminated, truncated, infos
 
-    def _merge_columns(self, columns: list) -> dict:
-        """The shares' info columns joined, with gymnasium's `_key` masks (all True); when some
-        share's infos were not alike, the infos are fetched one by one and added as gymnasium does."""
+    def _merge_columns(self, columns: list, present: np.ndarray) -> dict:
+        """The shares' info columns joined, with gymnasium's `_key` masks (True where the env was
+        stepped); when some share's infos were not alike, the infos are fetched one by one and
+        added as gymnasium does."""
         if all(c is not None for c in columns) and all(c.keys() == columns[0].keys() for c in columns):
-            infos, present = {}, np.ones(self.num_envs, dtype=np.bool_)
+            infos = {}
             for key in columns[0]:
                 infos[key] = np.concatenate([c[key] for c in columns])
                 infos[f"_{key}"] = present.copy()
             return infos
-        shares = self._run("infos", [None] * len(self._conns), lambda: self._own.last_infos)
-        infos = {}
-        for i, info in enumerate(info for share_infos in shares for info in share_infos):
-            infos = self._add_info(infos, info, i)
+        shares = self._run("infos", [None] * len(self._conns), lambda: (self._own.last_infos, self._own.stepped))
+        infos, i = {}, 0
+        for share_infos, stepped in shares:
+            for info, was_stepped in zip(share_infos, stepped):
+                if was_stepped:
+                    infos = self._add_info(infos, info, i)
+                i += 1
         return infos
 
     def _batch_infos(self, env_infos: list[dict]) -> dict:
@@ -322,11 +363,12 @@ def split_episodes(episodes: list[Episode], n: int) -> list[list[Episode]]:
 
 def make_vector_env(num_envs: int, episodes_per_env: list[list[Episode]] | None = None,
                     num_processes: int | None = None, autoreset_mode: str = "same_step", context: str = "spawn",
-                    spin_s: float = 0.002, **env_kwargs) -> ObjectNavVectorEnv:
+                    spin_s: float = 0.002, env_factory=None, **env_kwargs) -> ObjectNavVectorEnv:
     """`num_envs` ObjectNavEnv(**env_kwargs) stepped in `num_processes` processes, the caller's
     and `num_processes - 1` workers' (default: one per core, at most one per env; 1 steps all in
     the caller); `episodes_per_env[i]` (optional) becomes env i's `episodes`; `spin_s`: how long
-    an idle worker polls before it blocks."""
+    an idle worker polls before it blocks. `env_factory` (default ObjectNavEnv; picklable, as the
+    workers are spawned) builds each env as env_factory(**env_kwargs, episodes=...)."""
     if num_envs < 1:
         raise ValueError(f"num_envs={num_envs}: need at least 1")
     num_processes = min(num_envs, os.cpu_count() or 1) if num_processes is None else int(num_processes)
@@ -347,4 +389,5 @@ def make_vector_env(num_envs: int, episodes_per_env: list[list[Episode]] | None 
     if episodes_per_env is not None:
         for kw, eps in zip(kwargs, episodes_per_env):
             kw["episodes"] = list(eps)
-    return ObjectNavVectorEnv(kwargs, num_processes, autoreset_mode=autoreset_mode, spin_s=spin_s, context=context)
+    return ObjectNavVectorEnv(kwargs, num_processes, autoreset_mode=autoreset_mode, spin_s=spin_s, context=context,
+                              env_factory=env_factory)
