@@ -199,13 +199,16 @@ def test_history_sources_forward_act_and_checkpoint(llm_dir, tmp_path):
     common = {"goal": rng.integers(0, 6, B), "obs_features": torch.randn(B, 32, 8), "target_probs": sugg}
     col = NavLLM({"history": "collector", "history_qformer": QF}, llm, tok, obs_dim=8, history_dim=12)
     b_col = {**common, "history_features": torch.randn(B, 12), "suggested_probs": sugg}
-    window = ObsWindow(B, W)
-    start = np.ones(B, bool)
-    for t in range(4):
-        wb = window.push(torch.randn(B, 32, 8), rng.standard_normal((B, 2)), rng.standard_normal((B, 1)), start)
-        window.record(rng.integers(0, 6, B))
-        start = np.zeros(B, bool)
+    window = ObsWindow(B + 1, W)  # slot 0 plays an episode that the others do not see
+    envs = np.arange(1, B + 1)
+    for t in range(6):
+        if t == 2:
+            for env in envs:
+                window.start(env)
+        wb = window.push(envs, torch.randn(B, 32, 8), rng.standard_normal((B, 2)), rng.standard_normal((B, 1)))
+        window.record(envs, rng.integers(0, 6, B))
     assert wb["window_mask"].sum(1).tolist() == [4] * B and (wb["window_prev_action"][:, -4] == 0).all()
+    assert not window.mask[0].any()
     con = NavLLM({"history": "consecutive_obs", "history_qformer": QF, "window": W}, llm, tok, obs_dim=8)
     b_con = {**common, **wb}
     for model, batch in ((col, b_col), (con, b_con)):

@@ -128,24 +128,28 @@ def test_save_load_round_trip_gives_identical_outputs(tmp_path):
 
 
 def test_il_agent_protocol():
+    from navllm.sim.episodes import Episode
+
     torch.manual_seed(0)
     agent = ILAgent(ILPolicy(TINY), deterministic=True)
-    agent.reset(2)
-    start = np.array([True, True])
+    agent.reset(3)
+    for env in (0, 2):
+        agent.start_episode(env, Episode(f"ep{env}", "val", 0, (0.0, 0.0), 0.0, 0, 1.0))
+    envs = np.array([0, 2])  # slot 1 plays nothing
     actions_seen = []
     for t in range(4):
         o = {k: v.numpy() for k, v in _obs(0, 2, seed=t).items()}
         o["depth"] = np.zeros((2, 16, 16, 1), np.float32)  # extra keys are ignored
-        actions = agent.act(o, start)
+        actions = agent.act(o, envs)
         assert actions.dtype == np.int64 and actions.shape == (2,)
-        assert agent.last_action_probs.shape == (2, 6)
+        assert agent.last_action_probs.shape == (2, 6) and agent.last_features.shape == (2, 32)
         assert np.allclose(agent.last_action_probs.sum(1), 1)
         assert np.array_equal(actions, agent.last_action_probs.argmax(1))
         actions_seen.append(actions)
-        start = np.array([False, t == 1])
-    assert agent.prev_actions.tolist() == (actions_seen[-1] + 1).tolist()
-    with pytest.raises(ValueError, match="num_envs=2"):
-        agent.act(o, np.array([True, False, False]))
+    assert agent.prev_actions[envs].tolist() == (actions_seen[-1] + 1).tolist()
+    assert agent.prev_actions[1] == 0 and not agent.hidden[:, 1].any()  # never acted
+    with pytest.raises(ValueError, match="num_envs=3"):
+        agent.act(o, np.array([0, 3]))
 
 
 def test_extra_inputs_read_the_goal_pixels_and_depth():

@@ -106,11 +106,11 @@ def play(monkeypatch, home, start, heading, goal_category, max_steps=300, image_
     obs, info = env.reset(options={"episode": ep})
     agent = SemExpAgent({}, sim)
     agent.reset(1)
-    first, actions, distances = True, [], []
+    agent.start_episode(0, ep)
+    actions, distances = [], []
     try:
         while True:
-            a = int(agent.act({k: v[None] for k, v in obs.items()}, np.array([first]))[0])
-            first = False
+            a = int(agent.act({k: v[None] for k, v in obs.items()}, np.array([0]))[0])
             obs, _, term, trunc, info = env.step(a)
             actions.append(a)
             distances.append(info["distance_to_goal"])

@@ -1,9 +1,16 @@
 """Run an agent on a list of episodes and keep one record per episode.
 
-Each environment plays its own episodes in a worker process (`EnvPool`); the agent sees
-the whole batch every step, so a GRU or an LLM decodes all environments at once. The
-record of an episode is final when it ends (stop or 500 steps), so the results depend only
-on the agent and the episodes, not on how many environments ran them.
+The episodes are split into `num_envs` contiguous queues (episodes come grouped by home, so an
+env mostly stays in one home), one per env of a vector env (navllm.sim.vector: several envs per
+process, the caller stepping a share itself, observations in shared memory). Each env plays its
+queue once, in order, with autoreset disabled: when its episode ends the env is reset to the
+next one and the agent is told (`agent.start_episode`); once its queue is empty it is no longer
+stepped, and the agent acts for the envs still playing only.
+
+An agent's actions in an episode depend only on the agent and the episode (the protocol in
+navllm.eval.agent), and an env's observations only on its episode and actions, so an episode's
+record does not depend on num_envs, on which other episodes are evaluated, or on the order in
+which they end.
 """
 from __future__ import annotations
 
@@ -15,17 +22,13 @@ import numpy as np
 from tqdm import tqdm
 
 from navllm.eval.agent import Agent
-from navllm.eval.pool import EnvPool
 from navllm.sim.categories import CATEGORIES
+from navllm.sim.vector import make_vector_env, split_episodes
 
 log = logging.getLogger(__name__)
 
 # Metrics averaged over episodes, named as the eval runs log them (issue: exact names).
 MEAN_METRICS = ("success", "spl", "soft_spl", "distance_to_goal", "collisions")
-
-
-def _stack(observations: list[dict]) -> dict[str, np.ndarray]:
-    return {k: np.stack([o[k] for o in observations]) for k in observations[0]}
 
 
 def evaluate(
@@ -37,66 +40,75 @@ def evaluate(
     block_size: int = 10,
     progress: bool = True,
 ) -> list[dict]:
-    """Play every episode once; returns records in the order of `episodes`."""
+    """Play every episode once; returns records in the order of `episodes`.
+
+    `env_factory(episodes=[...])` builds one env (an ObjectNavEnv playing those episodes in
+    order); it must pickle, as the vector env's workers are spawned."""
     if not episodes:
         raise ValueError("evaluate() got no episodes: check eval.episodes and sim.splits")
     num_envs = max(1, min(num_envs, len(episodes)))
-    order = {id(ep): i for i, ep in enumerate(episodes)}
-    queue = list(episodes)
+    queues = split_episodes(episodes, num_envs)
+    first = np.cumsum([0] + [len(q) for q in queues])  # queue i is episodes[first[i]:first[i + 1]]
+    started = np.zeros(num_envs, dtype=np.int64)  # episodes each env has begun
     records: list[dict | None] = [None] * len(episodes)
+    traces: list[dict | None] = [None] * num_envs  # per env: the episode being played
     finished = 0
 
-    pool = EnvPool(env_factory, num_envs)
+    def begin(i: int, info: dict) -> None:  # env i has been reset to the next episode of its queue
+        ep = queues[i][started[i]]
+        if info["episode_id"] != ep.episode_id:
+            raise RuntimeError(f"env {i} was reset to {info['episode_id']}, expected {ep.episode_id}")
+        agent.start_episode(i, ep)
+        traces[i] = {"episode": ep, "index": int(first[i] + started[i]), "path": [info["position"].tolist()],
+                     "collision_points": [], "actions": [], "parse_failures": 0}
+        started[i] += 1
+
+    venv = make_vector_env(num_envs, episodes_per_env=queues, autoreset_mode="disabled", env_factory=env_factory)
     try:
         agent.reset(num_envs)
-        current: list[dict | None] = [None] * num_envs  # per env: the episode being played
-        last_obs: list[dict | None] = [None] * num_envs
-        episode_start = np.zeros(num_envs, dtype=bool)
-
-        def start_next(i: int) -> None:
-            if not queue:
-                current[i] = None
-                return
-            ep = queue.pop(0)
-            obs, info = pool.reset(i, ep)
-            last_obs[i] = obs
-            episode_start[i] = True
-            current[i] = {"episode": ep, "path": [list(info["position"])], "collision_points": [],
-                          "actions": [], "parse_failures": 0}
-
+        obs, infos = venv.reset()
         for i in range(num_envs):
-            start_next(i)
-
+            begin(i, _info_of(infos, i))
+        active = np.ones(num_envs, dtype=bool)  # envs still playing an episode
         bar = tqdm(total=len(episodes), desc="eval episodes", disable=not progress, unit="ep")
-        while any(c is not None for c in current):
-            actions = agent.act(_stack(last_obs), episode_start.copy())
+        while active.any():
+            envs = np.flatnonzero(active)
+            env_actions = agent.act({k: v[envs] for k, v in obs.items()}, envs)
             failures = getattr(agent, "last_parse_failures", None)
-            episode_start[:] = False
-            active = [i for i in range(num_envs) if current[i] is not None]
-            results = pool.step({i: int(actions[i]) for i in active})
-            for i in active:
-                obs, _, terminated, truncated, info = results[i]
-                state = current[i]
-                state["actions"].append(int(actions[i]))
-                state["path"].append(list(info["position"]))
-                if info["collided"]:
-                    state["collision_points"].append(list(info["position"]))
+            actions = np.zeros(num_envs, dtype=np.int64)  # inactive envs are not stepped
+            actions[envs] = env_actions
+            obs, _, terminated, truncated, infos = venv.step(actions, active=active)
+            ended = terminated | truncated
+            for j, i in enumerate(envs):
+                trace = traces[i]
+                trace["actions"].append(int(env_actions[j]))
+                trace["path"].append(infos["position"][i].tolist())
+                if infos["collided"][i]:
+                    trace["collision_points"].append(infos["position"][i].tolist())
                 if failures is not None:
-                    state["parse_failures"] += int(np.asarray(failures)[i])
-                last_obs[i] = obs
-                if terminated or truncated:
-                    idx = order[id(state["episode"])]
-                    records[idx] = _record(state, info)
+                    trace["parse_failures"] += int(np.asarray(failures)[j])
+                if ended[i]:
+                    records[trace["index"]] = _record(trace, _info_of(infos, i))
                     finished += 1
                     bar.update(1)
                     if on_block is not None and finished % block_size == 0:
                         done = [r for r in records if r is not None]
                         on_block(finished, float(np.mean([r["success"] for r in done])))
-                    start_next(i)
+            more = ended & (started < first[1:] - first[:-1])
+            active &= ~ended | more
+            if more.any():
+                obs, infos = venv.reset(options={"reset_mask": more})
+                for i in np.flatnonzero(more):
+                    begin(i, _info_of(infos, i))
         bar.close()
     finally:
-        pool.close()
+        venv.close()
     return records  # type: ignore[return-value]
+
+
+def _info_of(infos: dict, i: int) -> dict:
+    """Env i's info out of the vector env's batched infos (one array per key)."""
+    return {k: v[i] for k, v in infos.items() if not k.startswith("_")}
 
 
 def _record(state: dict, info: dict) -> dict:

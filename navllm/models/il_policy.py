@@ -352,11 +352,21 @@ def load_policy(path: str | Path, device: torch.device | str = "cpu") -> ILPolic
 
 
 class ILAgent:
-    """Runs an ILPolicy in the evaluation loop: keeps each env's GRU state and previous action.
+    """Runs an ILPolicy in the evaluation loop (the navllm.eval.agent.Agent protocol): keeps each
+    env slot's GRU state and previous action.
 
-    act(obs, episode_start) takes the observation dict batched over envs (numpy) and returns
-    int64 actions; `last_action_probs` (num_envs, n_actions) holds the softmax of that step.
-    `deterministic=True` takes the argmax (the paper's choice), else samples (seeded)."""
+    act(obs, envs) takes the observation dict of the slots `envs` (numpy, one row per slot) and
+    returns int64 actions; `last_action_probs` (len(envs), n_actions) holds that step's softmax
+    and `last_features` the GRU features. `deterministic=True` takes the argmax (the paper's
+    choice), else samples from the slot's episode generator (seeded by (seed, episode id)).
+
+    The forward always runs on FORWARD_BATCH rows (the slots' rows, zero rows after them; more
+    slots go in chunks): a conv or GEMM over another number of rows can round differently in
+    the last bits (B=1 vs B=8 logits differ by ~1e-9 here), which would let num_envs and the
+    neighbouring episodes change an episode's samples. At one shape a row's result does not
+    depend on its position or on the other rows (tests/test_eval.py checks it)."""
+
+    FORWARD_BATCH = 8  # eval.num_envs' default: no padding there
 
     def __init__(self, policy: ILPolicy, deterministic: bool = True, device: str | torch.device | None = None,
                  seed: int = 0):
@@ -374,27 +384,59 @@ class ILAgent:
         self.num_envs = num_envs
         self.hidden = self.policy.initial_hidden(num_envs, self.device)
         self.prev_actions = torch.zeros(num_envs, dtype=torch.long, device=self.device)  # encoded
-        self.last_action_probs = np.full((num_envs, self.policy.cfg.n_actions), 1.0 / self.policy.cfg.n_actions)
-        self.last_features = None
-        self.generator = torch.Generator(device="cpu").manual_seed(self.seed)
+        self.episode_start = np.zeros(num_envs, dtype=bool)
+        self.generators: list[torch.Generator | None] = [None] * num_envs
+        self.last_action_probs = self.last_features = None
 
-    def act(self, obs: Mapping[str, np.ndarray], episode_start: np.ndarray) -> np.ndarray:
+    def start_episode(self, env: int, episode) -> None:
+        from navllm.eval.agent import episode_seed
+
+        self.hidden[:, env] = 0.0
+        self.prev_actions[env] = 0
+        self.episode_start[env] = True
+        self.generators[env] = torch.Generator(device="cpu").manual_seed(episode_seed(self.seed, episode.episode_id))
+
+    def _forward(self, obs: Mapping[str, np.ndarray], envs: np.ndarray):
+        """(logits, hidden, features) of slots `envs`, computed FORWARD_BATCH rows at a time."""
+        B = self.FORWARD_BATCH
+        logits, hidden, features = [], [], []
+        for lo in range(0, len(envs), B):
+            rows = torch.as_tensor(envs[lo:lo + B], device=self.device)
+            n = len(rows)
+            batch = {k: _pad_rows(torch.as_tensor(np.asarray(obs[k])[lo:lo + B]), B) for k in self.policy.obs_keys}
+            start = torch.as_tensor(self.episode_start[envs[lo:lo + B]], device=self.device)
+            out = self.policy(batch, _pad_rows(self.prev_actions[rows], B), _pad_rows(self.hidden[:, rows], B, dim=1),
+                              _pad_rows(start, B))
+            logits.append(out.logits[:n])
+            hidden.append(out.hidden[:, :n])
+            features.append(out.features[:n])
+        return torch.cat(logits), torch.cat(hidden, dim=1), torch.cat(features)
+
+    def act(self, obs: Mapping[str, np.ndarray], envs) -> np.ndarray:
         if self.num_envs == 0:
             raise RuntimeError("ILAgent.act called before reset(num_envs)")
-        start = torch.as_tensor(np.asarray(episode_start, dtype=bool).reshape(-1), device=self.device)
-        if start.numel() != self.num_envs:
-            raise ValueError(f"episode_start has {start.numel()} entries but reset() was given "
-                             f"num_envs={self.num_envs}")
-        batch = {k: torch.as_tensor(np.asarray(obs[k])) for k in self.policy.obs_keys}
+        envs = np.asarray(envs, dtype=np.int64).reshape(-1)
+        if len(envs) == 0 or envs.min() < 0 or envs.max() >= self.num_envs:
+            raise ValueError(f"envs {envs.tolist()}: expected some of the num_envs={self.num_envs} slots of reset()")
         with torch.inference_mode():
-            out = self.policy(batch, self.prev_actions, self.hidden, start)
-            probs = torch.softmax(out.logits.float(), dim=-1)
+            logits, hidden, features = self._forward(obs, envs)
+            probs = torch.softmax(logits.float(), dim=-1).cpu()
             if self.deterministic:
                 actions = probs.argmax(dim=-1)
-            else:
-                actions = torch.multinomial(probs.cpu(), 1, generator=self.generator).view(-1).to(self.device)
-        self.hidden = out.hidden
-        self.prev_actions = actions + 1
-        self.last_features = out.features.cpu().numpy()
-        self.last_action_probs = probs.cpu().numpy().astype(np.float64)
-        return actions.cpu().numpy().astype(np.int64)
+            else:  # each slot draws from its own episode's generator
+                actions = torch.stack([torch.multinomial(probs[j], 1, generator=self.generators[env])[0]
+                                       for j, env in enumerate(envs)])
+        rows = torch.as_tensor(envs, device=self.device)
+        self.hidden[:, rows] = hidden
+        self.prev_actions[rows] = actions.to(self.device) + 1
+        self.episode_start[envs] = False
+        self.last_features = features.cpu().numpy()
+        self.last_action_probs = probs.numpy().astype(np.float64)
+        return actions.numpy().astype(np.int64)
+
+
+def _pad_rows(x: torch.Tensor, rows: int, dim: int = 0) -> torch.Tensor:
+    """`x` with zero rows appended along `dim` up to `rows`."""
+    shape = list(x.shape)
+    shape[dim] = rows - x.shape[dim]
+    return torch.cat([x, x.new_zeros(shape)], dim=dim)

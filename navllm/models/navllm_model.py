@@ -301,8 +301,9 @@ def build_navllm(cfg, obs_encoder=None, obs_dim=None, history_dim=None, cache_di
 class ObsWindow:
     """Rolling per-env buffer of the last `window` steps for model.history=consecutive_obs.
 
-    push(features (N, 32, Dq), gps (N, 2), compass (N, 1), episode_start (N,) bool) -> batch
-    entries window_*; record(actions) after acting stores the previous action."""
+    start(env) empties env's window (an episode begins); push(envs, features (n, 32, Dq), gps
+    (n, 2), compass (n, 1)) appends a step for each env in `envs` and returns the batch entries
+    window_* of those envs; record(envs, actions) after acting stores their previous action."""
 
     def __init__(self, num_envs: int, window: int = 15):
         self.n, self.w = num_envs, window
@@ -313,22 +314,27 @@ class ObsWindow:
         self.mask = np.zeros((num_envs, window), bool)
         self.last_action = np.zeros(num_envs, np.int64)  # 0 = episode start, else a + 1
 
-    def push(self, features, gps, compass, episode_start) -> dict:
+    def start(self, env: int) -> None:
+        self.gps[env], self.compass[env], self.prev[env], self.mask[env] = 0.0, 0.0, 0, False
+        if self.feats is not None:
+            self.feats[env] = 0.0
+        self.last_action[env] = 0
+
+    def push(self, envs, features, gps, compass) -> dict:
+        envs = np.asarray(envs, np.int64).reshape(-1)
         f = features.detach().cpu() if torch.is_tensor(features) else torch.as_tensor(features)
         if self.feats is None:
             self.feats = torch.zeros((self.n, self.w, *f.shape[1:]))
-        start = np.asarray(episode_start, bool)
-        self.mask[start] = False
-        self.last_action[start] = 0
+        rows = torch.as_tensor(envs)
         for arr in (self.gps, self.compass, self.prev, self.mask):
-            arr[:] = np.roll(arr, -1, axis=1)
-        self.feats = torch.roll(self.feats, -1, dims=1)
-        self.feats[:, -1] = f
-        self.gps[:, -1], self.compass[:, -1] = np.asarray(gps), np.asarray(compass)
-        self.prev[:, -1], self.mask[:, -1] = self.last_action, True
-        return {"window_features": self.feats.clone(), "window_gps": self.gps.copy(),
-                "window_compass": self.compass.copy(), "window_prev_action": self.prev.copy(),
-                "window_mask": self.mask.copy()}
+            arr[envs] = np.roll(arr[envs], -1, axis=1)
+        self.feats[rows] = torch.roll(self.feats[rows], -1, dims=1)
+        self.feats[rows, -1] = f
+        self.gps[envs, -1], self.compass[envs, -1] = np.asarray(gps), np.asarray(compass)
+        self.prev[envs, -1], self.mask[envs, -1] = self.last_action[envs], True
+        return {"window_features": self.feats[rows].clone(), "window_gps": self.gps[envs],
+                "window_compass": self.compass[envs], "window_prev_action": self.prev[envs],
+                "window_mask": self.mask[envs]}
 
-    def record(self, actions) -> None:
-        self.last_action = np.asarray(actions, np.int64) + 1
+    def record(self, envs, actions) -> None:
+        self.last_action[np.asarray(envs, np.int64).reshape(-1)] = np.asarray(actions, np.int64) + 1

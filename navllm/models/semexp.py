@@ -450,22 +450,22 @@ class SemExpAgent:
 
     def reset(self, num_envs: int) -> None:
         self.num_envs = num_envs
-        self.states = [self._new_state() for _ in range(num_envs)]
-        self.last_action_probs = np.full((num_envs, NUM_ACTIONS), 1.0 / NUM_ACTIONS)
+        self.states = [None] * num_envs
+
+    def start_episode(self, env: int, episode) -> None:
+        self.states[env] = self._new_state()  # a new map; SemExp samples nothing
 
     def _new_state(self) -> _EnvState:
         spins = int(round(360.0 / self.cam.turn_deg)) if self.cfg.initial_spin else 0
         return _EnvState(map=SemanticMap(self.cfg, self.cam), spin_left=spins)
 
-    def act(self, obs: Mapping[str, np.ndarray], episode_start: np.ndarray) -> np.ndarray:
+    def act(self, obs: Mapping[str, np.ndarray], envs) -> np.ndarray:
         for key in ("depth", "semantic", "gps", "compass", "objectgoal"):
             if key not in obs:
                 raise KeyError(f"SemExpAgent needs obs[{key!r}]; the observation dict has {sorted(obs)}")
-        actions = np.zeros(self.num_envs, np.int64)
-        for i in range(self.num_envs):
-            if episode_start[i]:
-                self.states[i] = self._new_state()
-            actions[i] = self.step_env(self.states[i], {k: np.asarray(v[i]) for k, v in obs.items()})
+        actions = np.zeros(len(envs), np.int64)
+        for j, env in enumerate(envs):
+            actions[j] = self.step_env(self.states[env], {k: np.asarray(v[j]) for k, v in obs.items()})
         self.last_action_probs = np.eye(NUM_ACTIONS)[actions]
         return actions
 

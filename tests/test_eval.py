@@ -1,0 +1,135 @@
+"""Evaluation: an episode's record depends only on (agent, episode, seed) -- not on
+eval.num_envs, nor on which other episodes are evaluated.
+
+Real pybullet episodes of the tiny profile (its 8 val episodes, cut short), real but untrained
+agents (determinism needs no training): IL sampling its actions, a tiny NavLLM with the IL
+policy as history collector, SemExp. Each plays the 8 episodes with 1, 3 and 8 envs, and the
+first 5 alone; all four runs must give identical records. The step limits keep the test short
+(NavLLM: ~30 ms per env step); IL's sampled STOPs end episodes at different steps, so envs
+finish their queues at different times.
+"""
+import numpy as np
+import pytest
+import torch
+from omegaconf import OmegaConf
+from transformers.utils import logging
+
+from navllm.config import load_config
+from navllm.eval.agent import RandomAgent, episode_seed
+from navllm.eval.evaluate import evaluate
+from navllm.models.il_policy import ILAgent, ILPolicy
+from navllm.sim.episodes import make_episodes
+
+logging.disable_progress_bar()
+logging.set_verbosity_error()
+TINY_LLM = {"name": "tiny", "seed": 0, "vocab_size": 400, "hidden_size": 64, "intermediate_size": 128,
+            "num_layers": 2, "num_heads": 4, "corpus_size": 100, "pretrain": {"steps": 0}}
+SMALL_QFORMER = {"hidden_size": 16, "num_layers": 1, "num_heads": 2, "intermediate_size": 32}
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    torch.set_num_threads(1)
+    return load_config(["+variant=il", "profile=tiny"])
+
+
+@pytest.fixture(scope="module")
+def episodes(cfg):
+    return make_episodes("val", cfg.sim, seed=0)
+
+
+@pytest.fixture(scope="module")
+def policy(cfg):
+    """The tiny profile's IL policy, untrained; STOP made unlikely so that most episodes run
+    to the step limit and a few stop on a sample."""
+    policy_cfg = OmegaConf.to_container(cfg.policy, resolve=True)
+    policy_cfg["image_size"] = list(cfg.sim.image_size)
+    torch.manual_seed(0)
+    policy = ILPolicy(policy_cfg).eval()
+    with torch.no_grad():
+        policy.actor.bias[0] = -2.0
+    return policy
+
+
+def make_il(cfg, policy, tmp_path_factory):
+    return ILAgent(policy, deterministic=False, seed=3)
+
+
+def make_navllm(cfg, policy, tmp_path_factory):
+    from navllm.models.llm import build_tiny_llm, load_llm
+    from navllm.models.navllm_agent import NavLLMAgent
+    from navllm.models.navllm_model import NavLLM
+    from navllm.models.obs_encoder import build_sim_encoder
+
+    llm, tok = load_llm({**TINY_LLM, "path": str(build_tiny_llm(tmp_path_factory.mktemp("llm"), TINY_LLM, log=None))})
+    small = {"hidden_size": 32, "intermediate_size": 64, "num_layers": 1, "num_heads": 2}
+    encoder = build_sim_encoder({"image_size": 32, "patch_size": 8, "vision": small, "qformer": small})
+    model = NavLLM({"history": "collector", "history_qformer": SMALL_QFORMER}, llm, tok, obs_encoder=encoder,
+                   history_dim=policy.hidden_size)
+    return NavLLMAgent(model, policy)
+
+
+def make_semexp(cfg, policy, tmp_path_factory):
+    from navllm.models.semexp import SemExpAgent
+
+    return SemExpAgent(OmegaConf.to_container(cfg.training.semexp.agent, resolve=True),
+                       OmegaConf.to_container(cfg.sim, resolve=True))
+
+
+@pytest.mark.parametrize("make_agent,max_steps", [(make_il, 40), (make_navllm, 12), (make_semexp, 24)],
+                         ids=["il_sampled", "navllm", "semexp"])
+def test_records_do_not_depend_on_num_envs_or_the_other_episodes(cfg, episodes, policy, make_agent, max_steps,
+                                                                  tmp_path_factory):
+    from navllm.stages import env_factory
+
+    cfg = OmegaConf.merge(cfg, {"eval": {"max_steps": max_steps}})
+    agent = make_agent(cfg, policy, tmp_path_factory)  # one agent for every run: reset() must forget
+    runs = {n: evaluate(agent, episodes, env_factory(cfg, "val"), num_envs=n, progress=False) for n in (8, 3, 1)}
+    assert [r["episode_id"] for r in runs[1]] == [e.episode_id for e in episodes]
+    for n in (3, 8):
+        for one, other in zip(runs[1], runs[n]):
+            assert one == other, f"episode {one['episode_id']}: num_envs=1 and num_envs={n} differ"
+    alone = evaluate(agent, episodes[:5], env_factory(cfg, "val"), num_envs=8, progress=False)  # 5 envs
+    assert alone == runs[1][:5]
+    if make_agent is make_il:
+        steps = [r["steps"] for r in runs[1]]
+        assert max(steps) == max_steps and len(set(steps)) > 3, steps
+
+
+def test_fixed_forward_batch_makes_a_row_independent_of_its_company(policy):
+    """ILAgent's forward for one env gives the same bits alone, among 8, or among 10 (two chunks)."""
+    from navllm.sim.episodes import Episode
+
+    g = np.random.default_rng(0)
+    obs = {"rgb": g.integers(0, 256, (10, 32, 32, 3), dtype=np.uint8),
+           "gps": g.standard_normal((10, 2)).astype(np.float32),
+           "compass": g.standard_normal((10, 1)).astype(np.float32), "objectgoal": g.integers(0, 6, (10, 1)),
+           "semantic": g.integers(-1, 7, (10, 32, 32, 1)).astype(np.int8),
+           "depth": g.random((10, 32, 32, 1)).astype(np.float32)}
+    features = {}
+    for envs in (np.arange(10), np.arange(8), np.array([7]), np.array([9, 7, 2])):
+        agent = ILAgent(policy)
+        agent.reset(10)
+        for env in envs:
+            agent.start_episode(env, Episode(f"e{env}", "val", 0, (0.0, 0.0), 0.0, 0, 1.0))
+        for _ in range(2):  # the second step runs on the GRU state of the first
+            agent.act({k: v[envs] for k, v in obs.items()}, envs)
+        features[tuple(envs)] = dict(zip(envs.tolist(), agent.last_features))
+    for company, rows in features.items():
+        assert np.array_equal(rows[7], features[(7,)][7]), company
+    assert np.array_equal(features[tuple(range(10))][2], features[(9, 7, 2)][2])
+
+
+def test_episode_seed_is_stable_and_separates_episodes():
+    # a literal: Python's hash() of a string would change from one process to the next
+    assert episode_seed(0, "val_00000") == episode_seed(0, "val_00000") == 8434260739389989991
+    assert len({episode_seed(s, e) for s in (0, 1) for e in ("val_00000", "val_00001")}) == 4
+    agent = RandomAgent(seed=0)
+    agent.reset(2)
+    from navllm.sim.episodes import Episode
+
+    ep = Episode("val_00000", "val", 0, (0.0, 0.0), 0.0, 0, 1.0)
+    agent.start_episode(1, ep)
+    first = [int(agent.act({}, np.array([1]))[0]) for _ in range(20)]
+    agent.start_episode(0, ep)  # the same episode in another slot draws the same actions
+    assert [int(agent.act({}, np.array([0]))[0]) for _ in range(20)] == first
