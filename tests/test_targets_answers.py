@@ -97,3 +97,22 @@ def test_malformed_answers_fall_back_and_are_counted():
     assert (out.actions == FALLBACK_ACTION).all()
     out = parse_answers(["fly away", "turn right"], "action")
     assert out.failures == 1 and out.actions.tolist() == [FALLBACK_ACTION, 3]
+
+
+def test_ties_go_to_the_suggestion_then_to_the_lowest_action_that_is_not_stop():
+    from navllm.models.answers import choose_action, choose_actions
+    from navllm.sim.actions import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT
+
+    tie = np.array([0.4, 0.4, 0.0, 0.2, 0.0, 0.0])                       # stop and move forward
+    assert choose_action(tie) == MOVE_FORWARD                             # argmax would stop
+    assert choose_action(tie, [0.5, 0.3, 0.1, 0.1, 0.0, 0.0]) == STOP     # the suggestion prefers stop
+    assert choose_action([0.0, 0.3, 0.3, 0.3, 0.1, 0.0], [0.1, 0.2, 0.2, 0.4, 0.1, 0.0]) == TURN_RIGHT
+    assert choose_action([0.0, 0.3, 0.3, 0.3, 0.1, 0.0], [0.4, 0.2, 0.2, 0.1, 0.1, 0.0]) == MOVE_FORWARD
+    assert choose_action([0.6, 0.4, 0.0, 0.0, 0.0, 0.0]) == STOP         # stop strictly first
+    assert choose_action([0.2, 0.2, 0.2, 0.2, 0.2, 0.0], np.full(6, 1 / 6)) == MOVE_FORWARD
+    assert choose_actions(np.array([tie, tie]), np.array([[0.5, 0.3, 0, 0.2, 0, 0], [0, 0.1, 0.9, 0, 0, 0]])).tolist() \
+        == [STOP, MOVE_FORWARD]
+    # the parsed answer follows the rule (a two-decimal sentence ties often)
+    parsed = parse_answers([format_distribution([0.3, 0.3, 0.3, 0.1, 0.0, 0.0])] * 2, "distribution",
+                           np.array([[0.2, 0.2, 0.5, 0.1, 0.0, 0.0], [0.3, 0.2, 0.2, 0.3, 0.0, 0.0]]))
+    assert parsed.actions.tolist() == [TURN_LEFT, STOP]

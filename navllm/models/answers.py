@@ -19,6 +19,13 @@ Parsing never raises. A malformed answer (a missing action, a number that is not
 all six numbers zero, no known action phrase) falls back to `fallback` -- the history
 collector's suggested distribution when the caller has one, else a one-hot move_forward
 (`FALLBACK_ACTION`) -- and is counted as a parse failure (the eval's `parse_failure_rate`).
+
+The action taken is the most likely one (`choose_actions`). Two decimals make ties common
+(0.40 / 0.40); argmax would give them to the lowest id, STOP, which ends the episode for good.
+A tie goes instead to the tied action the history collector's (unrounded) suggestion rates
+highest -- the information the rounding threw away, and what the model mostly copies -- and
+then to the lowest-numbered tied action other than STOP: STOP is taken only when the answer
+(or the suggestion, among the tied actions) puts it strictly first.
 """
 from __future__ import annotations
 
@@ -27,7 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from navllm.sim.actions import ACTION_NAMES, MOVE_FORWARD, NUM_ACTIONS
+from navllm.sim.actions import ACTION_NAMES, MOVE_FORWARD, NUM_ACTIONS, STOP
 
 FALLBACK_ACTION = MOVE_FORWARD
 OUTPUT_FORMS = ("distribution", "action")
@@ -123,10 +130,30 @@ def parse_action(text: str) -> int | None:
     return ACTION_NAMES.index(phrase)
 
 
+def choose_action(scores, suggested=None) -> int:
+    """The action with the highest score (probability or log-probability); ties go to the tied
+    action with the highest `suggested` probability (the history collector's suggestion, if
+    any), then to the lowest tied id that is not STOP (see the module docstring)."""
+    scores = np.asarray(scores, dtype=np.float64)
+    tied = np.flatnonzero(scores == scores.max())
+    if len(tied) > 1 and suggested is not None:
+        s = np.asarray(suggested, dtype=np.float64)[tied]
+        tied = tied[s == s.max()]
+    if len(tied) > 1:
+        tied = tied[tied != STOP]
+    return int(tied[0])
+
+
+def choose_actions(scores, suggested=None) -> np.ndarray:
+    """choose_action per row: scores (B, 6), suggested (B, 6) or None -> (B,) int64."""
+    return np.array([choose_action(row, None if suggested is None else suggested[i])
+                     for i, row in enumerate(np.asarray(scores))], dtype=np.int64)
+
+
 @dataclass
 class ParsedAnswers:
     probs: np.ndarray      # (B, 6) float64; a one-hot for the action form
-    actions: np.ndarray    # (B,) int64, argmax of probs (lowest id on ties)
+    actions: np.ndarray    # (B,) int64, the most likely action of probs (choose_actions' tie rule)
     failed: np.ndarray     # (B,) bool: the answer was malformed and the fallback was used
 
     @property
@@ -143,7 +170,8 @@ def _fallback_probs(fallback, i: int) -> np.ndarray:
 
 
 def parse_answers(texts, form: str, fallback=None) -> ParsedAnswers:
-    """Parse a batch of answers; `fallback` (B, 6) is the history collector's suggestion or None."""
+    """Parse a batch of answers; `fallback` (B, 6) is the history collector's suggestion or None
+    (also what breaks ties between the most likely actions)."""
     if form not in OUTPUT_FORMS:
         raise ValueError(f"unknown model.output {form!r}; expected one of {OUTPUT_FORMS}")
     probs = np.zeros((len(texts), NUM_ACTIONS))
@@ -158,4 +186,4 @@ def parse_answers(texts, form: str, fallback=None) -> ParsedAnswers:
             failed[i] = True
             p = _fallback_probs(fallback, i)
         probs[i] = p
-    return ParsedAnswers(probs=probs, actions=probs.argmax(axis=1).astype(np.int64), failed=failed)
+    return ParsedAnswers(probs=probs, actions=choose_actions(probs, fallback), failed=failed)

@@ -28,7 +28,7 @@ principle break differently.
 
 `score_actions` (direct-action form) scores the six phrases exactly: log p(phrase + eos |
 prompt) summed over tokens, from one prefill and one forward over all 6 candidates per env
-(the cache repeated 6x); the answer is the argmax.
+(the cache repeated 6x); the answer is the best-scoring phrase (ties: answers.choose_action).
 """
 from __future__ import annotations
 

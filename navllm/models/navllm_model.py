@@ -48,7 +48,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from navllm.models.answers import format_action, parse_answers, round_hundredths
+from navllm.models.answers import choose_actions, format_action, parse_answers, round_hundredths
 from navllm.models.decoding import (AnswerTemplate, PrefixCache, answer_length, decode_distribution,
                                     generate_answers, score_actions)
 from navllm.models.prompt import HISTORY_BLOCKS, Prompter, splice
@@ -99,7 +99,7 @@ class HistoryProjector(nn.Module):
 @dataclass
 class NavLLMOutput:
     actions: np.ndarray      # (B,) int64
-    probs: np.ndarray        # (B, 6) the distribution the action is the argmax of
+    probs: np.ndarray        # (B, 6) the distribution the action is the most likely of (ties: answers.py)
     failed: np.ndarray       # (B,) bool: malformed answer, fallback used
     texts: list              # the answers as text
     parse_failures: int = 0
@@ -252,7 +252,7 @@ class NavLLM(nn.Module):
         scores = score_actions(self.llm, sp.inputs_embeds, sp.attention_mask, self.template, self.prefix_cache,
                                sp.text_prefixes)
         probs = scores.softmax(-1).double().cpu().numpy()
-        actions = scores.argmax(-1).cpu().numpy().astype(np.int64)
+        actions = choose_actions(scores.double().cpu().numpy(), fallback)  # the same tie rule
         texts = [format_action(int(a)) for a in actions]
         return NavLLMOutput(actions, probs, np.zeros(len(actions), bool), texts, 0)
 
