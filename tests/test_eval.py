@@ -15,10 +15,10 @@ from omegaconf import OmegaConf
 from transformers.utils import logging
 
 from navllm.config import load_config
-from navllm.eval.agent import RandomAgent, episode_seed
+from navllm.eval.agent import RandomAgent
 from navllm.eval.evaluate import evaluate
 from navllm.models.il_policy import ILAgent, ILPolicy
-from navllm.sim.episodes import make_episodes
+from navllm.sim.episodes import Episode, episode_seed, make_episodes
 
 logging.disable_progress_bar()
 logging.set_verbosity_error()
@@ -98,8 +98,6 @@ def test_records_do_not_depend_on_num_envs_or_the_other_episodes(cfg, episodes, 
 
 def test_fixed_forward_batch_makes_a_row_independent_of_its_company(policy):
     """ILAgent's forward for one env gives the same bits alone, among 8, or among 10 (two chunks)."""
-    from navllm.sim.episodes import Episode
-
     g = np.random.default_rng(0)
     obs = {"rgb": g.integers(0, 256, (10, 32, 32, 3), dtype=np.uint8),
            "gps": g.standard_normal((10, 2)).astype(np.float32),
@@ -126,8 +124,6 @@ def test_episode_seed_is_stable_and_separates_episodes():
     assert len({episode_seed(s, e) for s in (0, 1) for e in ("val_00000", "val_00001")}) == 4
     agent = RandomAgent(seed=0)
     agent.reset(2)
-    from navllm.sim.episodes import Episode
-
     ep = Episode("val_00000", "val", 0, (0.0, 0.0), 0.0, 0, 1.0)
     agent.start_episode(1, ep)
     first = [int(agent.act({}, np.array([1]))[0]) for _ in range(20)]

@@ -9,19 +9,18 @@ not on which slot plays it, what the other slots play, or how many slots there a
 `eval.num_envs` and `eval.episodes` never change an episode's record. So:
 - `start_episode` clears everything the slot remembers (recurrent state, previous action,
   map, observation window) and, in an agent that samples, gives the slot a fresh generator
-  seeded by `episode_seed(seed, episode.episode_id)`;
+  seeded by `episode_seed(seed, episode.episode_id)` (navllm.sim.episodes);
 - a network's output for one env must not depend on the batch around it: a forward over a
   different number of rows can round differently in the last bits (see ILAgent, NavLLMAgent).
 """
 from __future__ import annotations
 
-import hashlib
 from typing import Protocol
 
 import numpy as np
 
 from navllm.sim.actions import NUM_ACTIONS
-from navllm.sim.episodes import Episode
+from navllm.sim.episodes import Episode, episode_seed
 
 
 class Agent(Protocol):
@@ -33,13 +32,6 @@ class Agent(Protocol):
 
     def act(self, obs: dict[str, np.ndarray], envs: np.ndarray) -> np.ndarray:
         """One int64 action per slot in `envs` (rows of `obs` in the same order)."""
-
-
-def episode_seed(seed: int, episode_id: str) -> int:
-    """A 63-bit seed from (seed, episode id), the same in every process and run (Python's hash()
-    of a string is salted per process)."""
-    digest = hashlib.blake2b(f"{int(seed)}/{episode_id}".encode(), digest_size=8).digest()
-    return int.from_bytes(digest, "little") >> 1
 
 
 class RandomAgent:

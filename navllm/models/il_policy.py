@@ -42,6 +42,7 @@ from safetensors.torch import load_file, save_file
 
 from navllm.config import to_plain
 from navllm.models.resnet import ResNetEncoder
+from navllm.sim.episodes import episode_seed
 
 FORMAT_VERSION = "1"
 BASE_OBS_KEYS = ("rgb", "gps", "compass", "objectgoal")
@@ -389,8 +390,6 @@ class ILAgent:
         self.last_action_probs = self.last_features = None
 
     def start_episode(self, env: int, episode) -> None:
-        from navllm.eval.agent import episode_seed
-
         self.hidden[:, env] = 0.0
         self.prev_actions[env] = 0
         self.episode_start[env] = True

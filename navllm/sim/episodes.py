@@ -8,6 +8,7 @@ within depth range), at least `episode_sampling.min_geodesic` from the goal, so 
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import zlib
@@ -31,6 +32,13 @@ class Episode:
     start_heading: float
     goal_category: int
     geodesic_start: float  # DistanceToGoal at the start (m)
+
+
+def episode_seed(seed: int, episode_id: str) -> int:
+    """A 63-bit seed for an agent's randomness in one episode (navllm.eval.agent), from (seed,
+    episode id): the same in every process and run (Python's hash() of a string is salted)."""
+    digest = hashlib.blake2b(f"{int(seed)}/{episode_id}".encode(), digest_size=8).digest()
+    return int.from_bytes(digest, "little") >> 1
 
 
 def home_of(episode: Episode, sim_cfg) -> Home:
