@@ -3,7 +3,7 @@ eval.num_envs, nor on which other episodes are evaluated.
 
 Real pybullet episodes of the tiny profile (its 8 val episodes, cut short), real but untrained
 agents (determinism needs no training): IL sampling its actions, a tiny NavLLM with the IL
-policy as history collector, SemExp. Each plays the 8 episodes with 1, 3 and 8 envs, and the
+policy as history collector (and one with a window of observations), SemExp. Each plays the 8 episodes with 1, 3 and 8 envs, and the
 first 5 alone; all four runs must give identical records. The step limits keep the test short
 (NavLLM: ~30 ms per env step); IL's sampled STOPs end episodes at different steps, so envs
 finish their queues at different times.
@@ -55,7 +55,7 @@ def make_il(cfg, policy, tmp_path_factory):
     return ILAgent(policy, deterministic=False, seed=3)
 
 
-def make_navllm(cfg, policy, tmp_path_factory):
+def make_navllm(cfg, policy, tmp_path_factory, model_cfg=None):
     from navllm.models.llm import build_tiny_llm, load_llm
     from navllm.models.navllm_agent import NavLLMAgent
     from navllm.models.navllm_model import NavLLM
@@ -64,9 +64,15 @@ def make_navllm(cfg, policy, tmp_path_factory):
     llm, tok = load_llm({**TINY_LLM, "path": str(build_tiny_llm(tmp_path_factory.mktemp("llm"), TINY_LLM, log=None))})
     small = {"hidden_size": 32, "intermediate_size": 64, "num_layers": 1, "num_heads": 2}
     encoder = build_sim_encoder({"image_size": 32, "patch_size": 8, "vision": small, "qformer": small})
-    model = NavLLM({"history": "collector", "history_qformer": SMALL_QFORMER}, llm, tok, obs_encoder=encoder,
+    model_cfg = model_cfg or {"history": "collector"}  # the full variant
+    model = NavLLM({**model_cfg, "history_qformer": SMALL_QFORMER}, llm, tok, obs_encoder=encoder,
                    history_dim=policy.hidden_size)
     return NavLLMAgent(model, policy)
+
+
+def make_navllm_window(cfg, policy, tmp_path_factory):
+    """The consecutive_obs variant: each env's window of its last 15 observations."""
+    return make_navllm(cfg, policy, tmp_path_factory, {"history": "consecutive_obs", "output": "action"})
 
 
 def make_semexp(cfg, policy, tmp_path_factory):
@@ -76,8 +82,9 @@ def make_semexp(cfg, policy, tmp_path_factory):
                        OmegaConf.to_container(cfg.sim, resolve=True))
 
 
-@pytest.mark.parametrize("make_agent,max_steps", [(make_il, 40), (make_navllm, 12), (make_semexp, 24)],
-                         ids=["il_sampled", "navllm", "semexp"])
+@pytest.mark.parametrize("make_agent,max_steps",
+                         [(make_il, 40), (make_navllm, 12), (make_navllm_window, 8), (make_semexp, 24)],
+                         ids=["il_sampled", "navllm", "navllm_window", "semexp"])
 def test_records_do_not_depend_on_num_envs_or_the_other_episodes(cfg, episodes, policy, make_agent, max_steps,
                                                                   tmp_path_factory):
     from navllm.stages import env_factory
