@@ -29,6 +29,7 @@ Subsets: `reset(options={"reset_mask": mask})` resets only the envs where mask i
 their observation and are absent from the infos). Evaluation (navllm/eval/evaluate.py) runs
 with autoreset "disabled": each env plays its own queue of episodes once, reset by the caller
 when one ends, and an env whose queue is empty is no longer stepped.
+
 Workers start with `spawn` (no pybullet or torch state inherited from the parent).
 
 Every process polls its pipe for `spin_s` seconds (yielding the core) before blocking on it: a
