@@ -37,9 +37,10 @@ import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+
+from navllm.checkpoints import load_weights, read_metadata, save_weights
 from navllm.config import to_dataclass
 from navllm.models.resnet import ResNetEncoder
-from navllm.checkpoints import load_weights, read_metadata, save_weights
 from navllm.sim.episodes import episode_seed
 
 FORMAT_VERSION = "1"
