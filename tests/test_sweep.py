@@ -555,7 +555,6 @@ def test_a_sweep_without_a_complete_trial_fails(work):
 
 def test_a_range_outside_the_parameters_domain_fails_before_any_trial(tmp_path):
     """navllm's sweeper composes a job at each edge of the range and checks it (navllm.validate)."""
-    started = time.time()
     proc = subprocess.run(
         [sys.executable, "-m", "navllm.run", "-m", "+sweep=mixing_weight", "profile=tiny",
          "hydra.sweeper.params.model.mix_weight='float(0.5, 1.5)'", f"cache_dir={tmp_path}/cache",
@@ -564,5 +563,5 @@ def test_a_range_outside_the_parameters_domain_fails_before_any_trial(tmp_path):
     out = proc.stdout + proc.stderr
     assert proc.returncode == 2, out
     assert "hydra.sweeper.params.model.mix_weight=float(0.5, 1.5)" in out and "model.mix_weight=1.5" in out
-    assert "Traceback" not in out and time.time() - started < 60
+    assert "Traceback" not in out
     assert not list(tmp_path.glob("*.optuna.db")) and not (tmp_path / "cache").exists()

@@ -1,7 +1,7 @@
 # Evaluation on the val episodes (navllm/eval).
 split: val
 episodes: ${sim.splits.val.episodes}
-num_envs: 8                 # environments in worker processes; the agent acts on all at once
+num_envs: 8                 # envs on the vector env (several per process); results do not depend on it
 block_size: 10              # episodes per block: intermediate success is reported per block
 deterministic: false        # IL / RL / RL_Ft sample their action (seeded by `seed`), as habitat-baselines'
                             # evaluation (PIRLNav's) does; argmax traps BC policies in turn-bump loops

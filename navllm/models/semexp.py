@@ -243,9 +243,6 @@ class SemanticMap:
                                 np.arange(-r, r + 1e-9, self.cs / 2), indexing="ij")
         self._mark(self.collision, self._to_world(np.stack([fwd.ravel(), left.ravel()], -1), pose))
 
-    def explored_area_m2(self) -> float:
-        return float(self.explored.sum()) * self.cs * self.cs
-
     # -- derived maps --
 
     def window(self, pose, extra_cells: np.ndarray | None = None) -> tuple[slice, slice]:

@@ -1,0 +1,47 @@
+"""Bad input fails before any stage runs: exit 2, one line naming the key, the value and the fix,
+no traceback, and nothing left behind (no MLflow store, no cache entry, no `.partial`)."""
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+
+BAD_INPUTS = [
+    (["+variant=full", "model.mix_weight=1.5"], "model.mix_weight=1.5"),
+    (["+variant=il", "eval.episodes=-1"], "eval.episodes=-1"),
+    (["+variant=il", "eval.episodes=1000"], "eval.episodes=1000"),
+    (["+variant=full", "models/llm=hf", "llm.path=/nonexistent"], "llm.path='/nonexistent': no such directory"),
+    (["+variant=full", "models/llm=hf"], "llm.path=None"),
+    (["+variant=full", "models/obs_encoder=blip2", "obs_encoder.path=/nonexistent"],
+     "obs_encoder.path='/nonexistent'"),
+    (["+variant=il", "training.il.device=cuda:7"], "training.il.device='cuda:7'"),
+    (["+variant=il", "training.il.updates=0"], "training.il.updates=0"),
+    (["+variant=il", "llm=hf"], "models/llm=hf"),
+    (["profile=tiny"], "+variant=NAME"),
+]
+
+
+@pytest.mark.parametrize("overrides,names", BAD_INPUTS, ids=lambda x: " ".join(x) if isinstance(x, list) else None)
+def test_bad_input_fails_in_one_line_and_leaves_nothing(overrides, names, tmp_path):
+    proc = subprocess.run(
+        [sys.executable, "-m", "navllm.run", "profile=tiny", *overrides, f"cache_dir={tmp_path}/cache",
+         f"tracking.uri=sqlite:///{tmp_path}/mlflow.db"],
+        cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(REPO), "HYDRA_FULL_ERROR": "0"},
+        capture_output=True, text=True, timeout=120)
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert len(lines) == 1 and lines[0].startswith("navllm: config error: ") and names in lines[0], lines
+    assert "Fix:" in lines[0] or "models/llm=hf" in lines[0] or "must be" in lines[0]
+    assert not (tmp_path / "cache").exists() and not (tmp_path / "mlflow.db").exists()
+
+
+def test_the_full_traceback_is_one_variable_away(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, "-m", "navllm.run", "+variant=il", "profile=tiny", "eval.episodes=0",
+         f"cache_dir={tmp_path}/cache"],
+        cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(REPO), "HYDRA_FULL_ERROR": "1"},
+        capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0 and "Traceback" in proc.stderr and "ConfigError" in proc.stderr
