@@ -23,7 +23,9 @@ import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 
+from hydra.errors import HydraException
 from omegaconf import DictConfig
+from omegaconf.errors import OmegaConfBaseException
 from tqdm import tqdm
 
 from navllm.config import load_config
@@ -74,6 +76,10 @@ def check_jobs(cfg: DictConfig, jobs_order: list[str], overrides: list[str]) -> 
             check_config(job_config(job, overrides))
         except ConfigError as error:
             raise ConfigError(error.key, f"job {job}: {error}") from None
+        except (HydraException, OmegaConfBaseException) as error:  # it does not even compose
+            first = str(error).strip().splitlines()[0]
+            raise ConfigError("ablate.jobs_order", f"job {job}: {first}. Fix: name a variant in conf/variant/ "
+                              f"or sweep:NAME for a sweep in sweeps/, and check the overrides") from None
 
 
 def main(overrides: list[str]) -> int:

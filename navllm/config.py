@@ -22,18 +22,21 @@ first through its defaults list:
 
 so composing fails on an unknown key or a wrong type, naming the key. Range checks live in each
 dataclass's `__post_init__`, which runs when code builds the dataclass (`to_dataclass`);
-`typed_configs(cfg)` builds all of them, which `navllm.run` does before any stage runs.
+`typed_configs(cfg)` builds all of them (`navllm.config_values.to_dataclass`), which
+`navllm.run` does before any stage runs.
 """
 from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence, TypeVar
+from typing import Any, Sequence
 
 from hydra import compose, initialize_config_dir
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
+
+from navllm.config_values import to_dataclass
 
 CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
 VARIANT_DIR = CONF_DIR / "variant"
@@ -42,8 +45,6 @@ PROFILES = ("tiny", "small", "paper")
 # picks conf/models/llm/hf.yaml for cfg.llm.
 MODEL_GROUPS = {"policy": "models/policy", "model": "models/navllm", "llm": "models/llm",
                 "obs_encoder": "models/obs_encoder", "prompt": "models/prompt", "semexp": "models/semexp"}
-
-T = TypeVar("T")
 
 
 def available_variants() -> list[str]:
@@ -55,18 +56,6 @@ def load_config(overrides: Sequence[str] = ()) -> DictConfig:
     register_schemas()
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
         return compose(config_name="config", overrides=list(overrides))
-
-
-def to_plain(config: Any) -> Any:
-    """OmegaConf nodes -> plain Python containers with every interpolation resolved, also where
-    they sit inside plain dicts and lists (a stage key must hash values, not `${...}` text)."""
-    if OmegaConf.is_config(config):
-        return OmegaConf.to_container(config, resolve=True)
-    if isinstance(config, dict):
-        return {k: to_plain(v) for k, v in config.items()}
-    if isinstance(config, (list, tuple)):
-        return [to_plain(v) for v in config]
-    return config
 
 
 # --- schemas ---------------------------------------------------------------------------------
@@ -86,7 +75,7 @@ class Schema:
 
 def schemas() -> list[Schema]:
     """Every typed component. The dataclasses are imported here, not at the top of this
-    module, because their modules import this one (`to_plain`, `to_dataclass`)."""
+    module, so that composing a config imports them only when it is asked to."""
     from navllm.models.il_policy import PolicyConfig
     from navllm.models.semexp import SemExpConfig
     from navllm.training.finetune import FinetuneConfig
@@ -126,17 +115,6 @@ def _schema_node(schema: type) -> DictConfig:
             for inherited in dataclasses.fields(base):
                 node[inherited.name] = MISSING
     return node
-
-
-def to_dataclass(schema: type[T], config: Any) -> T:
-    """`config` as a `schema` instance: a config node, a plain mapping (e.g. a config read back
-    from a checkpoint) or None (all defaults); an instance passes through. Unknown keys and wrong
-    types fail as at composition, missing keys take the defaults, and `__post_init__` checks
-    the ranges."""
-    if isinstance(config, schema):
-        return config
-    node = OmegaConf.merge(OmegaConf.structured(schema), to_plain(config) or {})
-    return OmegaConf.to_object(node)
 
 
 def check_model_groups(cfg: DictConfig) -> None:

@@ -14,7 +14,7 @@ from typing import Callable
 
 from omegaconf import DictConfig
 
-from navllm.config import to_plain
+from navllm.config_values import to_plain
 from navllm.stages import (
     demos_stage, eval_metrics, eval_stage, examples_stage, finetune_stage, il_stage, llm_stage,
     navllm_agent_factory, obs_encoder_stage, policy_agent, semexp_agent_factory, setup_run,

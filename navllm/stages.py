@@ -27,7 +27,7 @@ import pandas as pd
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from navllm.config import to_plain
+from navllm.config_values import to_plain
 from navllm.tracking.stage_cache import RunContext, StageOutput, run_stage
 
 log = logging.getLogger(__name__)

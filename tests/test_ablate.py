@@ -1,5 +1,6 @@
 """The ablation runner: jobs as parallel `navllm.run` processes sharing stages through the
 cache, a failing job reported with its log and the others finished, a rerun computing nothing."""
+import pytest
 from mlflow.tracking import MlflowClient
 
 from navllm import ablate
@@ -21,19 +22,30 @@ def _eval_runs(tmp):
 
 def test_parallel_jobs_share_stages_and_a_failing_job_does_not_stop_the_rest(tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)  # the jobs' Hydra output dirs land here
-    # semexp and rl both need the world stage: two processes at once, one computes it
-    code = ablate.main(_overrides(tmp_path, ["semexp", "rl", "no_such_variant"]))
+    # semexp and rl both need the world stage: two processes at once, one computes it. rl fails
+    # while it runs (its train_rl cache directory is taken by a file), after the checks passed
+    (tmp_path / "cache").mkdir()
+    (tmp_path / "cache" / "train_rl").write_text("in the way")
+    code = ablate.main(_overrides(tmp_path, ["semexp", "rl"]))
     assert code == 1
     out = capsys.readouterr().out
-    assert "no_such_variant: FAILED" in out and "semexp: done" in out and "rl: done" in out
-    assert "no_such_variant" in (tmp_path / "logs" / "no_such_variant.log").read_text()
+    assert "rl: FAILED" in out and "semexp: done" in out
+    assert "train_rl" in (tmp_path / "logs" / "rl.log").read_text()
     logs = [(tmp_path / "logs" / f"{job}.log").read_text() for job in ("semexp", "rl")]
     assert sum(log.count("stage world        computing") for log in logs) == 1
     assert sum(log.count("stage world        reused") for log in logs) == 1
-    variants = sorted(r.data.tags["navllm.variant"] for r in _eval_runs(tmp_path))
-    assert variants == ["rl", "semexp"]
+    assert [r.data.tags["navllm.variant"] for r in _eval_runs(tmp_path)] == ["semexp"]
 
-    # once finished, a rerun (one job at a time) computes nothing
+    # an unknown job fails the ablation before any job starts, in one line
+    with pytest.raises(SystemExit) as stopped:
+        ablate.main(_overrides(tmp_path, ["semexp", "no_such_variant"]))
+    err = capsys.readouterr().err
+    assert stopped.value.code == 2 and "job no_such_variant" in err and "Fix:" in err
+    assert not (tmp_path / "logs" / "no_such_variant.log").exists()
+
+    # with the way cleared rl runs; once finished, a rerun (one job at a time) computes nothing
+    (tmp_path / "cache" / "train_rl").unlink()
+    assert ablate.main(_overrides(tmp_path, ["semexp", "rl"], jobs=1)) == 0
     assert ablate.main(_overrides(tmp_path, ["semexp", "rl"], jobs=1)) == 0
     for job in ("semexp", "rl"):
         assert "computing" not in (tmp_path / "logs" / f"{job}.log").read_text()

@@ -77,7 +77,7 @@ def test_rl_end_to_end(store):
     train = stage_run("train_rl", "rl")
     assert run.data.tags["navllm.upstream.train_rl"] == train.info.run_id
     check_curves(train.info.run_id, int(cfg.training.ppo.updates))
-    assert "'num_workers': 2" in train.data.params["ppo"]  # two gloo DD-PPO workers
+    assert train.data.params["ppo.num_workers"] == "2"  # two gloo DD-PPO workers
 
 
 @pytest.mark.slow

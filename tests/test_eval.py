@@ -78,7 +78,7 @@ def make_navllm_window(cfg, policy, tmp_path_factory):
 def make_semexp(cfg, policy, tmp_path_factory):
     from navllm.models.semexp import SemExpAgent
 
-    return SemExpAgent(OmegaConf.to_container(cfg.training.semexp.agent, resolve=True),
+    return SemExpAgent(OmegaConf.to_container(cfg.semexp, resolve=True),
                        OmegaConf.to_container(cfg.sim, resolve=True))
 
 

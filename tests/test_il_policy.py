@@ -4,7 +4,7 @@ import pytest
 import torch
 from omegaconf.errors import ConfigKeyError
 
-from navllm.config import to_dataclass
+from navllm.config_values import to_dataclass
 from navllm.models.il_policy import ILAgent, ILPolicy, PolicyConfig, load_policy, save_policy
 from navllm.models.resnet import BACKBONES, ColorJitterShift, GroupNormResNet, ResNetEncoder, RunningMeanAndVar
 

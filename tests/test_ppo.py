@@ -6,7 +6,7 @@ import pytest
 import torch
 from omegaconf.errors import ConfigKeyError
 
-from navllm.config import to_dataclass
+from navllm.config_values import to_dataclass
 from navllm.models.il_policy import ILPolicy
 from navllm.training.ppo import PPOConfig, RolloutStorage, clipped_surrogate, compute_gae, ppo_update
 from navllm.training.rl_ft import RLFtConfig, learning_rates, prepare_policy

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from omegaconf.errors import ConfigKeyError
 
-from navllm.config import to_dataclass
+from navllm.config_values import to_dataclass
 from navllm.models.semexp import (
     Camera, LocalPlanner, SemanticMap, SemExpAgent, SemExpConfig, depth_to_points, steer,
 )

@@ -39,7 +39,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from navllm.checkpoints import load_weights, read_metadata, save_weights
-from navllm.config import to_dataclass
+from navllm.config_values import to_dataclass
 from navllm.models.resnet import ResNetEncoder
 from navllm.sim.episodes import episode_seed
 

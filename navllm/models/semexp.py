@@ -32,7 +32,7 @@ from typing import Any, Mapping
 import numpy as np
 from scipy import ndimage
 
-from navllm.config import to_dataclass, to_plain
+from navllm.config_values import to_dataclass, to_plain
 from navllm.sim.actions import MOVE_FORWARD, NUM_ACTIONS, STOP, TURN_LEFT, TURN_RIGHT
 from navllm.sim.categories import NUM_CATEGORIES
 from navllm.sim.grid import descend, distance_field, wrap_angle

@@ -127,7 +127,7 @@ def flatten(config: Any, prefix: str = "") -> dict[str, str]:
 
 def log_stage_config(ctx: "RunContext", stage_config: Any) -> None:
     """The full resolved config as an artifact; the stage's own config as params."""
-    from navllm.config import to_plain
+    from navllm.config_values import to_plain
 
     run = mlflow.active_run()
     client = MlflowClient()

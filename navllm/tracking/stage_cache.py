@@ -22,7 +22,7 @@ from typing import Any, Callable
 import mlflow
 from omegaconf import DictConfig
 
-from navllm.config import to_plain
+from navllm.config_values import to_plain
 from navllm.locks import file_lock
 from navllm.tracking import mlflow_store
 

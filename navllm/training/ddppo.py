@@ -36,7 +36,7 @@ import torch.distributed as dist
 import torch.multiprocessing as mp
 import torch.nn as nn
 
-from navllm.config import to_dataclass
+from navllm.config_values import to_dataclass
 from navllm.training.ppo import EpisodeSampler, PPOConfig, PPOTrainer, RolloutCollector, linear_decay_lr
 
 log = logging.getLogger(__name__)

@@ -26,7 +26,7 @@ import torch
 from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
-from navllm.config import to_dataclass
+from navllm.config_values import to_dataclass
 from navllm.models.targets import check_mix_weight, mix_targets
 from navllm import checkpoints
 

@@ -35,7 +35,7 @@ import torch.nn.functional as F
 from tqdm.auto import tqdm
 
 from navllm import checkpoints
-from navllm.config import to_dataclass, to_plain
+from navllm.config_values import to_dataclass, to_plain
 from navllm.models.il_policy import ILPolicy, PolicyConfig, save_policy
 
 

@@ -15,7 +15,7 @@ import math
 from dataclasses import dataclass
 from typing import Any, Mapping
 
-from navllm.config import to_dataclass
+from navllm.config_values import to_dataclass
 
 KINDS = ("habitat", "success")
 

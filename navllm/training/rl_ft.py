@@ -27,7 +27,7 @@ import torch
 import torch.nn as nn
 
 from navllm.training.ddppo import PPOJob, launch, ppo_worker
-from navllm.config import to_dataclass
+from navllm.config_values import to_dataclass
 from navllm.training.ppo import PPOConfig
 from navllm.training.rewards import RewardConfig
 

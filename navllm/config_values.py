@@ -1,0 +1,35 @@
+"""Config nodes as plain values and as dataclasses: what every component uses to read its config.
+
+A leaf module (OmegaConf only), so that the components whose dataclasses `navllm.config`
+registers can use it without importing `navllm.config` back.
+"""
+from __future__ import annotations
+
+from typing import Any, TypeVar
+
+from omegaconf import OmegaConf
+
+T = TypeVar("T")
+
+
+def to_plain(config: Any) -> Any:
+    """OmegaConf nodes -> plain Python containers with every interpolation resolved, also where
+    they sit inside plain dicts and lists (a stage key must hash values, not `${...}` text)."""
+    if OmegaConf.is_config(config):
+        return OmegaConf.to_container(config, resolve=True)
+    if isinstance(config, dict):
+        return {k: to_plain(v) for k, v in config.items()}
+    if isinstance(config, (list, tuple)):
+        return [to_plain(v) for v in config]
+    return config
+
+
+def to_dataclass(schema: type[T], config: Any) -> T:
+    """`config` as a `schema` instance: a config node, a plain mapping (e.g. a config read back
+    from a checkpoint) or None (all defaults); an instance passes through. Unknown keys and wrong
+    types fail as at composition, missing keys take the defaults, and `__post_init__` checks
+    the ranges."""
+    if isinstance(config, schema):
+        return config
+    node = OmegaConf.merge(OmegaConf.structured(schema), to_plain(config) or {})
+    return OmegaConf.to_object(node)
