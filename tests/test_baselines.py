@@ -2,6 +2,8 @@
 import math
 
 import pytest
+import torch
+from omegaconf import OmegaConf
 from mlflow.tracking import MlflowClient
 
 from navllm.pipeline import PIPELINES
@@ -119,3 +121,71 @@ def test_rl_training_resumes_from_its_checkpoint(tmp_path):
     steps.clear()
     out = train_rl(cfg, episodes, tmp_path, log_metric=lambda k, v, s: steps.append(s))
     assert set(steps) == {2} and read_metadata(out)["update"] == "3"
+
+
+# --- bit-exact resume: a run stopped after a checkpoint and resumed ends like a straight run ----
+
+SMALL_POLICY = ["policy.hidden_size=32", "policy.visual.output_size=32", "policy.visual.compression_flat_size=64"]
+
+
+def _train_logged(train, cfg, workdir):
+    """Run `train(cfg, workdir, log_metric)`; return (final policy tensors, {(name, step): value})."""
+    from navllm.checkpoints import load_weights
+
+    metrics = {}
+    out = train(cfg, workdir, lambda k, v, s: metrics.__setitem__((k, s), v))
+    return load_weights(out), metrics
+
+
+def _assert_resume_is_exact(train, overrides, tmp_path, updates=4, stop=2):
+    """Straight `updates` updates vs `stop` updates (the checkpoint after update `stop`, as if
+    killed right after it) then a resume to `updates` in the same workdir."""
+    straight, straight_metrics = _train_logged(train, load_config([*overrides, f"{KEY[train]}.updates={updates}"]),
+                                               tmp_path / "straight")
+    _train_logged(train, load_config([*overrides, f"{KEY[train]}.updates={stop}"]), tmp_path / "resumed")
+    resumed, resumed_metrics = _train_logged(train, load_config([*overrides, f"{KEY[train]}.updates={updates}"]),
+                                             tmp_path / "resumed")
+    assert straight.keys() == resumed.keys()
+    different = [k for k in straight if not torch.equal(straight[k], resumed[k])]
+    assert not different, f"final policy tensors differ after a resume: {different[:5]}"
+    wall_clock = {"train/fps"}
+    after = {k: v for k, v in straight_metrics.items() if k[1] >= stop and k[0] not in wall_clock}
+    assert after and after == {k: v for k, v in resumed_metrics.items() if k[0] not in wall_clock}
+
+
+def _train_rl(cfg, workdir, log_metric):
+    from navllm.sim.episodes import make_episodes
+
+    return train_rl(cfg, make_episodes("train", cfg.sim, 0)[:4], workdir, log_metric=log_metric)
+
+
+def _train_rl_ft(cfg, workdir, log_metric):
+    from navllm.models.il_policy import ILPolicy, save_policy
+    from navllm.sim.episodes import make_episodes
+    from navllm.training.rl_ft import train_rl_ft
+
+    il = workdir.parent / "il_policy.safetensors"
+    if not il.exists():  # a freshly initialised policy stands in for the IL checkpoint
+        torch.manual_seed(0)
+        save_policy(il, ILPolicy(OmegaConf.to_container(cfg.policy, resolve=True)))
+    return train_rl_ft(cfg, il, make_episodes("train", cfg.sim, 0)[:4], workdir, log_metric=log_metric)
+
+
+KEY = {_train_rl: "training.ppo", _train_rl_ft: "training.rl_ft"}
+
+
+@pytest.mark.parametrize("workers,envs", [(1, 2), (2, 1)])
+def test_rl_resume_is_bit_exact(tmp_path, workers, envs):
+    # short episodes (max_steps 10 < 2 rollouts of 8): the checkpoint falls mid-episode, after resets
+    overrides = ["+variant=rl", "profile=tiny", "sim.max_steps=10", f"training.ppo.num_workers={workers}",
+                 f"training.ppo.envs_per_worker={envs}", "training.ppo.rollout_steps=8",
+                 "training.ppo.checkpoint_every=2", *SMALL_POLICY]
+    _assert_resume_is_exact(_train_rl, overrides, tmp_path)
+
+
+def test_rl_ft_resume_is_bit_exact(tmp_path):
+    overrides = ["+variant=rl_ft", "profile=tiny", "sim.max_steps=10", "training.rl_ft.num_workers=1",
+                 "training.rl_ft.envs_per_worker=2", "training.rl_ft.rollout_steps=8",
+                 "training.rl_ft.checkpoint_every=2", "training.rl_ft.actor_frozen_updates=1",
+                 "training.rl_ft.actor_warmup_updates=2", *SMALL_POLICY]
+    _assert_resume_is_exact(_train_rl_ft, overrides, tmp_path)

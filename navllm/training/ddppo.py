@@ -88,11 +88,15 @@ class DistContext:
             for t in list(module.parameters()) + list(module.buffers()):
                 dist.broadcast(t.data, src=src)
 
+    def gather(self, obj: Any) -> list:
+        """Every worker's `obj` (picklable; it travels, it is never written), in rank order."""
+        out: list[Any] = [None] * self.world_size
+        dist.all_gather_object(out, obj)
+        return out
+
     def gather_episodes(self, episodes: list[dict]) -> list[dict]:
         """Every worker's finished-episode records, in rank order, on every worker."""
-        out: list[Any] = [None] * self.world_size
-        dist.all_gather_object(out, episodes)
-        return [e for part in out for e in part]
+        return [e for part in self.gather(episodes) for e in part]
 
     def barrier(self) -> None:
         dist.barrier()

@@ -293,8 +293,24 @@ class EpisodeSampler:
 
     def __call__(self):
         if not self.order:
-            self.order = list(self.rng.permutation(len(self.episodes)))
+            self.order = [int(i) for i in self.rng.permutation(len(self.episodes))]
         return self.episodes[self.order.pop()]
+
+    def state_dict(self) -> dict:
+        """JSON-able: the generator's state and the episodes still to come in this shuffle."""
+        return {"bit_generator": self.rng.bit_generator.state, "order": [int(i) for i in self.order]}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        self.rng.bit_generator.state = state["bit_generator"]
+        self.order = [int(i) for i in state["order"]]
+
+    def episode(self, episode_id: str):
+        """The episode of this shard with `episode_id` (to resume one that was being played)."""
+        for episode in self.episodes:
+            if episode.episode_id == episode_id:
+                return episode
+        raise ValueError(f"episode {episode_id!r} of the checkpoint is not in this worker-env's share of "
+                         f"the training episodes: resume with the episodes and config it was trained with")
 
 
 def _stack(observations: Sequence[Mapping[str, np.ndarray]]) -> dict[str, np.ndarray]:
@@ -303,7 +319,14 @@ def _stack(observations: Sequence[Mapping[str, np.ndarray]]) -> dict[str, np.nda
 
 class RolloutCollector:
     """Steps N gymnasium ObjectNav envs (in this process), resetting each to its next sampled
-    episode when one ends; computes the reward from `info` (navllm.training.rewards)."""
+    episode when one ends; computes the reward from `info` (navllm.training.rewards).
+
+    It remembers, per env, the episode being played and the actions taken since its reset:
+    `state_dict` saves them (with the samplers' states) and `load_state_dict` rebuilds the
+    envs, the reward state, the observations and the running returns by replaying those
+    actions, so a resumed run goes on exactly where the checkpointed one was (the env is a
+    deterministic function of its episode and actions; pickling a pybullet world is not an
+    option)."""
 
     EPISODE_KEYS = ("success", "spl", "soft_spl", "collisions", "distance_to_goal")
 
@@ -311,15 +334,20 @@ class RolloutCollector:
         self.envs, self.samplers = list(envs), list(samplers)
         self.reward = ObjectNavReward(reward, len(self.envs))
         self.obs: list[dict] = [None] * len(self.envs)  # type: ignore[list-item]
+        self.episodes: list = [None] * len(self.envs)
+        self.actions: list[list[int]] = [[] for _ in self.envs]  # per env, since its last reset
         self.returns = np.zeros(len(self.envs))
         self.lengths = np.zeros(len(self.envs), dtype=int)
         self.finished: list[dict] = []
         for i in range(len(self.envs)):
             self._reset(i)
 
-    def _reset(self, i: int) -> None:
-        obs, info = self.envs[i].reset(options={"episode": self.samplers[i]()})
+    def _reset(self, i: int, episode=None) -> None:
+        episode = self.samplers[i]() if episode is None else episode
+        obs, info = self.envs[i].reset(options={"episode": episode})
         self.obs[i] = obs
+        self.episodes[i] = episode
+        self.actions[i] = []
         self.reward.reset(i, info)
         self.returns[i] = 0.0
         self.lengths[i] = 0
@@ -327,26 +355,57 @@ class RolloutCollector:
     def observations(self) -> dict[str, np.ndarray]:
         return _stack(self.obs)
 
+    def _step_env(self, i: int, action: int) -> tuple[float, bool]:
+        obs, _, terminated, truncated, info = self.envs[i].step(action)
+        reward = np.float32(self.reward(i, info))
+        self.returns[i] += reward
+        self.lengths[i] += 1
+        self.obs[i] = obs
+        self.actions[i].append(action)
+        if terminated or truncated:
+            rec = {k: float(info[k]) for k in self.EPISODE_KEYS if k in info}
+            rec.update(episode_return=float(self.returns[i]), episode_length=float(self.lengths[i]))
+            self.finished.append(rec)
+            self._reset(i)
+        return float(reward), bool(terminated or truncated)
+
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         rewards = np.zeros(len(self.envs), dtype=np.float32)
         dones = np.zeros(len(self.envs), dtype=bool)
-        for i, env in enumerate(self.envs):
-            obs, _, terminated, truncated, info = env.step(int(actions[i]))
-            rewards[i] = self.reward(i, info)
-            self.returns[i] += rewards[i]
-            self.lengths[i] += 1
-            self.obs[i] = obs
-            if terminated or truncated:
-                dones[i] = True
-                rec = {k: float(info[k]) for k in self.EPISODE_KEYS if k in info}
-                rec.update(episode_return=float(self.returns[i]), episode_length=float(self.lengths[i]))
-                self.finished.append(rec)
-                self._reset(i)
+        for i in range(len(self.envs)):
+            rewards[i], dones[i] = self._step_env(i, int(actions[i]))
         return rewards, dones
 
     def pop_finished(self) -> list[dict]:
         out, self.finished = self.finished, []
         return out
+
+    def state_dict(self) -> dict:
+        """JSON-able: per env the episode id and the actions since its reset, the samplers'
+        states, the running returns and lengths (a check on the replay)."""
+        return {"episodes": [e.episode_id for e in self.episodes], "actions": [list(a) for a in self.actions],
+                "samplers": [s.state_dict() for s in self.samplers],
+                "returns": [float(r) for r in self.returns], "lengths": [int(n) for n in self.lengths]}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        if len(state["episodes"]) != len(self.envs):
+            raise ValueError(f"the checkpoint's rollout state has {len(state['episodes'])} envs, this worker "
+                             f"{len(self.envs)}: resume with the num_workers / envs_per_worker it was trained with")
+        if self.finished:
+            raise RuntimeError("load_state_dict with finished episodes not yet popped")
+        for i, (episode_id, actions) in enumerate(zip(state["episodes"], state["actions"])):
+            self._reset(i, self.samplers[i].episode(episode_id))
+            for action in actions:  # through the training step path: same reward state and obs
+                _, done = self._step_env(i, int(action))
+                if done:
+                    raise RuntimeError(f"replaying env {i}'s saved actions ended episode {episode_id} early: "
+                                       f"the env is not deterministic")
+        # after the replay's resets: the samplers continue their shuffles where they were
+        for sampler, sampler_state in zip(self.samplers, state["samplers"]):
+            sampler.load_state_dict(sampler_state)
+        if [float(r) for r in self.returns] != state["returns"] or [int(n) for n in self.lengths] != state["lengths"]:
+            raise RuntimeError("replaying the saved actions did not rebuild the saved episode returns: "
+                               "the env is not deterministic")
 
     def close(self) -> None:
         for env in self.envs:
@@ -386,24 +445,51 @@ def collect_rollout(policy: nn.Module, collector: RolloutCollector, storage: Rol
 # --- checkpoints (navllm.checkpoints) ----------------------------------------------
 
 
+ROLLOUT_PREFIX = "rollout."  # checkpoint tensors / metadata of the workers' rollout state, per rank
+
+
+def _rollout_state(collector: RolloutCollector, storage: RolloutStorage) -> tuple[str, dict[str, torch.Tensor]]:
+    """What a worker needs to go on exactly where it is between updates: the collector's
+    state (JSON) and storage row 0's inputs besides the observation, which the collector's
+    replay rebuilds (the GRU state, the previous action, the episode-start mask)."""
+    tensors = {"hidden": storage.hidden[0], "prev_actions": storage.prev_actions[0],
+               "episode_start": storage.episode_start[0]}
+    return json.dumps(collector.state_dict(), sort_keys=True), {k: v.clone() for k, v in tensors.items()}
+
+
 def _save_training_state(workdir: Path, policy: nn.Module, optimizer: torch.optim.Optimizer, update: int,
-                         window: Sequence[dict]) -> Path:
-    """The policy, the optimizer and the episode-statistics window after `update` updates;
-    the previous checkpoint is deleted once this one is in place."""
-    return checkpoints.save_checkpoint(workdir, update, policy.state_dict(), optimizer,
-                                       {"window": json.dumps(list(window), sort_keys=True)})
+                         window: Sequence[dict], rollouts: Sequence[tuple[str, dict[str, torch.Tensor]]]) -> Path:
+    """The policy, the optimizer, the episode-statistics window and every rank's rollout
+    state (`rollouts[rank]`, see `_rollout_state`) after `update` updates; the previous
+    checkpoint is deleted once this one is in place."""
+    tensors = dict(policy.state_dict())
+    metadata = {"window": json.dumps(list(window), sort_keys=True)}
+    for rank, (collector_state, inputs) in enumerate(rollouts):
+        metadata[f"{ROLLOUT_PREFIX}{rank}"] = collector_state
+        tensors.update({f"{ROLLOUT_PREFIX}{rank}.{k}": v for k, v in inputs.items()})
+    return checkpoints.save_checkpoint(workdir, update, tensors, optimizer, metadata)
 
 
-def _restore_training_state(workdir: Path, policy: nn.Module, optimizer: torch.optim.Optimizer
-                            ) -> tuple[int, list[dict]]:
+def _restore_training_state(workdir: Path, policy: nn.Module, optimizer: torch.optim.Optimizer, rank: int = 0
+                            ) -> tuple[int, list[dict], tuple[dict, dict[str, torch.Tensor]] | None]:
     """Load the latest checkpoint in `workdir` into `policy` and `optimizer`; returns
-    (updates done, the episode-statistics window); (0, []) if there is none."""
+    (updates done, the episode-statistics window, this rank's (collector state, storage
+    row-0 inputs) or None if the checkpoint has none); (0, [], None) if there is no checkpoint."""
     path = checkpoints.latest_checkpoint(workdir)
     if path is None:
-        return 0, []
+        return 0, [], None
     saved = checkpoints.load_checkpoint(path, optimizer)
-    policy.load_state_dict(saved.tensors, strict=True)
-    return saved.step, json.loads(saved.metadata["window"])
+    policy.load_state_dict({k: v for k, v in saved.tensors.items() if not k.startswith(ROLLOUT_PREFIX)},
+                           strict=True)
+    rollout = None
+    key = f"{ROLLOUT_PREFIX}{rank}"
+    if key in saved.metadata:
+        inputs = {k[len(key) + 1:]: v for k, v in saved.tensors.items() if k.startswith(key + ".")}
+        rollout = json.loads(saved.metadata[key]), inputs
+    elif any(k.startswith(ROLLOUT_PREFIX) for k in saved.metadata):
+        raise ValueError(f"{path} holds no rollout state for worker {rank}: resume with the num_workers "
+                         f"it was trained with")
+    return saved.step, json.loads(saved.metadata["window"]), rollout
 
 
 # --- the training loop ----------------------------------------------------------------------
@@ -441,15 +527,22 @@ class PPOTrainer:
 
     def train(self) -> dict[str, float]:
         cfg, policy = self.cfg, self.policy
-        start_update, window_records = _restore_training_state(self.workdir, policy, self.optimizer)
+        start_update, window_records, rollout = _restore_training_state(self.workdir, policy, self.optimizer,
+                                                                        self.rank)
         if self.dist is not None:
             self.dist.broadcast_module(policy)
         window: deque = deque(window_records, maxlen=cfg.stats_window)
         storage = RolloutStorage.like(cfg.rollout_steps, self.collector.observations(),
                                       policy.num_recurrent_layers, policy.hidden_size)
-        storage.set_inputs(0, self.collector.observations(),
-                           torch.zeros(storage.N, dtype=torch.long), torch.ones(storage.N, dtype=torch.bool),
-                           policy.initial_hidden(storage.N).cpu())
+        if rollout is None:  # a fresh start (or a checkpoint written before rollout state was saved)
+            storage.set_inputs(0, self.collector.observations(),
+                               torch.zeros(storage.N, dtype=torch.long), torch.ones(storage.N, dtype=torch.bool),
+                               policy.initial_hidden(storage.N).cpu())
+        else:  # go on mid-episode, exactly where the checkpointed run was
+            collector_state, inputs = rollout
+            self.collector.load_state_dict(collector_state)
+            storage.set_inputs(0, self.collector.observations(), inputs["prev_actions"],
+                               inputs["episode_start"], inputs["hidden"])
         stats: dict[str, float] = {}
         bar = None
         if self.progress and self.rank == 0:
@@ -481,13 +574,17 @@ class PPOTrainer:
             for name, lr in lrs.items():
                 stats[f"lr_{name}"] = float(lr)
             stats["fps"] = frames * (self.dist.world_size if self.dist else 1) / max(time.time() - t0, 1e-6)
-            if self.rank == 0:
-                if self.log_metric is not None and (update % cfg.log_every == 0 or update + 1 == cfg.updates):
-                    for k, v in stats.items():
-                        if math.isfinite(v):
-                            self.log_metric(f"train/{k}", v, update)
-                if (update + 1) % cfg.checkpoint_every == 0 or update + 1 == cfg.updates:
-                    _save_training_state(self.workdir, policy, self.optimizer, update + 1, window)
+            if self.rank == 0 and self.log_metric is not None and (
+                    update % cfg.log_every == 0 or update + 1 == cfg.updates):
+                for k, v in stats.items():
+                    if math.isfinite(v):
+                        self.log_metric(f"train/{k}", v, update)
+            if (update + 1) % cfg.checkpoint_every == 0 or update + 1 == cfg.updates:
+                # every rank's envs go on from where they are: rank 0 writes them all in one file
+                rollout_state = _rollout_state(self.collector, storage)
+                rollouts = self.dist.gather(rollout_state) if self.dist is not None else [rollout_state]
+                if self.rank == 0:
+                    _save_training_state(self.workdir, policy, self.optimizer, update + 1, window, rollouts)
             if self.dist is not None:
                 self.dist.barrier()  # no rank races ahead of a checkpoint being written
             if bar is not None:
