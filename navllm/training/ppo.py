@@ -16,6 +16,14 @@ The same loop (`PPOTrainer`) serves `rl` (DD-PPO from scratch, one param group) 
 `rl_ft` (PIRLNav fine-tuning: an actor group and a critic group with their own learning-rate
 schedules, see `navllm.training.rl_ft`). Distributed training lives in
 `navllm.training.ddppo`; this file never imports torch.distributed.
+
+Resuming is bit-exact: a checkpoint holds, besides the policy, the optimizer and the stats
+window, every rank's rollout state (each env's episode id and the actions taken since its
+reset, the episode samplers' generator states, the GRU state / previous action / mask the
+next rollout starts from); a resumed worker replays those actions through its collector,
+and the per-update randomness is seeded from (seed, rank, update). So a run killed after a
+checkpoint and resumed ends with the uninterrupted run's weights and logs its metrics (fps
+aside).
 """
 from __future__ import annotations
 
@@ -511,7 +519,7 @@ class PPOTrainer:
 
     Rank 0 writes a resumable checkpoint into `workdir` every `checkpoint_every` updates and,
     at the end, the trained policy (ILPolicy format) as `workdir / final_checkpoint`; every
-    rank resumes from the latest checkpoint there."""
+    rank resumes from the latest checkpoint there (each from its own saved rollout state)."""
 
     policy: nn.Module
     optimizer: torch.optim.Optimizer
