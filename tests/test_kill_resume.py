@@ -3,9 +3,7 @@ run resumes (trainers from their last checkpoint in the `.partial` entry, the ot
 start of the stage) and the finished entries are byte-identical to an uninterrupted run's.
 
 The stage record lists every file's size and BLAKE2b digest (`stage.json`), so "identical" is
-a comparison of those lists. Not here: train_rl resumes from its last checkpoint but not bit
-for bit (the environments' mid-episode state is not checkpointed), and a sweep trial's kill is
-tests/test_sweep.py's."""
+a comparison of those lists. A sweep trial's kill is tests/test_sweep.py's."""
 import json
 import os
 import signal
@@ -30,11 +28,19 @@ FAST = [
 ]
 # run_navllm's stage order; trainers are killed once their first checkpoint is written
 STAGES = ["demos", "llm", "obs_encoder", "train_il", "examples", "finetune", "eval"]
-TRAINERS = {"obs_encoder", "train_il", "finetune"}
+TRAINERS = {"obs_encoder", "train_il", "finetune", "train_rl"}
 
 
-def command(root: Path) -> list[str]:
-    return [sys.executable, "-m", "navllm.run", *FAST, f"cache_dir={root}/cache",
+# RL from scratch: PPO checkpoints its rollout (the envs mid-episode) every 2 updates
+FAST_RL = [
+    "+variant=rl", "profile=tiny", "sim.splits.val.episodes=3", "sim.max_steps=12",
+    "training.ppo.updates=4", "training.ppo.checkpoint_every=2", "training.ppo.num_workers=1",
+    "training.ppo.envs_per_worker=2", "training.ppo.rollout_steps=8",
+]
+
+
+def command(root: Path, overrides: list[str]) -> list[str]:
+    return [sys.executable, "-m", "navllm.run", *overrides, f"cache_dir={root}/cache",
             f"tracking.uri=sqlite:///{root}/mlflow.db"]
 
 
@@ -43,10 +49,11 @@ def partial_of(root: Path, stage: str) -> Path | None:
     return found[0] if found else None
 
 
-def run(root: Path, kill_in: str | None = None) -> int:
+def run(root: Path, kill_in: str | None = None, overrides: list[str] = FAST) -> int:
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     with open(root / "log.txt", "a") as log:
-        proc = subprocess.Popen(command(root), cwd=root, env=env, stdout=log, stderr=subprocess.STDOUT)
+        proc = subprocess.Popen(command(root, overrides), cwd=root, env=env, stdout=log,
+                                stderr=subprocess.STDOUT)
         if kill_in is not None:
             ready_since = None
             while proc.poll() is None:
@@ -88,3 +95,15 @@ def test_kill_9_in_every_long_stage_resumes_to_identical_entries(tmp_path):
     want, got = entries(straight), entries(killed)
     assert set(want) >= set(STAGES) and want == got
     assert not any((killed / "cache").glob("*/*.partial"))
+
+
+@pytest.mark.slow
+def test_kill_9_in_rl_training_resumes_to_identical_entries(tmp_path):
+    straight, killed = tmp_path / "straight", tmp_path / "killed"
+    straight.mkdir(), killed.mkdir()
+    assert run(straight, overrides=FAST_RL) == 0, (straight / "log.txt").read_text()[-3000:]
+    assert run(killed, kill_in="train_rl", overrides=FAST_RL) == -signal.SIGKILL
+    assert partial_of(killed, "train_rl") is not None, "train_rl finished before the kill landed"
+    assert run(killed, overrides=FAST_RL) == 0, (killed / "log.txt").read_text()[-3000:]
+    want, got = entries(straight), entries(killed)
+    assert {"train_rl", "eval"} <= set(want) and want == got
