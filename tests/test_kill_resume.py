@@ -55,17 +55,15 @@ def run(root: Path, kill_in: str | None = None, overrides: list[str] = FAST) -> 
         proc = subprocess.Popen(command(root, overrides), cwd=root, env=env, stdout=log,
                                 stderr=subprocess.STDOUT)
         if kill_in is not None:
-            ready_since = None
+            # a trainer dies once its first checkpoint is written, any other stage as soon as it
+            # has started (its `.partial` entry exists): the kill lands inside the stage
             while proc.poll() is None:
                 partial = partial_of(root, kill_in)
-                ready = partial is not None and (
-                    any(partial.glob("checkpoint_*.safetensors")) if kill_in in TRAINERS else True)
-                if ready and ready_since is None:
-                    ready_since = time.time()
-                if ready_since is not None and time.time() - ready_since >= (0.0 if kill_in in TRAINERS else 1.0):
+                if partial is not None and (kill_in not in TRAINERS
+                                            or any(partial.glob("checkpoint_*.safetensors"))):
                     proc.send_signal(signal.SIGKILL)
                     break
-                time.sleep(0.02)
+                time.sleep(0.01)
         return proc.wait(timeout=900)
 
 
