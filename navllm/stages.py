@@ -158,7 +158,7 @@ def train_rl_ft_stage(ctx: RunContext, world: StageOutput, il: StageOutput) -> S
 
     def compute(workdir: Path) -> dict:
         episodes = load_episodes_of(world, "train")
-        train_rl_ft(cfg, il_checkpoint(il), episodes, workdir, log_metric=log_metric, progress=True)
+        train_rl_ft(cfg, policy_checkpoint(il), episodes, workdir, log_metric=log_metric, progress=True)
         return {}
 
     config = {"rl_ft": cfg.training.rl_ft, "seed": cfg.seed}
@@ -246,7 +246,7 @@ def examples_stage(ctx: RunContext, world: StageOutput, demos: StageOutput, il: 
     def compute(workdir: Path) -> dict:
         subset = demo_subset(demos, cfg.training.finetune.episodes)
         arrays = replay(subset, cfg.sim, num_workers=int(cfg.workers), progress=True)
-        examples = collect_examples(arrays, load_policy(il_checkpoint(il)),
+        examples = collect_examples(arrays, load_policy(policy_checkpoint(il)),
                                     load_obs_encoder_of(cfg, obs_enc))
         save_examples(workdir / EXAMPLES_FILE, examples)
         return {"examples": len(examples["actions"]), "episodes": len(arrays)}
@@ -267,7 +267,7 @@ def build_navllm_of(cfg: DictConfig, llm: StageOutput | None, obs_enc: StageOutp
 
     model_llm, tokenizer = load_llm(llm_config(cfg, llm), str(RunContext.from_config(cfg).cache_dir),
                                     log=log.info)
-    history_dim = load_policy(il_checkpoint(il)).hidden_size if il is not None else None
+    history_dim = load_policy(policy_checkpoint(il)).hidden_size if il is not None else None
     return NavLLM(cfg.model, model_llm, tokenizer, load_obs_encoder_of(cfg, obs_enc),
                   history_dim=history_dim, prompt_cfg=cfg.get("prompt"))
 
@@ -384,10 +384,6 @@ def policy_checkpoint(stage: StageOutput) -> Path:
     return stage.path(FINAL_CHECKPOINT)
 
 
-def il_checkpoint(il: StageOutput) -> Path:
-    return policy_checkpoint(il)
-
-
 def policy_agent(cfg: DictConfig, stage: StageOutput, kind: str) -> tuple[Callable, dict]:
     """(factory, agent config) of an ILAgent on a trained policy stage; the agent config keys the
     eval stage. `eval.deterministic: false` samples the action, seeded by `seed`."""
@@ -413,7 +409,7 @@ def navllm_agent_factory(cfg: DictConfig, llm, obs_enc, il, finetuned: StageOutp
         model = build_navllm_of(cfg, llm, obs_enc, il)
         if finetuned is not None:
             load_trainable(model, finetuned.path(FINAL))
-        collector = load_policy(il_checkpoint(il)) if model.history == "collector" else None
+        collector = load_policy(policy_checkpoint(il)) if model.history == "collector" else None
         return NavLLMAgent(model, collector)
 
     return make

@@ -36,7 +36,7 @@ def test_tiny_il_pipeline_beats_random(tiny_store):
     from navllm.eval.agent import RandomAgent
     from navllm.eval.evaluate import evaluate, summarize
     from navllm.models.il_policy import ILAgent, load_policy
-    from navllm.stages import demos_stage, env_factory, il_checkpoint, il_stage, setup_run, world_stage
+    from navllm.stages import demos_stage, env_factory, il_stage, policy_checkpoint, setup_run, world_stage
     from navllm.run import run
     from navllm.sim.episodes import make_episodes
 
@@ -52,7 +52,7 @@ def test_tiny_il_pipeline_beats_random(tiny_store):
 
     ctx = setup_run(cfg)
     world = world_stage(ctx)
-    policy = load_policy(il_checkpoint(il_stage(ctx, world, demos_stage(ctx, world))))  # reused
+    policy = load_policy(policy_checkpoint(il_stage(ctx, world, demos_stage(ctx, world))))  # reused
     episodes = make_episodes("val", cfg.sim, seed=int(cfg.seed), count=COMPARE_EPISODES)
     success = {}
     for name, agent in (("il", ILAgent(policy, deterministic=bool(cfg.eval.deterministic))),
