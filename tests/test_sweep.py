@@ -326,7 +326,8 @@ def _start_and_stop(work: Path, sig: int, number: int) -> None:
 def test_interrupted_trials_are_marked_and_replaced(work, mlflow_template):
     """A sweeper killed -9 leaves its trial RUNNING: the next launch on this host marks it
     interrupted. A sweeper stopped by SIGTERM marks its own trial. Interrupted trials are
-    FAIL but do not count towards n_trials, so relaunching completes the sweep."""
+    FAIL but do not count towards n_trials, and the next trial retries the interrupted point,
+    so relaunching completes the sweep as if nothing had stopped it."""
     shutil.copy(mlflow_template, work / "mlflow.db")
     _start_and_stop(work, signal.SIGKILL, number=0)
     _start_and_stop(work, signal.SIGTERM, number=1)
@@ -337,6 +338,7 @@ def test_interrupted_trials_are_marked_and_replaced(work, mlflow_template):
     assert "is gone" in trials[0].user_attrs["navllm.fail_reason"]
     assert "stopped before the job returned" in trials[1].user_attrs["navllm.fail_reason"]
     assert all(t.user_attrs["navllm.interrupted"] for t in trials[:2])
+    assert trials[1].params == trials[2].params == trials[0].params  # the same point, retried
     _, parents, _ = mlflow_runs(f"sqlite:///{work / 'mlflow.db'}")
     assert sorted(p.info.status for p in parents) == ["FINISHED", "KILLED", "RUNNING"]
 

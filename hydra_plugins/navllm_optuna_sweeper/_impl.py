@@ -276,8 +276,14 @@ class OptunaSweeperImpl(Sweeper):
             return  # it finished after all
         self.storage.set_trial_user_attr(trial_id, INTERRUPTED, True)
         self.storage.set_trial_user_attr(trial_id, "navllm.fail_reason", reason)
+        params = dict(self.storage.get_trial(trial_id).params)
         study.tell(number, state=TrialState.FAIL, skip_if_finished=True)
-        log.error("trial %d marked FAIL (interrupted, not counted): %s", number, reason)
+        # The next trial retries the same point: its job is the same command, whose stages
+        # resume from what the interrupted one left in the stage cache, so it ends as an
+        # uninterrupted trial would have.
+        study.enqueue_trial(params, skip_if_exists=False)
+        log.error("trial %d marked FAIL (interrupted, not counted; its point is tried again): %s",
+                  number, reason)
 
     def _fail_orphans(self, study: optuna.Study) -> None:
         """RUNNING trials whose sweeper ran on this host and is gone (killed -9, a crashed

@@ -31,8 +31,8 @@ Protocol for the job (navllm/run.py):
 Counting: `hydra.sweeper.n_trials` is the total number of trials the *study* should hold:
 RUNNING, COMPLETE, PRUNED and FAIL alike, except trials *interrupted* by their sweeper
 stopping (Ctrl-C, SIGTERM, a launcher error, or a sweeper killed -9 and found dead by the
-next launch on the same host): those are FAIL with user attr `navllm.interrupted=True` and
-are not counted. Every worker creates trials only while the study holds fewer than
+next launch on the same host): those are FAIL with user attr `navllm.interrupted=True`, are
+not counted, and their point is enqueued again (the next trial retries it). Every worker creates trials only while the study holds fewer than
 n_trials, under a lock shared through the storage, so any number of workers on one study
 stop at exactly n_trials. Relaunching the same sweep resumes it up to n_trials; raise
 n_trials to add trials to an existing study.
