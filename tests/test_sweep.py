@@ -567,3 +567,23 @@ def test_a_range_outside_the_parameters_domain_fails_before_any_trial(tmp_path):
     assert "hydra.sweeper.params.model.mix_weight=float(0.5, 1.5)" in out and "model.mix_weight=1.5" in out
     assert "Traceback" not in out
     assert not list(tmp_path.glob("*.optuna.db")) and not (tmp_path / "cache").exists()
+
+
+def test_grid_sampler_covers_the_range_and_the_study_names_its_metric(work):
+    run_sweep(work, "hydra.sweeper.n_trials=6", "hydra.sweeper.sampler.name=grid",
+              "hydra.sweeper.sampler.points=3", "hydra.sweeper.params.arch='choice(a, b)'")
+    study = load(f"sqlite:///{work / 'quad.optuna.db'}")
+    points = sorted((t.params["x"], t.params["arch"]) for t in study.trials)
+    assert points == [(x, a) for x in (0.0, 0.5, 1.0) for a in ("a", "b")]
+    assert study.metric_names == ["success"]
+
+
+def test_grid_space_spreads_each_kind():
+    from navllm.sweep.space import parse_space
+    from navllm.sweep.study import grid_space
+
+    dims = parse_space({"a": "float(0, 1)", "b": "log_float(0.001, 0.1)", "c": "int(1, 4)",
+                        "d": "choice(x, y)", "e": "float(0, 1, step=0.25)"})
+    space = grid_space(dims, 3)
+    assert space["a"] == [0.0, 0.5, 1.0] and space["c"] == [1, 2, 4] and space["d"] == ["x", "y"]
+    assert space["b"] == pytest.approx([0.001, 0.01, 0.1]) and space["e"] == [0.0, 0.5, 1.0]

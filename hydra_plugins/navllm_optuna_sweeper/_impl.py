@@ -102,7 +102,7 @@ class OptunaSweeperImpl(Sweeper):
         self.pruner_spec = plain(pruner)
         self.dims: List[Dimension] = parse_space(plain(params))
         self.enqueue = self._parse_enqueue(enqueue)
-        make_sampler(self.sampler_spec)  # fail now on a bad sampler / pruner name
+        make_sampler(self.sampler_spec, dims=self.dims)  # fail now on a bad sampler / pruner name
         make_pruner(self.pruner_spec)
         self.use_mlflow = bool(mlflow)
         self.config_check = config_check
@@ -242,12 +242,14 @@ class OptunaSweeperImpl(Sweeper):
                 study_name=self.study_name,
                 storage=storage,
                 direction=self.direction,
-                sampler=make_sampler(self.sampler_spec),
+                sampler=make_sampler(self.sampler_spec, dims=self.dims),
                 pruner=make_pruner(self.pruner_spec),
                 load_if_exists=True,
             )
             for point in self.enqueue:  # under the lock: two workers add a point once
                 study.enqueue_trial(point, skip_if_exists=True)
+            if study.metric_names is None:  # optuna-dashboard shows "success", not "Objective 0"
+                study.set_metric_names([self.objective])
         found = study.direction.name.lower()
         if found != self.direction:
             raise ValueError(
@@ -313,7 +315,7 @@ class OptunaSweeperImpl(Sweeper):
         batch = []
         for trial in trials:
             # Seed per trial (see make_sampler), then sample this trial's params.
-            study.sampler = make_sampler(self.sampler_spec, trial.number)
+            study.sampler = make_sampler(self.sampler_spec, trial.number, self.dims)
             params = {d.name: d.suggest(trial) for d in self.dims}
             batch.append((trial, params))
         return batch

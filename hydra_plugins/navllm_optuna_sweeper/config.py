@@ -8,15 +8,19 @@ from hydra.core.config_store import ConfigStore
 
 @dataclass
 class SamplerConf:
-    # tpe | random
+    # tpe | random | grid (every combination, covers each range) | qmc (scrambled Sobol)
     name: str = "tpe"
-    # With a seed, trial n draws from a generator seeded by (seed, n): reproducible, and
-    # workers sharing a study draw different values.
+    # tpe/random: trial n draws from a generator seeded by (seed, n): reproducible, and
+    # workers sharing a study draw different values; grid: the order of the points; qmc: the
+    # scrambling
     seed: Optional[int] = None
     # TPE only
     n_startup_trials: int = 10
     multivariate: bool = False
     constant_liar: bool = False
+    # grid only: values per numeric parameter, evenly spread over its range (log-spread for
+    # log_float / log_int)
+    points: int = 6
 
 
 @dataclass

@@ -18,13 +18,15 @@ import logging
 import os
 import threading
 from pathlib import Path
-from typing import Any, Iterator, Mapping
+from typing import Any, Iterator, Mapping, Sequence
+
+import optuna
 
 from navllm.locks import file_lock
 
 log = logging.getLogger(__name__)
 
-SAMPLERS = ("tpe", "random")
+SAMPLERS = ("tpe", "random", "grid", "qmc")
 PRUNERS = ("median", "percentile", "none")
 
 
@@ -136,17 +138,23 @@ def pick_objective(value: Any, objective: str) -> float:
     return float(found)
 
 
-def make_sampler(spec: Mapping[str, Any], trial_number: int | None = None):
+def make_sampler(spec: Mapping[str, Any], trial_number: int | None = None, dims: Sequence = ()):
     """An Optuna sampler from `hydra.sweeper.sampler`.
 
-    With a seed, each trial gets its own generator seeded from (seed, trial number): a
-    sweep is reproducible from its history, and two workers sharing a study do not draw
-    the same values.
+    - `tpe`, `random`: with a seed, each trial gets its own generator seeded from (seed, trial
+      number): a sweep is reproducible from its history, and two workers sharing a study do
+      not draw the same values.
+    - `grid`: every combination of `points` values per numeric parameter (evenly spread over
+      its range, log-spread for log_*) and every choice, in a seeded order: it covers the whole
+      range, which a few TPE start-up draws do not.
+    - `qmc`: a scrambled Sobol sequence (Optuna's QMCSampler), seeded once for the study.
     """
-    import optuna
-
     name = str(spec.get("name", "tpe")).lower()
     seed = spec.get("seed")
+    if name == "grid":
+        return SweeperGridSampler(grid_space(dims, int(spec.get("points", 6))), seed=seed)
+    if name == "qmc":
+        return optuna.samplers.QMCSampler(qmc_type="sobol", scramble=True, seed=seed)
     if seed is not None and trial_number is not None:
         seed = (int(seed) * 1_000_003 + int(trial_number)) % (2**32)
     if name == "random":
@@ -163,10 +171,38 @@ def make_sampler(spec: Mapping[str, Any], trial_number: int | None = None):
     )
 
 
+class SweeperGridSampler(optuna.samplers.GridSampler):
+    """GridSampler without its `study.stop()` once the grid is done: that works only inside
+    `study.optimize`, and the sweeper stops at n_trials itself (past the grid's size, points
+    repeat)."""
+
+    def after_trial(self, study, trial, state, values) -> None:
+        return None
+
+
+def grid_space(dims: Sequence, points: int) -> dict[str, list]:
+    """GridSampler's search space: `points` values per numeric parameter, every choice."""
+    import numpy as np
+
+    if points < 2:
+        raise ValueError(f"hydra.sweeper.sampler.points={points}: a grid needs at least 2 points per parameter")
+    space: dict[str, list] = {}
+    for d in dims:
+        if d.kind == "choice":
+            space[d.name] = list(d.choices)
+            continue
+        spread = np.geomspace if d.kind.startswith("log") else np.linspace
+        values = spread(float(d.low), float(d.high), points)
+        if d.step is not None:  # onto the parameter's own grid
+            values = float(d.low) + np.round((values - float(d.low)) / float(d.step)) * float(d.step)
+        if d.kind in ("int", "log_int"):
+            values = np.round(values).astype(int)
+        space[d.name] = sorted({v.item() for v in values})
+    return space
+
+
 def make_pruner(spec: Mapping[str, Any] | None):
     """An Optuna pruner from `hydra.sweeper.pruner` (also rebuilt in the job)."""
-    import optuna
-
     spec = spec or {}
     name = str(spec.get("name", "none")).lower()
     if name == "none":
