@@ -1,12 +1,24 @@
 # Reports built from the MLflow store alone (navllm/report): `python -m navllm.report profile=...`.
 # Relative paths are resolved against the launch directory.
 dir: reports/${profile.name}
-# Percentile bootstrap over episodes (and paired bootstrap over matched episodes).
-bootstrap_resamples: 2000
+# Hierarchical bootstrap (homes, then episodes within a home, then training seeds; paired
+# differences share the home/episode draws): navllm/report/stats.py.
+bootstrap_resamples: 10000
 bootstrap_seed: 0
 confidence: 0.95
 # Which `full` eval run is "Ours": the one at this mixing weight. null = the weight the
 # full variant's composed config gives (model.mix_weight / variant.mix_weight / ...).
 default_mix_weight: null
+# The eval identity a run must have to be a row (split test) or a sweep point (split val).
+# null = the profile's default: `eval.episodes` / `eval.max_steps` of the composed
+# `+variant=full profile=<profile> eval.split=<split>`. Set them to report a non-default eval.
+identity:
+  episodes: null
+  max_steps: null
+  val_episodes: null
+  val_max_steps: null
+# The test world key (tag navllm.eval.world) the rows must share. null = the one all matching
+# runs have (runs on several worlds stop the report with their ids); set it to pick one.
+world: null
 # Also record the report as an MLflow run (tag navllm.stage=report) with the files as artifacts.
 log_to_mlflow: true

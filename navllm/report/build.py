@@ -21,9 +21,12 @@ from omegaconf import DictConfig, OmegaConf
 
 from navllm.config import CONF_DIR
 from navllm.report import figures as figs
+from navllm.report import findings as claims
 from navllm.report import tables
-from navllm.report.paper import ALL_VARIANTS, METHODS, OURS, TABLE1, TABLE2
-from navllm.report.store import SELECTION_RULE, Selection, default_mix_weight, select_runs
+from navllm.report.paper import MODE_TABLE, OURS, TABLE1, TABLE2
+from navllm.report.stats import HierarchicalBootstrap
+from navllm.report.store import (SELECTION_RULE, Selection, default_mix_weight, expected_identity,
+                                 select_runs)
 from navllm.report.tables import MethodResult
 from navllm.tracking.mlflow_store import code_version, get_or_create_experiment
 
@@ -41,6 +44,7 @@ class Report:
     run_id: str | None
     selection: Selection
     results: dict[str, MethodResult]
+    findings: list[claims.Finding]
 
 
 def report_settings(cfg: DictConfig) -> DictConfig:
@@ -101,28 +105,46 @@ def _figure_md(item) -> str:
     return f"#### {title}\n\n*Figure skipped: {reason}.*"
 
 
+def identity_line(sel: Selection) -> str:
+    e = sel.expected
+    return (f"Eval identity of the rows: split `test`, {e.episodes} episodes, max_steps {e.max_steps}, "
+            f"world `{sel.world_key or 'none (no row has a run)'}`; of the sweep's points: split `val`, "
+            f"{e.val_episodes} episodes, max_steps {e.val_max_steps} ({e.source}).")
+
+
+def boot_line(boot: HierarchicalBootstrap) -> str:
+    return (f"Intervals: {boot.confidence * 100:g}% percentile hierarchical bootstrap, {boot.resamples} "
+            f"resamples, seed {boot.seed}: each resample draws the homes (`scene_seed`), then the "
+            "episodes within each drawn home, then the training seeds (when a row has several), all "
+            "with replacement. Δ = method − Ours: the mean per-episode difference on the episodes "
+            "both played (same world key, matched on `episode_id`), with the same home and episode "
+            "draws for both methods and each method's seeds drawn on their own; n is the number of "
+            "matched episodes. Parse-failure rate: parse failures per step (sum over sum), NavLLM rows only.")
+
+
 def render_markdown(sel: Selection, results: dict[str, MethodResult], figures: dict[str, Any],
-                    profile: str, boot: dict, weight_source: str, run_id: str | None) -> str:
+                    profile: str, boot: HierarchicalBootstrap, weight_source: str, run_id: str | None,
+                    found: list) -> str:
     ran = sum(r.ran for r in results.values())
     weight = "unknown" if sel.default_mix_weight is None else f"{sel.default_mix_weight:g}"
     parts = [
         f"# navllm report — profile `{profile}`",
+        claims.markdown_findings(found, boot.confidence),
         f"Built {time.strftime('%Y-%m-%d %H:%M:%S')} from the MLflow store `{sel.tracking_uri}`, "
         f"experiment `{sel.experiment}` ({sel.all_eval_runs} eval runs; {ran} of {len(results)} "
-        "methods have a run). Nothing was recomputed."
+        "rows have a run). Nothing was recomputed."
         + (f" This report is MLflow run `{run_id}` (tag `navllm.stage=report`)." if run_id else ""),
         "Paper numbers are the paper's (HM3D ObjectNav val, Tables 1–3), printed beside ours for "
         "reference; ours come from navllm's own procedural pybullet homes, so they are not "
         "directly comparable in absolute terms.",
         "## How runs are chosen and numbers computed",
         f"- {SELECTION_RULE}",
+        f"- {identity_line(sel)}",
         f"- Default mixing weight for Ours: **{weight}** ({weight_source}).",
-        f"- Intervals: {boot['confidence'] * 100:g}% percentile bootstrap over episodes, "
-        f"{boot['resamples']} resamples, seed {boot['seed']}. Δ = method − Ours, the mean "
-        "per-episode difference on the episodes both runs played (matched on `episode_id`), "
-        "with a paired-bootstrap interval; n is the number of matched episodes.",
-        "- Collisions: mean number of colliding steps per episode. Each row gives its episode "
-        "count, homes, and training seed (one seed per method: the selected run's).",
+        f"- {boot_line(boot)}",
+        "- Mode: how the row's method picked its action (sampled from its distribution, or the "
+        "argmax). Collisions: mean number of colliding steps per episode. Each row gives its "
+        "episode count, homes, and training seeds.",
     ]
     if sel.notes:
         parts.append("Notes:\n\n" + "\n".join(f"- {n}" for n in sel.notes))
@@ -130,13 +152,15 @@ def render_markdown(sel: Selection, results: dict[str, MethodResult], figures: d
     parts += ["## Tables", tables.markdown_grouped_table(TABLE1, results, profile),
               tables.markdown_grouped_table(TABLE2, results, profile),
               tables.markdown_table3(results, profile),
+              tables.markdown_grouped_table(MODE_TABLE, results, profile),
               tables.markdown_category_table(results, profile),
               _figure_md(figures["category"])]
     parts += ["## Figures", _figure_md(figures["mix_weight"]), _figure_md(figures["direct_action"]),
               _figure_md(figures["no_collision_check"])]
     parts += ["## Appendix: where every number comes from",
               "Every cell traces to the eval run below (open it with `mlflow ui "
-              f"--backend-store-uri {sel.tracking_uri}`).", tables.markdown_appendix(results)]
+              f"--backend-store-uri {sel.tracking_uri}`).", tables.markdown_appendix(results),
+              tables.markdown_seed_table(results)]
     return "\n\n".join(parts) + "\n"
 
 
@@ -161,27 +185,28 @@ def md_to_tex(text: str) -> str:
 
 
 def render_latex(sel: Selection, results: dict[str, MethodResult], figures: dict[str, Any],
-                 profile: str, boot: dict, weight_source: str, run_id: str | None) -> str:
+                 profile: str, boot: HierarchicalBootstrap, weight_source: str, run_id: str | None,
+                 found: list) -> str:
     weight = "unknown" if sel.default_mix_weight is None else f"{sel.default_mix_weight:g}"
     body = [
         r"\documentclass{article}",
         r"\usepackage[margin=2cm]{geometry}",
-        r"\usepackage{booktabs,graphicx,amsmath}",
+        r"\usepackage{booktabs,graphicx,amsmath,longtable}",
         r"\usepackage[T1]{fontenc}",
         r"\begin{document}",
         rf"\section*{{navllm report: profile {md_to_tex(profile)}}}",
+        claims.latex_findings(found, boot.confidence, md_to_tex),
+        r"\section*{How runs are chosen}",
         md_to_tex(f"From MLflow store `{sel.tracking_uri}`, experiment `{sel.experiment}`"
                   + (f", report run `{run_id}`" if run_id else "") + ". "),
-        md_to_tex(SELECTION_RULE) + " " + md_to_tex(
-            f"Default mixing weight for Ours: {weight} ({weight_source}). Intervals: "
-            f"{boot['confidence'] * 100:g}% percentile bootstrap over episodes "
-            f"({boot['resamples']} resamples, seed {boot['seed']}); Δ = method − Ours on "
-            "episodes matched by `episode_id` (paired bootstrap). Paper columns: the paper's "
-            "HM3D numbers, for reference."),
+        md_to_tex(SELECTION_RULE) + " " + md_to_tex(identity_line(sel)) + " " + md_to_tex(
+            f"Default mixing weight for Ours: {weight} ({weight_source}). {boot_line(boot)} "
+            "Paper columns: the paper's HM3D numbers, for reference."),
         "",
         tables.latex_grouped_table(TABLE1, results, profile, "tbl:sota_bc"),
         tables.latex_grouped_table(TABLE2, results, profile, "tbl:variants"),
         tables.latex_table3(results, profile),
+        tables.latex_grouped_table(MODE_TABLE, results, profile, "tbl:modes"),
         tables.latex_category_table(results, profile),
     ]
     for key in ("category", "mix_weight", "direct_action", "no_collision_check"):
@@ -194,16 +219,15 @@ def render_latex(sel: Selection, results: dict[str, MethodResult], figures: dict
         else:
             body.append(md_to_tex(f"Figure \"{item[0]}\" skipped: {item[1]}.") + "\n")
     body += [r"\clearpage", r"\section*{Appendix: provenance}", r"\begin{table}[h!]", r"\centering",
-             r"\small", r"\begin{tabular}{llll}", r"\toprule",
-             r"Method & Eval run id & Git commit & Cache key \\", r"\midrule"]
-    for v, res in results.items():
-        if res.ran:
-            r = res.run
-            body.append(rf"{METHODS[v].latex} & \texttt{{{r.run_id}}} & "
+             r"\small", r"\begin{tabular}{llllll}", r"\toprule",
+             r"Method & Mode & Seed & Eval run id & Git commit & Cache key \\", r"\midrule"]
+    for res in results.values():
+        for r in res.runs:
+            body.append(rf"{res.row.latex} & {res.mode} & {md_to_tex(r.seed)} & \texttt{{{r.run_id}}} & "
                         rf"\texttt{{{r.tags.get('navllm.git_commit', '?')[:12]}}} & "
                         rf"\texttt{{{r.tags.get('navllm.cache_key', '?')}}} \\")
-        else:
-            body.append(rf"{METHODS[v].latex} & not run & -- & -- \\")
+        if not res.ran:
+            body.append(rf"{res.row.latex} & {res.mode} & -- & not run & -- & -- \\")
     body += [r"\bottomrule", r"\end{tabular}", r"\end{table}", r"\end{document}"]
     return "\n".join(body) + "\n"
 
@@ -227,23 +251,20 @@ def build_report(cfg: DictConfig) -> Report:
     profile = str(cfg.profile.name)
     settings = report_settings(cfg)
     out_dir = _resolve_dir(str(settings.dir))
-    boot = {"resamples": int(settings.bootstrap_resamples), "seed": int(settings.bootstrap_seed),
-            "confidence": float(settings.confidence)}
+    boot = HierarchicalBootstrap(int(settings.bootstrap_resamples), int(settings.bootstrap_seed),
+                                 float(settings.confidence))
     weight, weight_source = default_mix_weight(settings, profile)
+    expected = expected_identity(settings, profile)
     scratch = Path(tempfile.mkdtemp(prefix="navllm-report-"))
     try:
-        sel = select_runs(str(cfg.tracking.uri), str(cfg.tracking.experiment), profile,
-                          ALL_VARIANTS, weight, scratch)
-        if weight is None and sel.chosen.get(OURS) is not None:
-            sel.notes.append("The default mixing weight is unknown, so Ours is the latest "
-                             "non-sweep `full` run at whatever weight it used.")
-        results = tables.compute_results(sel.chosen, **boot)
-        sampled = sorted(v for v, res in results.items()
-                         if res.ran and res.run.params.get("agent.deterministic") == "False")
-        if sampled:
-            sel.notes.append(f"{', '.join(f'`{v}`' for v in sampled)} sampled their actions (seeded; "
-                             "`eval.deterministic: false`, as habitat-baselines evaluates); the others "
-                             "took the most likely action.")
+        world = settings.get("world")
+        sel = select_runs(str(cfg.tracking.uri), str(cfg.tracking.experiment), profile, expected,
+                          weight, scratch, world=None if world is None else str(world))
+        if weight is None and sel.rows.get(OURS):
+            sel.notes.append("The default mixing weight is unknown, so Ours' row takes `full` "
+                             "test runs at whatever weight they used.")
+        results = tables.compute_results(sel.rows, boot)
+        found = claims.findings(results, sel, boot, profile)
         if out_dir.exists():
             shutil.rmtree(out_dir / "figures", ignore_errors=True)
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -258,9 +279,9 @@ def build_report(cfg: DictConfig) -> Report:
                 log.info("figure %s skipped: %s", key, exc)
 
         attempt("category", "Success by goal category",
-                lambda: figs.category_figure(results, out_dir, profile, boot["confidence"]))
+                lambda: figs.category_figure(results, out_dir, profile, boot.confidence))
         attempt("mix_weight", "Success and SoftSPL against the mixing weight",
-                lambda: figs.mix_weight_figure(sel.sweep_points, sel.default_mix_weight,
+                lambda: figs.mix_weight_figure(sel.sweep_points, sel.chosen_weight, sel.chosen_test,
                                                results.get("il"), out_dir, profile, boot))
         attempt("direct_action", "Trajectories: Ours vs LLM_direct_action",
                 lambda: figs.trajectory_figure(sel.chosen.get(OURS), sel.chosen.get("direct_action"),
@@ -276,8 +297,8 @@ def build_report(cfg: DictConfig) -> Report:
         try:
             md = out_dir / "report.md"
             tex = out_dir / "report.tex"
-            md.write_text(render_markdown(sel, results, figures, profile, boot, weight_source, run_id))
-            tex.write_text(render_latex(sel, results, figures, profile, boot, weight_source, run_id))
+            md.write_text(render_markdown(sel, results, figures, profile, boot, weight_source, run_id, found))
+            tex.write_text(render_latex(sel, results, figures, profile, boot, weight_source, run_id, found))
             pngs = sorted((out_dir / "figures").glob("*.png"))
             if client is not None:
                 client.log_artifacts(run_id, str(out_dir))
@@ -290,4 +311,4 @@ def build_report(cfg: DictConfig) -> Report:
         shutil.rmtree(scratch, ignore_errors=True)
     log.info("report written to %s (%d figures)%s", out_dir, len(pngs),
              f", MLflow run {run_id}" if run_id else "")
-    return Report(out_dir, md, tex, pngs, run_id, sel, results)
+    return Report(out_dir, md, tex, pngs, run_id, sel, results, found)

@@ -1,6 +1,7 @@
 """The report's figures, drawn from eval runs' artifacts only (nothing is re-evaluated).
 
-- `mix_weight.png`: success and SoftSPL against the mixing weight (one point per weight).
+- `mix_weight.png`: success and SoftSPL against the mixing weight (val sweep trials, one point
+  per weight, the chosen weight's test run beside).
 - `category_success.png`: success by goal category for every method that ran.
 - `trajectories_<variant>.png`: Ours beside a variant on the same home, start and goal.
 
@@ -22,9 +23,9 @@ from matplotlib.colors import ListedColormap  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Rectangle  # noqa: E402
 
-from navllm.report.paper import METHODS, OURS  # noqa: E402
-from navllm.report.stats import Estimate, bootstrap_mean  # noqa: E402
-from navllm.report.store import EvalRun  # noqa: E402
+from navllm.report.paper import METHODS, OURS, PAPER_MIX_WEIGHT  # noqa: E402
+from navllm.report.stats import Estimate, HierarchicalBootstrap  # noqa: E402
+from navllm.report.store import EvalRun, SweepPoint  # noqa: E402
 from navllm.report.tables import MethodResult, category_names  # noqa: E402
 
 log = logging.getLogger(__name__)
@@ -55,49 +56,59 @@ def _save(fig, out: Path) -> None:
 # --- success and SoftSPL against the mixing weight --------------------------------------
 
 
-def mix_weight_figure(points: list[EvalRun], default_weight: float | None, il: MethodResult | None,
-                      out_dir: Path, profile: str, boot: dict) -> Figure:
+def mix_weight_figure(points: list[SweepPoint], chosen_weight: float | None,
+                      chosen_test: list[EvalRun], il: MethodResult | None, out_dir: Path,
+                      profile: str, boot: HierarchicalBootstrap) -> Figure:
+    """Success and SoftSPL against w: the val sweep trials (hierarchical-bootstrap intervals),
+    the chosen weight and the paper's 0.8 marked, and the chosen weight's test result."""
     if len(points) < 2:
         raise Skipped(
-            f"needs eval runs of `full` at two or more mixing weights, found {len(points)}; run the "
-            f"sweep: `python -m navllm.run -m +sweep=mixing_weight profile={profile}`"
+            f"needs val sweep trials of `full` at two or more mixing weights, found {len(points)}; run "
+            f"the sweep: `python -m navllm.run -m +sweep=mixing_weight profile={profile}`"
         )
-    weights = np.array([p.mix_weight for p in points])
-    sweep = np.array([p.is_sweep_trial for p in points])
+    weights = np.array([p.weight for p in points])
     fig, axes = plt.subplots(1, 2, figsize=(10, 4), sharex=True)
     for ax, metric, label in zip(axes, ("success", "soft_spl"), ("Success", "SoftSPL")):
-        est = [bootstrap_mean(p.episodes[metric], **boot) for p in points]
+        est = [boot.estimate([r.episodes for r in p.runs], metric, stream=f"w={p.weight:g}")
+               for p in points]
         means = np.array([e.mean for e in est])
         ax.plot(weights, means, color="tab:blue", alpha=0.5, zorder=1)
-        for mask, style, name in ((sweep, dict(mfc="white"), "sweep trial"),
-                                  (~sweep, dict(mfc="tab:blue"), "standalone run")):
-            if mask.any():
-                sub = [e for e, m in zip(est, mask) if m]
-                ax.errorbar(weights[mask], means[mask], yerr=_yerr(sub), fmt="o", color="tab:blue",
-                            capsize=4, label=name, zorder=2, **style)
-        if default_weight is not None:
-            ax.axvline(default_weight, color="tab:red", ls=":", label=f"default weight {default_weight:g}")
+        ax.errorbar(weights, means, yerr=_yerr(est), fmt="o", color="tab:blue", capsize=4,
+                    label="val (sweep trials)", zorder=2)
         top = max(e.high for e in est)
+        if chosen_weight is not None:
+            ax.axvline(chosen_weight, color="tab:green", ls="-", alpha=0.6,
+                       label=f"chosen w = {chosen_weight:g} (best val success)")
+            if chosen_test:
+                test = boot.estimate([r.episodes for r in chosen_test], metric,
+                                     stream=f"test w={chosen_weight:g}")
+                ax.errorbar([chosen_weight], [test.mean], yerr=_yerr([test]), fmt="*", ms=11,
+                            color="tab:green", capsize=4, label="test, chosen w", zorder=3)
+                top = max(top, test.high)
+        ax.axvline(PAPER_MIX_WEIGHT, color="tab:red", ls=":", label=f"paper's w = {PAPER_MIX_WEIGHT:g}")
         if il is not None and il.ran and metric in il.est:
-            ax.axhline(il.est[metric].mean, color="gray", ls="--", label="IL (history collector alone)")
+            ax.axhline(il.est[metric].mean, color="gray", ls="--", label=f"IL ({il.mode}, test)")
             top = max(top, il.est[metric].mean)
         ax.set_ylim(-0.02, min(1.02, max(0.1, 1.15 * top)))  # rates live in [0, 1]
-        ax.set_xlabel("mixing weight (agent.mix_weight)")
-        ax.set_ylabel(f"{label} (val, mean over episodes)")
+        ax.set_xlim(-0.05, 1.05)
+        ax.set_xlabel("mixing weight w (agent.mix_weight)")
+        ax.set_ylabel(f"{label} (mean over episodes)")
         ax.set_title(f"{label} vs mixing weight")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8, loc="best")
-    n = min(len(p.episodes) for p in points)
-    fig.suptitle(f"Mixing-weight sweep of Ours (profile {profile}; ≥{n} episodes per point, "
-                 f"{boot['confidence'] * 100:g}% bootstrap CI)", fontsize=11)
+        ax.legend(fontsize=7, loc="best")
+    n = min(len(r.episodes) for p in points for r in p.runs)
+    fig.suptitle(f"Mixing-weight sweep of Ours on val (profile {profile}; ≥{n} episodes per point, "
+                 f"{boot.confidence * 100:g}% hierarchical-bootstrap CI)", fontsize=11)
     fig.tight_layout()
     _save(fig, out_dir / "figures" / "mix_weight.png")
+    test_runs = ", ".join(f"`{r.run_id[:8]}`" for r in chosen_test) or "none"
     return Figure(
         "figures/mix_weight.png", "Success and SoftSPL against the mixing weight",
-        f"{len(points)} weights ({int(sweep.sum())} from sweep trials); each point is the latest "
-        f"FINISHED eval run of `full` at that weight; error bars: "
-        f"{boot['confidence'] * 100:g}% bootstrap over episodes. Runs: "
-        + ", ".join(f"{p.mix_weight:g} → `{p.run_id[:8]}`" for p in points) + ".",
+        f"{len(points)} weights from the val sweep trials, each point the trials at that weight (the "
+        f"latest per training seed); error bars: {boot.confidence * 100:g}% hierarchical bootstrap "
+        f"(homes, episodes, seeds). Green: the chosen weight (best val success) and its test run(s) "
+        f"({test_runs}); red: the paper's {PAPER_MIX_WEIGHT:g}. Runs: "
+        + ", ".join(f"{p.weight:g} → " + "/".join(f"`{r.run_id[:8]}`" for r in p.runs) for p in points) + ".",
     )
 
 
@@ -119,20 +130,20 @@ def category_figure(results: dict[str, MethodResult], out_dir: Path, profile: st
         means = np.array([e.mean for e in est])
         err = np.nan_to_num(_yerr(est))
         ax.bar(x + (i - (len(ran) - 1) / 2) * width, np.nan_to_num(means), width, yerr=err,
-               capsize=2, color=colors(i % 10), error_kw=dict(ecolor="0.3", lw=1), label=METHODS[res.variant].label,
+               capsize=2, color=colors(i % 10), error_kw=dict(ecolor="0.3", lw=1), label=f"{res.row.label} ({res.mode})",
                edgecolor="black" if res.variant == OURS else None, linewidth=1.2)
     counts = {c: max((r.categories[c].n for r in ran if c in r.categories), default=0) for c in cats}
     ax.set_xticks(x, [f"{c}\n(n={counts[c]})" for c in cats])
     ax.set_ylim(0, 1.05)
     ax.set_xlabel("goal category (episodes per category)")
-    ax.set_ylabel("Success (val)")
+    ax.set_ylabel("Success (test)")
     ax.set_title(f"Success by goal category (profile {profile}; {confidence * 100:g}% bootstrap CI)")
     ax.grid(axis="y", alpha=0.3)
     ax.legend(fontsize=8, ncol=min(len(ran), 5), loc="upper center", bbox_to_anchor=(0.5, -0.2))
     _save(fig, out_dir / "figures" / "category_success.png")
     return Figure("figures/category_success.png", "Success by goal category",
                   "Mean success per goal category for every method with an eval run; error bars: "
-                  f"{confidence * 100:g}% bootstrap over that category's episodes.")
+                  f"{confidence * 100:g}% hierarchical bootstrap over that category's episodes.")
 
 
 # --- trajectories on the top-down map ----------------------------------------------------

@@ -80,3 +80,48 @@ TABLE3 = (
 # Every variant a report looks for, in the order the category table lists them.
 ALL_VARIANTS = ["rl", "semexp", "il", "rl_ft", "no_ft", "consecutive_obs", "direct_action",
                 "no_collision_check", "full"]
+
+# The NavLLM variants (the LLM decodes the action; `parse_failure_rate` is one of their columns).
+NAVLLM_VARIANTS = ("no_ft", "consecutive_obs", "direct_action", "no_collision_check", "full")
+
+# How each method picks its action at evaluation (tag `navllm.eval.mode`): IL, RL and RL_Ft
+# sample (habitat-baselines' practice), the NavLLM variants take the argmax (the paper), SemExp
+# is deterministic.
+DEFAULT_MODE = {"rl": "sampled", "il": "sampled", "rl_ft": "sampled", "semexp": "argmax",
+                **{v: "argmax" for v in NAVLLM_VARIANTS}}
+
+
+@dataclass(frozen=True)
+class Row:
+    """One row of the report: a variant evaluated in one mode."""
+
+    key: str  # the variant for a default-mode row, else "<variant>_<mode>"
+    variant: str
+    mode: str
+
+    @property
+    def extra(self) -> bool:
+        return self.mode != DEFAULT_MODE[self.variant]
+
+    @property
+    def label(self) -> str:
+        return METHODS[self.variant].label + (f" ({self.mode})" if self.extra else "")
+
+    @property
+    def latex(self) -> str:
+        return METHODS[self.variant].latex + (f" ({self.mode})" if self.extra else "")
+
+
+# Every row: each variant in its default mode, and IL and Ours in the other mode too (the
+# "Ours vs IL" comparison at mode parity).
+ROWS = {r.key: r for r in [Row(v, v, DEFAULT_MODE[v]) for v in ALL_VARIANTS]
+        + [Row("il_argmax", "il", "argmax"), Row("full_sampled", "full", "sampled")]}
+
+MODE_TABLE = (
+    "Evaluation mode: IL and Ours in both modes (beyond the paper)",
+    "IL and Ours each evaluated sampling its action and taking the most likely one.",
+    [("Behavior Cloning without Large Language Models", ["il", "il_argmax"]),
+     ("Behavior Cloning with Large Language Models", ["full", "full_sampled"])],
+)
+
+PAPER_MIX_WEIGHT = 0.8  # the paper's mixing weight (its ablation's best)

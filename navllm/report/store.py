@@ -1,18 +1,12 @@
-"""Reading eval runs back from the MLflow store, and choosing the one each table cell shows.
+"""Reading eval runs back from the MLflow store, and choosing the runs each table row shows.
 
-Selection rule (also printed in every report):
-
-- candidates for a variant are the eval runs (tag `navllm.stage=eval`) of the profile's
-  experiment with tag `navllm.variant=<variant>`, status FINISHED, that are not sweep trials
-  (no `mlflow.parentRunId` tag) and that have their `episodes.csv` artifact;
-- the latest of them (by start time) is the one shown;
-- for `full` ("Ours") only runs at the default mixing weight are candidates (param
-  `agent.mix_weight`, compared to 1e-9); the default is `report.default_mix_weight`, else the
-  weight the full variant's composed config gives. If no run is at that weight, the latest
-  candidate at any weight is used and the report says so.
-
-The mixing-weight figure uses every FINISHED eval run of `full`, sweep trials included:
-one point per weight, the latest run at that weight.
+Selection rule (`SELECTION_RULE`, printed in every report): a row is a variant evaluated in
+one mode; it takes the FINISHED, non-sweep-trial eval runs of that variant whose eval identity
+(tags `navllm.eval.split`, `.world`, `.episodes`, `.max_steps`, `.mode`) is the profile's: split
+`test`, the composed config's `eval.episodes` and `eval.max_steps`, the row's mode. One run per
+training seed (`navllm.seed`; the latest by start time); the seeds are aggregated. All rows
+share one test world key, else `ReportError` names the runs. The mixing figure reads the sweep
+trials (split `val`) the same way, and the chosen weight's test run.
 """
 from __future__ import annotations
 
@@ -21,6 +15,7 @@ import logging
 import math
 import os
 import tempfile
+from collections import defaultdict
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -33,18 +28,40 @@ from mlflow.entities import Run, ViewType
 from mlflow.exceptions import MlflowException
 from mlflow.tracking import MlflowClient
 
+from navllm.report.paper import OURS, ROWS, Row
+
 log = logging.getLogger(__name__)
 
 SELECTION_RULE = (
-    "For each variant the report shows the latest (by start time) FINISHED eval run "
-    "(tag `navllm.stage=eval`, `navllm.variant=<variant>`) of this profile's experiment that is "
-    "not a sweep trial (no `mlflow.parentRunId`) and has its `episodes.csv`; for `full` (Ours) "
-    "only runs at the default mixing weight (param `agent.mix_weight`) count. The mixing-weight "
-    "figure uses every FINISHED eval run of `full`, sweep trials included, the latest per weight."
+    "Each row is a variant evaluated in one mode. Its runs are the FINISHED eval runs (tag "
+    "`navllm.stage=eval`, `navllm.variant=<variant>`) of this profile's experiment that are not "
+    "sweep trials (no `mlflow.parentRunId`), have their `episodes.csv`, and whose eval identity "
+    "matches the profile's defaults: `navllm.eval.split=test`, `navllm.eval.episodes` and "
+    "`navllm.eval.max_steps` equal to the composed config's `eval.episodes` / `eval.max_steps`, "
+    "`navllm.eval.mode` the row's mode (IL, RL, RL_Ft: sampled; SemExp and the NavLLM variants: "
+    "argmax; the extra rows IL (argmax) and Ours (sampled) the other one); for `full` only runs "
+    "at the default mixing weight (param `agent.mix_weight`). A run with any other eval "
+    "override (fewer episodes, another split, max_steps or mode) never becomes a row; runs "
+    "logged before the identity tags existed match no identity. Of several runs with the same "
+    "training seed (`navllm.seed`) the latest by start time counts; the seeds are aggregated. "
+    "Every row's runs must share one test world key (`navllm.eval.world`), else the report "
+    "stops naming the runs. The mixing figure uses the sweep trials of `full` (runs with "
+    "`mlflow.parentRunId`) on `val` (identity: split `val`, the composed `eval.episodes` / "
+    "`eval.max_steps` for `eval.split=val`, mode argmax; one val world key), one point per "
+    "weight, and the chosen weight's (best val success) test run."
 )
 PARENT_TAG = "mlflow.parentRunId"
 PROGRESS_ENV = "MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR"
 MIX_WEIGHT_PARAM = "agent.mix_weight"
+EVAL_TAG = "navllm.eval."  # the eval identity tags the eval stage writes
+IDENTITY_KEYS = ("split", "world", "episodes", "max_steps", "mode")
+
+
+def _as_int(value: str | None) -> int | None:
+    try:
+        return int(float(value))
+    except (TypeError, ValueError):
+        return None
 
 
 class ReportError(RuntimeError):
@@ -90,6 +107,34 @@ class EvalRun:
     @property
     def mix_weight(self) -> float | None:
         return mix_weight_of(self.params)
+
+    @property
+    def seed(self) -> str:
+        return self.tags.get("navllm.seed", "?")
+
+    @property
+    def world_key(self) -> str | None:
+        return self.tags.get(EVAL_TAG + "world")
+
+    @property
+    def identity(self) -> dict[str, str] | None:
+        """split, world, episodes, max_steps, mode from the `navllm.eval.*` tags; None for a
+        run logged before they existed (it matches no identity)."""
+        found = {k: self.tags.get(EVAL_TAG + k) for k in IDENTITY_KEYS}
+        return None if any(v is None for v in found.values()) else found
+
+    def matches(self, split: str, episodes: int, max_steps: int, mode: str) -> bool:
+        ident = self.identity
+        return ident is not None and ident["split"] == split and ident["mode"] == mode and \
+            _as_int(ident["episodes"]) == int(episodes) and _as_int(ident["max_steps"]) == int(max_steps)
+
+    def describe(self) -> str:
+        ident = self.identity
+        if ident is None:
+            return f"run {self.run_id} ({self.variant}, seed {self.seed}, no eval-identity tags)"
+        return (f"run {self.run_id} ({self.variant}, seed {self.seed}, split={ident['split']} "
+                f"episodes={ident['episodes']} max_steps={ident['max_steps']} mode={ident['mode']} "
+                f"world={ident['world']})")
 
     @property
     def upstream(self) -> dict[str, str]:
@@ -154,17 +199,50 @@ def same_weight(a: float | None, b: float | None) -> bool:
     return a is not None and b is not None and abs(a - b) <= 1e-9
 
 
+@dataclass(frozen=True)
+class Expected:
+    """The eval identity rows (split test) and sweep points (split val) must have."""
+
+    episodes: int
+    max_steps: int
+    val_episodes: int
+    val_max_steps: int
+    source: str
+
+
+@dataclass
+class SweepPoint:
+    """One mixing weight of the sweep: its val trial runs, one per training seed."""
+
+    weight: float
+    runs: list[EvalRun]
+
+    @property
+    def mean_success(self) -> float:
+        return sum(float(r.episodes["success"].mean()) for r in self.runs) / len(self.runs)
+
+
 @dataclass
 class Selection:
-    """What the report shows: one run (or None) per variant, plus the sweep's points."""
+    """What the report shows: the runs (one per training seed) of every row, and the sweep."""
 
     experiment: str
     tracking_uri: str
-    chosen: dict[str, EvalRun | None]
-    sweep_points: list[EvalRun]
+    rows: dict[str, list[EvalRun]]
+    world_key: str | None
+    expected: Expected
+    sweep_points: list[SweepPoint]
+    chosen_weight: float | None  # the sweep's best val success
+    chosen_test: list[EvalRun]  # the chosen weight's test runs (Ours' if it is the default)
     default_mix_weight: float | None
     notes: list[str]
     all_eval_runs: int
+
+    @property
+    def chosen(self) -> dict[str, EvalRun | None]:
+        """The latest-started run of each row (the one trajectories and provenance name)."""
+        return {k: (max(runs, key=lambda r: r.start_time) if runs else None)
+                for k, runs in self.rows.items()}
 
 
 def _check_store_exists(tracking_uri: str, experiment: str, populate_cmd: str) -> None:
@@ -209,10 +287,47 @@ def search_eval_runs(client: MlflowClient, experiment_id: str) -> list[Run]:
             return runs
 
 
+def one_per_seed(runs: list[EvalRun], notes: list[str], what: str) -> list[EvalRun]:
+    """The latest run (by start time) with an episodes.csv of each training seed, by seed."""
+    by_seed: dict[str, list[EvalRun]] = defaultdict(list)
+    for r in sorted(runs, key=lambda r: r.start_time, reverse=True):
+        by_seed[r.seed].append(r)
+    picked = []
+    for seed in sorted(by_seed, key=lambda s: (_as_int(s) is None, _as_int(s) or 0, s)):
+        for r in by_seed[seed]:
+            if r.episodes is not None:
+                picked.append(r)
+                break
+            notes.append(f"Run {r.run_id} ({what}, seed {seed}) has no episodes.csv; skipped.")
+    return picked
+
+
+def _one_world(runs_by_what: dict[str, list[EvalRun]], split: str, tracking_uri: str) -> str | None:
+    """The single world key these runs share, else a ReportError naming them and the fix."""
+    worlds: dict[str, list[tuple[str, EvalRun]]] = defaultdict(list)
+    for what, runs in runs_by_what.items():
+        for r in runs:
+            worlds[r.world_key].append((what, r))
+    if len(worlds) <= 1:
+        return next(iter(worlds), None)
+    lines = [f"  world {key}: " + ", ".join(f"{r.run_id} ({what})" for what, r in found)
+             for key, found in sorted(worlds.items(), key=lambda kv: str(kv[0]))]
+    raise ReportError(
+        f"The {split} eval runs the report would use are on {len(worlds)} different worlds "
+        f"(tag `navllm.eval.world`), so their episodes are not the same episodes:\n"
+        + "\n".join(lines)
+        + f"\nFix: keep one world. Pin it with `report.world=<key>` (test rows), or delete the "
+        f"stale runs (`MLFLOW_TRACKING_URI={tracking_uri} mlflow runs delete --run-id <id>`), or "
+        "rerun the methods on the current world (`python -m navllm.ablate profile=...`)."
+    )
+
+
 def select_runs(
-    tracking_uri: str, experiment: str, profile: str, variants: list[str],
-    default_mix_weight: float | None, scratch: Path | None = None,
+    tracking_uri: str, experiment: str, profile: str, expected: Expected,
+    default_mix_weight: float | None, scratch: Path | None = None, world: str | None = None,
+    rows: dict[str, Row] | None = None,
 ) -> Selection:
+    rows = ROWS if rows is None else rows
     client, experiment_id = open_experiment(tracking_uri, experiment, profile)
     scratch = Path(scratch or tempfile.mkdtemp(prefix="navllm-report-"))
     runs = [EvalRun(r, client, scratch) for r in search_eval_runs(client, experiment_id)]
@@ -226,39 +341,65 @@ def select_runs(
     runs.sort(key=lambda r: r.start_time, reverse=True)
     finished = [r for r in runs if r.run.info.status == "FINISHED"]
     notes: list[str] = []
+    untagged = [r for r in finished if r.identity is None]
+    if untagged:
+        notes.append(
+            f"{len(untagged)} FINISHED eval run(s) have no eval-identity tags (`navllm.eval.split`, "
+            "`.world`, `.episodes`, `.max_steps`, `.mode`: logged before they existed) and match no "
+            "identity: ignored (" + ", ".join(f"{r.run_id[:8]} ({r.variant})" for r in untagged[:6])
+            + (", ..." if len(untagged) > 6 else "") + ")."
+        )
+    tagged = [r for r in finished if r.identity is not None]
 
-    chosen: dict[str, EvalRun | None] = {}
-    for variant in variants:
-        of_variant = [r for r in finished if r.variant == variant]
-        standalone = [r for r in of_variant if not r.is_sweep_trial]
-        if variant == "full" and default_mix_weight is not None:
-            at_default = [r for r in standalone if same_weight(r.mix_weight, default_mix_weight)]
-            if not at_default and standalone:
-                weights = sorted({r.mix_weight for r in standalone if r.mix_weight is not None})
-                notes.append(
-                    f"No `full` run at the default mixing weight {default_mix_weight:g}; Ours is "
-                    f"the latest `full` run at weight(s) {', '.join(f'{w:g}' for w in weights) or 'unrecorded'}."
-                )
-            else:
-                standalone = at_default
-        pick = next((r for r in standalone if r.episodes is not None), None)
-        skipped = standalone[: standalone.index(pick)] if pick in standalone else standalone
-        for r in skipped:
-            notes.append(f"Run {r.run_id} ({variant}) has no episodes.csv; skipped.")
-        if pick is None and of_variant and not standalone:
-            notes.append(
-                f"`{variant}` has only sweep-trial eval runs ({len(of_variant)}); sweep trials are "
-                "not shown in the tables."
-            )
-        chosen[variant] = pick
+    candidates: dict[str, list[EvalRun]] = {}
+    for key, row in rows.items():
+        of_variant = [r for r in tagged if r.variant == row.variant and not r.is_sweep_trial]
+        match = [r for r in of_variant
+                 if r.matches("test", expected.episodes, expected.max_steps, row.mode)]
+        if world is not None:
+            match = [r for r in match if r.world_key == world]
+        if row.variant == OURS and default_mix_weight is not None:
+            other = [r for r in match if not same_weight(r.mix_weight, default_mix_weight)]
+            match = [r for r in match if same_weight(r.mix_weight, default_mix_weight)]
+            if other and key == OURS:
+                notes.append(f"{len(other)} `full` test run(s) at other mixing weights than the default "
+                             f"{default_mix_weight:g} are not Ours' row (the sweep's chosen weight may be one).")
+        elsewhere = [r for r in of_variant if r.identity["mode"] == row.mode
+                     and not r.matches("test", expected.episodes, expected.max_steps, row.mode)]
+        if elsewhere:
+            notes.append(f"`{row.variant}` ({row.mode}): {len(elsewhere)} run(s) at another eval "
+                         f"identity ignored, e.g. {elsewhere[0].describe()}.")
+        candidates[key] = match
+    for key, match in candidates.items():
+        _one_world({key: match}, "test", tracking_uri)
+    chosen_rows = {key: one_per_seed(match, notes, key) for key, match in candidates.items()}
+    world_key = _one_world(chosen_rows, "test", tracking_uri)
 
-    by_weight: dict[float, EvalRun] = {}
-    for r in finished:  # newest first: the first run at a weight wins
-        if r.variant == "full" and r.mix_weight is not None and r.episodes is not None:
-            by_weight.setdefault(round(r.mix_weight, 9), r)
-    sweep_points = [by_weight[w] for w in sorted(by_weight)]
-    return Selection(experiment, tracking_uri, chosen, sweep_points, default_mix_weight, notes,
-                     len(runs))
+    # The sweep: val trials of `full`, one point per weight.
+    trials = [r for r in tagged if r.variant == OURS and r.is_sweep_trial and r.mix_weight is not None
+              and r.matches("val", expected.val_episodes, expected.val_max_steps, "argmax")]
+    off = [r for r in tagged if r.variant == OURS and r.is_sweep_trial and r not in trials]
+    if off:
+        notes.append(f"{len(off)} sweep trial(s) at another eval identity ignored, e.g. {off[0].describe()}.")
+    _one_world({"sweep trial": trials}, "val", tracking_uri)
+    by_weight: dict[float, list[EvalRun]] = defaultdict(list)
+    for r in trials:
+        by_weight[round(r.mix_weight, 9)].append(r)
+    points = [SweepPoint(w, picked) for w in sorted(by_weight)
+              if (picked := one_per_seed(by_weight[w], notes, f"sweep trial w={w:g}"))]
+    chosen_weight = max(points, key=lambda p: p.mean_success).weight if points else None  # ties: lowest w
+    chosen_test: list[EvalRun] = []
+    if chosen_weight is not None:
+        if same_weight(chosen_weight, default_mix_weight):
+            chosen_test = chosen_rows.get(OURS, [])
+        else:
+            at_weight = [r for r in tagged if r.variant == OURS and not r.is_sweep_trial
+                         and same_weight(r.mix_weight, chosen_weight)
+                         and r.matches("test", expected.episodes, expected.max_steps, "argmax")
+                         and (world_key is None or r.world_key == world_key)]
+            chosen_test = one_per_seed(at_weight, notes, f"full w={chosen_weight:g}")
+    return Selection(experiment, tracking_uri, chosen_rows, world_key, expected, points,
+                     chosen_weight, chosen_test, default_mix_weight, notes, len(runs))
 
 
 def find_mix_weight(config: Any) -> float | None:
@@ -276,27 +417,58 @@ def find_mix_weight(config: Any) -> float | None:
     return None
 
 
+def compose_full(profile: str, overrides: tuple[str, ...] = ()) -> dict:
+    """The resolved config of `+variant=full profile=<profile>` (plus overrides), as a dict."""
+    from hydra import compose
+    from hydra.core.global_hydra import GlobalHydra
+    from omegaconf import OmegaConf
+
+    from navllm.config import load_config
+
+    args = ["+variant=full", f"profile={profile}", *overrides]
+    if GlobalHydra.instance().is_initialized():  # inside `python -m navllm.report` (@hydra.main)
+        cfg = compose(config_name="config", overrides=args)
+    else:
+        cfg = load_config(args)
+    return OmegaConf.to_container(cfg, resolve=True)
+
+
 def default_mix_weight(report_cfg: Any, profile: str) -> tuple[float | None, str]:
     """The mixing weight "Ours" is taken at, and where that came from."""
     configured = report_cfg.get("default_mix_weight") if report_cfg is not None else None
     if configured is not None:
         return float(configured), "set by report.default_mix_weight"
     try:
-        from hydra import compose
-        from hydra.core.global_hydra import GlobalHydra
-        from omegaconf import OmegaConf
-
-        from navllm.config import load_config
-
-        overrides = ["+variant=full", f"profile={profile}"]
-        if GlobalHydra.instance().is_initialized():  # inside `python -m navllm.report` (@hydra.main)
-            cfg = compose(config_name="config", overrides=overrides)
-        else:
-            cfg = load_config(overrides)
-        weight = find_mix_weight(OmegaConf.to_container(cfg, resolve=True))
+        weight = find_mix_weight(compose_full(profile))
         if weight is not None:
             return weight, f"the `mix_weight` of `+variant=full profile={profile}`"
     except Exception as exc:  # the full variant may not exist (yet): say so, don't fail
         log.info("could not compose +variant=full: %s", exc)
     return None, ("neither report.default_mix_weight nor a `mix_weight` in "
                   f"`+variant=full profile={profile}` gives one")
+
+
+def expected_identity(report_cfg: Any, profile: str) -> Expected:
+    """The eval identity of the profile's defaults: `eval.episodes` / `eval.max_steps` of the
+    composed `+variant=full profile=<profile>` with `eval.split=test` (rows) and `eval.split=val`
+    (sweep trials); `report.identity.*` overrides each (to report a non-default evaluation)."""
+    given = dict((report_cfg or {}).get("identity") or {})
+    found: dict[str, int] = {}
+    sources = []
+    for split, prefix in (("test", ""), ("val", "val_")):
+        want = {k: given.get(prefix + k) for k in ("episodes", "max_steps")}
+        if any(v is None for v in want.values()):
+            try:
+                ev = compose_full(profile, (f"eval.split={split}",))["eval"]
+            except Exception as exc:
+                raise ReportError(
+                    f"Cannot compose `+variant=full profile={profile} eval.split={split}` to learn the "
+                    f"profile's eval identity ({exc}); set report.identity.{prefix}episodes and "
+                    f"report.identity.{prefix}max_steps instead.") from exc
+            want = {k: (int(ev[k]) if want[k] is None else int(want[k])) for k in want}
+            sources.append(f"`+variant=full profile={profile} eval.split={split}`")
+        found[prefix + "episodes"], found[prefix + "max_steps"] = int(want["episodes"]), int(want["max_steps"])
+    source = ("composed " + " and ".join(sources)) if sources else "set by report.identity"
+    if sources and any(v is not None for v in given.values()):
+        source += " (some values set by report.identity)"
+    return Expected(**found, source=source)

@@ -7,61 +7,95 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from navllm.report.paper import METHODS, OURS, PAPER, TABLE3
-from navllm.report.stats import Estimate, bootstrap_mean, paired_difference
+from navllm.report.paper import DEFAULT_MODE, METHODS, NAVLLM_VARIANTS, OURS, PAPER, ROWS, TABLE3, Row
+from navllm.report.stats import NAN, Estimate, HierarchicalBootstrap
 from navllm.report.store import EvalRun
 from navllm.sim.categories import CATEGORIES
 
 METRICS = ("success", "soft_spl", "spl", "collisions", "distance_to_goal")
+PARSE_RATE = "parse_failure_rate"  # parse failures per step (NavLLM rows): a ratio of sums
 METRIC_LABELS = {"success": "Success", "soft_spl": "SoftSPL", "spl": "SPL",
-                 "collisions": "Collisions", "distance_to_goal": "Distance to goal"}
-DIGITS = {"collisions": 2, "distance_to_goal": 2}
+                 "collisions": "Collisions", "distance_to_goal": "Distance to goal",
+                 PARSE_RATE: "Parse-failure rate"}
+DIGITS = {"collisions": 2, "distance_to_goal": 2, PARSE_RATE: 4}
 NOT_RUN = "not run"
 
 
 @dataclass
 class MethodResult:
-    variant: str
-    run: EvalRun | None
+    """One row: its runs (one per training seed) and their hierarchical-bootstrap estimates."""
+
+    key: str
+    row: Row
+    runs: list[EvalRun] = field(default_factory=list)
     est: dict[str, Estimate] = field(default_factory=dict)
-    diff: dict[str, Estimate] = field(default_factory=dict)  # this method minus Ours, paired
+    diff: dict[str, Estimate] = field(default_factory=dict)  # this row minus Ours, paired
     categories: dict[str, Estimate] = field(default_factory=dict)
+    per_seed: dict[str, dict[str, float]] = field(default_factory=dict)  # seed -> metric -> mean
     episodes: int = 0
     homes: int = 0
-    seed: str = ""
     confidence: float = 0.95
 
     @property
     def ran(self) -> bool:
-        return self.run is not None
+        return bool(self.runs)
+
+    @property
+    def run(self) -> EvalRun | None:
+        """The latest-started run (trajectories, backbone, provenance)."""
+        return max(self.runs, key=lambda r: r.start_time) if self.runs else None
+
+    @property
+    def variant(self) -> str:
+        return self.row.variant
+
+    @property
+    def mode(self) -> str:
+        return self.row.mode
+
+    @property
+    def seeds(self) -> list[str]:
+        return [r.seed for r in self.runs]
+
+    @property
+    def tables(self) -> list:
+        return [r.episodes for r in self.runs]
+
+    @property
+    def is_navllm(self) -> bool:
+        return self.variant in NAVLLM_VARIANTS
 
 
-def compute_results(chosen: dict[str, EvalRun | None], resamples: int, seed: int,
-                    confidence: float) -> dict[str, MethodResult]:
-    kw = dict(resamples=resamples, seed=seed, confidence=confidence)
-    ours = chosen.get(OURS)
+def compute_results(rows: dict[str, list[EvalRun]], boot: HierarchicalBootstrap
+                    ) -> dict[str, MethodResult]:
+    """Every row's estimates, and its paired difference to Ours (the `full` row)."""
     results = {}
-    for variant, run in chosen.items():
-        res = MethodResult(variant, run, confidence=confidence)
-        if run is not None:
-            table = run.episodes
-            res.episodes = len(table)
-            res.homes = int(table["scene_seed"].nunique()) if "scene_seed" in table else 0
-            res.seed = run.tags.get("navllm.seed", "?")
+    for key, runs in rows.items():
+        res = MethodResult(key, ROWS[key], list(runs), confidence=boot.confidence)
+        if runs:
+            tables = res.tables
             for m in METRICS:
-                if m in table:
-                    res.est[m] = bootstrap_mean(table[m], **kw)
-            if "goal_category" in table and "success" in table:
-                for cat, group in table.groupby("goal_category"):
-                    res.categories[str(cat)] = bootstrap_mean(group["success"], **kw)
-            if ours is not None and variant != OURS:
-                for m in METRICS:
-                    res.diff[m] = paired_difference(table, ours.episodes, m, **kw)
-        results[variant] = res
+                res.est[m] = boot.estimate(tables, m, stream=key)
+            if res.is_navllm:
+                res.est[PARSE_RATE] = boot.estimate(tables, "parse_failures", stream=key,
+                                                    denominator="steps")
+            first = res.est.get("success") or next(iter(res.est.values()), NAN)
+            res.episodes, res.homes = first.n, first.homes
+            if all("goal_category" in t and "success" in t for t in tables):
+                cats = sorted(set().union(*(set(t["goal_category"].astype(str)) for t in tables)))
+                for cat in cats:
+                    subset = [t[t["goal_category"].astype(str) == cat] for t in tables]
+                    res.categories[cat] = boot.estimate(subset, "success", stream=key)
+            for r in runs:
+                table = r.episodes
+                res.per_seed[r.seed] = {m: float(table[m].mean()) for m in ("success", "soft_spl") if m in table}
+        results[key] = res
+    ours = results.get(OURS)
+    for key, res in results.items():
+        if key != OURS and res.ran and ours is not None and ours.ran:
+            for m in METRICS:
+                res.diff[m] = boot.difference(res.tables, ours.tables, m, key, OURS)
     return results
-
-
-# --- formatting ---------------------------------------------------------------------------
 
 
 def fmt_est(est: Estimate | None, metric: str, signed: bool = False) -> str:
@@ -72,8 +106,23 @@ def fmt_est(est: Estimate | None, metric: str, signed: bool = False) -> str:
     return f"{est.mean:{sign}.{d}f} [{est.low:{sign}.{d}f}, {est.high:{sign}.{d}f}]"
 
 
-def run_command(variant: str, profile: str) -> str:
-    return f"python -m navllm.run +variant={variant} profile={profile}"
+def run_command(variant: str, profile: str, mode: str | None = None) -> str:
+    extra = f" eval.mode={mode}" if mode is not None and mode != DEFAULT_MODE.get(variant) else ""
+    return f"python -m navllm.run +variant={variant} profile={profile}{extra}"
+
+
+def row_command(res: "MethodResult", profile: str) -> str:
+    return run_command(res.variant, profile, res.mode)
+
+
+def seeds_cell(res: "MethodResult") -> str:
+    return ("seed " if len(res.seeds) == 1 else "seeds ") + ",".join(res.seeds)
+
+
+def parse_cell(res: "MethodResult", latex: bool = False) -> str:
+    if not res.is_navllm:
+        return "n/a"
+    return (tex_est if latex else fmt_est)(res.est.get(PARSE_RATE), PARSE_RATE)
 
 
 def paper_value(variant: str, metric: str) -> str:
@@ -86,7 +135,7 @@ def ci_label(results: dict[str, MethodResult], latex: bool = False) -> str:
     """E.g. "95% bootstrap CI", at the confidence the results were computed at."""
     conf = next(iter(results.values())).confidence if results else 0.95
     percent = "\\%" if latex else "%"
-    return f"{conf * 100:g}{percent} bootstrap CI"
+    return f"{conf * 100:g}{percent} hierarchical-bootstrap CI"
 
 
 def short(run_id: str) -> str:
@@ -103,45 +152,51 @@ def _md_table(header: list[str], rows: list[list[str]]) -> str:
 
 
 def _md_method_row(res: MethodResult, profile: str, metrics: list[str]) -> list[str]:
-    label = METHODS[res.variant].label + (" (`full`)" if res.variant == OURS else f" (`{res.variant}`)")
-    paper = [paper_value(res.variant, "success"), paper_value(res.variant, "soft_spl")]
+    label = res.row.label + f" (`{res.variant}`)"
+    paper = ["-", "-"] if res.row.extra else [paper_value(res.variant, "success"),
+                                               paper_value(res.variant, "soft_spl")]
     if not res.ran:
-        cells = [f"{NOT_RUN}: `{run_command(res.variant, profile)}`"] + [NOT_RUN] * len(metrics)
-        return [label, *paper, *cells, "-", "-"]
+        cells = [f"{NOT_RUN}: `{row_command(res, profile)}`"] + [NOT_RUN] * len(metrics)
+        return [label, res.mode, *paper, *cells, "-", "-", "-", "-"]
     ours = [fmt_est(res.est.get(m), m) for m in metrics]
-    if res.variant == OURS:
+    if res.key == OURS:
         deltas = "reference"
     else:
         d_s, d_ss = res.diff.get("success"), res.diff.get("soft_spl")
         deltas = (f"{fmt_est(d_s, 'success', True)} / {fmt_est(d_ss, 'soft_spl', True)}"
                   f" (n={d_s.n if d_s else 0})") if d_s and d_s.n else "no matched episodes"
-    return [label, *paper, *ours, deltas, f"{res.episodes} ({res.homes} homes), seed {res.seed}",
-            f"`{short(res.run.run_id)}`"]
+    runs = ", ".join(f"`{short(r.run_id)}`" for r in res.runs)
+    return [label, res.mode, *paper, *ours, parse_cell(res), deltas,
+            f"{res.episodes} ({res.homes} homes), {seeds_cell(res)}", runs]
+
+
+TABLE_METRICS = ["success", "soft_spl", "spl", "collisions"]
 
 
 def markdown_grouped_table(spec, results: dict[str, MethodResult], profile: str) -> str:
     title, _caption, groups = spec
-    metrics = ["success", "soft_spl", "spl", "collisions"]
-    header = ["Method", "Success (paper)", "SoftSPL (paper)", *[f"{METRIC_LABELS[m]} (ours)" for m in metrics],
-              "Δ Success / Δ SoftSPL vs Ours (paired)", "Episodes, seed", "Eval run"]
+    header = ["Method", "Mode", "Success (paper)", "SoftSPL (paper)",
+              *[f"{METRIC_LABELS[m]} (ours)" for m in TABLE_METRICS], "Parse-failure rate",
+              "Δ Success / Δ SoftSPL vs Ours (paired)", "Episodes, seeds", "Eval runs"]
     rows = []
-    for group, variants in groups:
+    for group, keys in groups:
         rows.append([f"*{group}*"] + [""] * (len(header) - 1))
-        rows += [_md_method_row(results[v], profile, metrics) for v in variants]
+        rows += [_md_method_row(results[k], profile, TABLE_METRICS) for k in keys]
     return f"### {title}\n\n" + _md_table(header, rows)
 
 
 def markdown_table3(results: dict[str, MethodResult], profile: str) -> str:
     title, _caption, (other, ours) = TABLE3
     o, u = results[other], results[ours]
-    header = ["Metric", f"{METHODS[other].label} (ours)", "Ours (ours)",
-              f"Δ {METHODS[other].label} − Ours (paired)", f"{METHODS[other].label} (paper)", "Ours (paper)"]
-    rows = []
+    name = METHODS[other].label
+    header = ["Metric", f"{name} (ours)", "Ours (ours)", f"Δ {name} − Ours (paired)",
+              f"{name} (paper)", "Ours (paper)"]
+    rows = [["Mode", o.mode, u.mode, "", "", ""]]
     for m, label in (("success", "Success (↑)"), ("soft_spl", "SoftSPL (↑)"),
-                     ("collisions", "Collision count (↓)")):
-        cell_o = fmt_est(o.est.get(m), m) if o.ran else f"{NOT_RUN}: `{run_command(other, profile)}`"
-        cell_u = fmt_est(u.est.get(m), m) if u.ran else f"{NOT_RUN}: `{run_command(ours, profile)}`"
-        delta = fmt_est(o.diff.get(m), m, signed=True) if o.ran and u.ran else "-"
+                     ("collisions", "Collision count (↓)"), (PARSE_RATE, "Parse-failure rate")):
+        cell_o = fmt_est(o.est.get(m), m) if o.ran else f"{NOT_RUN}: `{row_command(o, profile)}`"
+        cell_u = fmt_est(u.est.get(m), m) if u.ran else f"{NOT_RUN}: `{row_command(u, profile)}`"
+        delta = fmt_est(o.diff.get(m), m, signed=True) if o.ran and u.ran and m in o.diff else "-"
         rows.append([label, cell_o, cell_u, delta, paper_value(other, m), paper_value(ours, m)])
     return f"### {title}\n\n" + _md_table(header, rows)
 
@@ -158,33 +213,61 @@ def markdown_category_table(results: dict[str, MethodResult], profile: str) -> s
         return "### Success by goal category\n\nNo eval run has per-episode goal categories."
     counts = {c: max((r.categories[c].n for r in results.values() if c in r.categories), default=0)
               for c in cats}
-    header = ["Method", *[f"{c} (n={counts[c]})" for c in cats]]
+    header = ["Method", "Mode", *[f"{c} (n={counts[c]})" for c in cats]]
     rows = []
-    for v, res in results.items():
-        label = METHODS[v].label
+    for res in results.values():
         if not res.ran:
-            rows.append([label, f"{NOT_RUN}: `{run_command(v, profile)}`"] + [NOT_RUN] * (len(cats) - 1))
+            rows.append([res.row.label, res.mode, f"{NOT_RUN}: `{row_command(res, profile)}`"]
+                        + [NOT_RUN] * (len(cats) - 1))
         else:
-            rows.append([label, *[fmt_est(res.categories.get(c), "success") for c in cats]])
+            rows.append([res.row.label, res.mode, *[fmt_est(res.categories.get(c), "success") for c in cats]])
     return "### Success by goal category (beyond the paper)\n\n" + _md_table(header, rows)
 
 
-def markdown_appendix(results: dict[str, MethodResult]) -> str:
-    header = ["Method", "Variant", "Eval run id", "Upstream run ids", "Git commit", "Cache key",
-              "Seed", "Mix weight"]
+def markdown_seed_table(results: dict[str, MethodResult]) -> str:
+    """Between-seed spread: each training seed's mean, their min-max and std (rows with 2+ seeds)."""
+    several = [r for r in results.values() if len(r.runs) > 1]
+    if not several:
+        return ("### Between-seed spread\n\nEvery row has one training seed: no between-seed spread "
+                "to show (run the ablation with `seed=0,1,2` for several).")
+    header = ["Method", "Mode", "Seeds", "Success per seed", "Success min–max (std)",
+              "SoftSPL per seed", "SoftSPL min–max (std)"]
     rows = []
-    for v, res in results.items():
+    for res in several:
+        cells = [res.row.label, res.mode, ",".join(res.seeds)]
+        for m in ("success", "soft_spl"):
+            vals = [res.per_seed[s][m] for s in res.seeds if m in res.per_seed.get(s, {})]
+            cells.append(", ".join(f"{v:.3f}" for v in vals))
+            cells.append(f"{min(vals):.3f}–{max(vals):.3f} ({_std(vals):.3f})" if vals else "-")
+        rows.append(cells)
+    return ("### Between-seed spread\n\nPer training seed, the mean over that seed's episodes; the "
+            "tables' intervals already include the seeds (resampled in the bootstrap).\n\n"
+            + _md_table(header, rows))
+
+
+def _std(vals: list[float]) -> float:
+    n = len(vals)
+    mean = sum(vals) / n
+    return (sum((v - mean) ** 2 for v in vals) / (n - 1)) ** 0.5 if n > 1 else 0.0
+
+
+def markdown_appendix(results: dict[str, MethodResult]) -> str:
+    header = ["Method", "Variant", "Mode", "Eval run id", "Upstream run ids", "Git commit",
+              "Cache key", "Seed", "Mix weight", "World key"]
+    rows = []
+    for res in results.values():
         if not res.ran:
-            rows.append([METHODS[v].label, f"`{v}`", NOT_RUN, "-", "-", "-", "-", "-"])
+            rows.append([res.row.label, f"`{res.variant}`", res.mode, NOT_RUN] + ["-"] * 6)
             continue
-        r = res.run
-        upstream = "<br>".join(f"{k}: `{u}`" for k, u in r.upstream.items()) or "-"
-        commit = r.tags.get("navllm.git_commit", "?")[:12]
-        if r.tags.get("navllm.git_dirty") == "true":
-            commit += " (dirty)"
-        weight = f"{r.mix_weight:g}" if r.mix_weight is not None else "-"
-        rows.append([METHODS[v].label, f"`{v}`", f"`{r.run_id}`", upstream, f"`{commit}`",
-                     f"`{r.tags.get('navllm.cache_key', '?')}`", r.tags.get("navllm.seed", "?"), weight])
+        for r in res.runs:
+            upstream = "<br>".join(f"{k}: `{u}`" for k, u in r.upstream.items()) or "-"
+            commit = r.tags.get("navllm.git_commit", "?")[:12]
+            if r.tags.get("navllm.git_dirty") == "true":
+                commit += " (dirty)"
+            weight = f"{r.mix_weight:g}" if r.mix_weight is not None else "-"
+            rows.append([res.row.label, f"`{res.variant}`", res.mode, f"`{r.run_id}`", upstream,
+                         f"`{commit}`", f"`{r.tags.get('navllm.cache_key', '?')}`", r.seed, weight,
+                         f"`{r.world_key}`"])
     return _md_table(header, rows)
 
 
@@ -218,35 +301,36 @@ def _tex_table(caption: str, label: str, colspec: str, body: list[str]) -> str:
 
 def latex_grouped_table(spec, results: dict[str, MethodResult], profile: str, label: str) -> str:
     title, caption, groups = spec
-    metrics = ["success", "soft_spl", "spl", "collisions"]
-    ncols = 1 + 2 + len(metrics) + 2
+    ncols = 2 + 2 + len(TABLE_METRICS) + 3
     body = [
-        r"& \multicolumn{2}{c}{Paper (HM3D val)} & \multicolumn{6}{c}{navllm, profile "
+        r"& & \multicolumn{2}{c}{Paper (HM3D val)} & \multicolumn{7}{c}{navllm, profile "
         + tex_escape(profile) + f" ({ci_label(results, True)}; "
         + r"$\Delta$ = method $-$ Ours, paired)} \\",
-        r"\cmidrule(lr){2-3}\cmidrule(lr){4-9}",
-        r"Methods & Success ($\uparrow$) & Soft SPL ($\uparrow$) & Success ($\uparrow$) & "
-        r"Soft SPL ($\uparrow$) & SPL ($\uparrow$) & Collisions ($\downarrow$) & "
+        r"\cmidrule(lr){3-4}\cmidrule(lr){5-11}",
+        r"Methods & Mode & Success ($\uparrow$) & Soft SPL ($\uparrow$) & Success ($\uparrow$) & "
+        r"Soft SPL ($\uparrow$) & SPL ($\uparrow$) & Collisions ($\downarrow$) & Parse fail. & "
         r"$\Delta$ Success & $\Delta$ Soft SPL \\",
     ]
-    for group, variants in groups:
+    for group, keys in groups:
         body += [r"\midrule \midrule", rf"\multicolumn{{{ncols}}}{{c}}{{\it \small {group}}} \\",
                  r"\midrule \midrule"]
-        for v in variants:
-            res = results[v]
-            cells = [METHODS[v].latex, paper_value(v, "success"), paper_value(v, "soft_spl")]
+        for k in keys:
+            res = results[k]
+            paper = ["-", "-"] if res.row.extra else [paper_value(res.variant, "success"),
+                                                       paper_value(res.variant, "soft_spl")]
+            cells = [res.row.latex, res.mode, *paper]
             if not res.ran:
-                cells += [rf"\multicolumn{{6}}{{c}}{{not run: \texttt{{{tex_escape(run_command(v, profile))}}}}}"]
+                cells += [rf"\multicolumn{{7}}{{c}}{{not run: \texttt{{{tex_escape(row_command(res, profile))}}}}}"]
             else:
-                cells += [tex_est(res.est.get(m), m) for m in metrics]
-                if v == OURS:
+                cells += [tex_est(res.est.get(m), m) for m in TABLE_METRICS] + [parse_cell(res, True)]
+                if k == OURS:
                     cells += ["--", "--"]
                 else:
                     cells += [tex_est(res.diff.get("success"), "success", True),
                               tex_est(res.diff.get("soft_spl"), "soft_spl", True)]
             body.append(" & ".join(cells) + r" \\")
     return _tex_table(caption + f" Ours: navllm's numbers on profile {tex_escape(profile)}.",
-                      label, "c|cc|cccccc", body)
+                      label, "c|c|cc|ccccccc", body)
 
 
 def latex_table3(results: dict[str, MethodResult], profile: str) -> str:
@@ -258,14 +342,15 @@ def latex_table3(results: dict[str, MethodResult], profile: str) -> str:
         r"\cmidrule(lr){2-3}\cmidrule(lr){4-6}",
         rf"Methods & {METHODS[other].latex} & Ours & {METHODS[other].latex} & Ours & $\Delta$ (paired) \\",
         r"\midrule",
+        rf"Mode & & & {o.mode} & {u.mode} & \\",
     ]
     for m, label in (("success", r"Success ($\uparrow$)"), ("soft_spl", r"Soft SPL ($\uparrow$)"),
-                     ("collisions", r"Collision Count ($\downarrow$)")):
+                     ("collisions", r"Collision Count ($\downarrow$)"), (PARSE_RATE, "Parse-failure rate")):
         cells = [label, paper_value(other, m), paper_value(ours, m)]
-        for res, v in ((o, other), (u, ours)):
+        for res in (o, u):
             cells.append(tex_est(res.est.get(m), m) if res.ran
-                         else rf"not run: \texttt{{{tex_escape(run_command(v, profile))}}}")
-        cells.append(tex_est(o.diff.get(m), m, True) if o.ran and u.ran else "-")
+                         else rf"not run: \texttt{{{tex_escape(row_command(res, profile))}}}")
+        cells.append(tex_est(o.diff.get(m), m, True) if o.ran and u.ran and m in o.diff else "-")
         body.append(" & ".join(cells) + r" \\")
     return _tex_table(caption, "tbl:collision", "c|cc|ccc", body)
 
@@ -274,12 +359,12 @@ def latex_category_table(results: dict[str, MethodResult], profile: str) -> str:
     cats = category_names(results)
     if not cats:
         return ""
-    body = [r"Methods & " + " & ".join(tex_escape(c) for c in cats) + r" \\", r"\midrule"]
-    for v, res in results.items():
+    body = [r"Methods & Mode & " + " & ".join(tex_escape(c) for c in cats) + r" \\", r"\midrule"]
+    for res in results.values():
         if res.ran:
             cells = [tex_est(res.categories.get(c), "success") for c in cats]
         else:
-            cells = [rf"\multicolumn{{{len(cats)}}}{{c}}{{not run: \texttt{{{tex_escape(run_command(v, profile))}}}}}"]
-        body.append(" & ".join([METHODS[v].latex, *cells]) + r" \\")
+            cells = [rf"\multicolumn{{{len(cats)}}}{{c}}{{not run: \texttt{{{tex_escape(row_command(res, profile))}}}}}"]
+        body.append(" & ".join([res.row.latex, res.mode, *cells]) + r" \\")
     return _tex_table(f"Success by goal category on profile {tex_escape(profile)} (not in the paper; "
-                      f"{ci_label(results, True)}).", "tbl:categories", "c|" + "c" * len(cats), body)
+                      f"{ci_label(results, True)}).", "tbl:categories", "c|c|" + "c" * len(cats), body)

@@ -1,0 +1,170 @@
+"""The paper's claims, one line each, with our paired difference, its interval and a verdict.
+
+Every claim says "A is better than B" in one metric. Our evidence is the paired difference
+Δ = A − B on the episodes both played (hierarchical bootstrap, navllm.report.stats), and
+
+- holds: the interval excludes 0 in the claimed direction (Δ > 0; Δ < 0 for collisions),
+- reversed: the interval excludes 0 the other way,
+- inconclusive: the interval contains 0,
+- not run: a row the claim needs has no run (the line names the command).
+
+The sweep's claim ("the best mixing weight is 0.8") holds when 0.8 has the best val success;
+otherwise Δ = success(best w) − success(0.8), paired on the val episodes: inconclusive when its
+interval contains 0, reversed when it excludes 0.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from navllm.report.paper import METHODS, PAPER, PAPER_MIX_WEIGHT, ROWS
+from navllm.report.stats import Estimate, HierarchicalBootstrap
+from navllm.report.store import Selection, same_weight
+from navllm.report.tables import DIGITS, METRIC_LABELS, MethodResult, fmt_est, row_command
+
+HOLDS, REVERSED, INCONCLUSIVE, NOT_RUN = "holds", "reversed", "inconclusive", "not run"
+VERDICT_RULE = (
+    "Δ = the claimed-better method minus the other, paired on the same episodes (same world, "
+    "same episode ids; hierarchical bootstrap). **holds**: the interval excludes 0 in the "
+    "claimed direction; **reversed**: it excludes 0 the other way; **inconclusive**: it "
+    "contains 0; **not run**: a row the claim needs has no run. Mixing weight: holds when "
+    f"{PAPER_MIX_WEIGHT:g} has the best val success, else Δ = success(best w) − "
+    f"success({PAPER_MIX_WEIGHT:g}) on val: inconclusive when its interval contains 0, "
+    "reversed when it excludes 0."
+)
+
+# (source, better row, worse row, metric); collisions: fewer is better.
+ORDER_PAIRS = [("rl", "semexp"), ("semexp", "il"), ("il", "rl_ft"), ("rl_ft", "full")]
+VARIANT_PAIRS = [("no_ft", "consecutive_obs"), ("consecutive_obs", "direct_action"),
+                 ("direct_action", "full")]
+CLAIMS = (
+    [("Table 1", hi, lo, m) for m in ("success", "soft_spl") for lo, hi in ORDER_PAIRS]
+    + [("Table 2", hi, lo, m) for m in ("success", "soft_spl") for lo, hi in VARIANT_PAIRS]
+    + [("Table 3", "full", "no_collision_check", m) for m in ("success", "soft_spl", "collisions")]
+    + [("Ours vs IL, default modes", "full", "il", m) for m in ("success", "soft_spl")]
+    + [("Ours vs IL, both argmax", "full", "il_argmax", m) for m in ("success", "soft_spl")]
+    + [("Ours vs IL, both sampled", "full_sampled", "il", m) for m in ("success", "soft_spl")]
+)
+LOWER_IS_BETTER = {"collisions"}
+
+
+@dataclass
+class Finding:
+    source: str
+    claim: str  # markdown
+    paper: str
+    delta: Estimate | None
+    verdict: str
+    note: str = ""  # markdown: the command for a missing row, the sweep's weights
+
+
+def verdict(delta: Estimate, lower_is_better: bool = False) -> str:
+    sign = -1.0 if lower_is_better else 1.0
+    low, high = sorted((sign * delta.low, sign * delta.high))
+    if not (low == low and high == high):  # nan: no matched episodes
+        return INCONCLUSIVE
+    if low > 0:
+        return HOLDS
+    if high < 0:
+        return REVERSED
+    return INCONCLUSIVE
+
+
+def _paper_cell(better: str, worse: str, metric: str) -> str:
+    """The paper's numbers of the two methods (one evaluation mode each in the paper)."""
+    def one(key):
+        variant = ROWS[key].variant
+        value = PAPER.get(variant, {}).get(metric)
+        return f"{METHODS[variant].label} " + ("-" if value is None else f"{value:.4f}")
+
+    op = "<" if metric in LOWER_IS_BETTER else ">"
+    return f"{one(better)} {op} {one(worse)}"
+
+
+def pair_findings(results: dict[str, MethodResult], boot: HierarchicalBootstrap,
+                  profile: str) -> list[Finding]:
+    out = []
+    for source, better, worse, metric in CLAIMS:
+        b, w = results[better], results[worse]
+        fewer = metric in LOWER_IS_BETTER
+        word = "fewer" if fewer else "higher"
+        claim = f"{b.row.label} has {word} {METRIC_LABELS[metric]} than {w.row.label} ({b.mode} vs {w.mode})"
+        paper = _paper_cell(better, worse, metric)
+        missing = [r for r in (b, w) if not r.ran]
+        if missing:
+            note = "; ".join(f"`{row_command(r, profile)}`" for r in missing)
+            out.append(Finding(source, claim, paper, None, NOT_RUN, note))
+            continue
+        delta = boot.difference(b.tables, w.tables, metric, better, worse)
+        out.append(Finding(source, claim, paper, delta, verdict(delta, fewer)))
+    return out
+
+
+def sweep_finding(sel: Selection, boot: HierarchicalBootstrap, profile: str) -> Finding:
+    claim = f"The best mixing weight is {PAPER_MIX_WEIGHT:g} (val Success)"
+    paper = f"w = {PAPER_MIX_WEIGHT:g}"
+    points = sel.sweep_points
+    if len(points) < 2:
+        return Finding("Mixing-weight sweep", claim, paper, None, NOT_RUN,
+                       f"{len(points)} val sweep point(s); `python -m navllm.run -m +sweep=mixing_weight "
+                       f"profile={profile}`")
+    weights = ", ".join(f"{p.weight:g}" for p in points)
+    paper_point = next((p for p in points if same_weight(p.weight, PAPER_MIX_WEIGHT)), None)
+    if paper_point is None:
+        return Finding("Mixing-weight sweep", claim, paper, None, NOT_RUN,
+                       f"no val trial at w = {PAPER_MIX_WEIGHT:g} (weights: {weights})")
+    best = next(p for p in points if same_weight(p.weight, sel.chosen_weight))
+    note = f"best w = {best.weight:g} of {weights}"
+    if sel.chosen_test:
+        test = boot.estimate([r.episodes for r in sel.chosen_test], "success", stream=f"test w={best.weight:g}")
+        note += f"; test Success at w = {best.weight:g}: {fmt_est(test, 'success')}"
+    if best is paper_point:
+        return Finding("Mixing-weight sweep", claim, paper, None, HOLDS, note)
+    delta = boot.difference([r.episodes for r in best.runs], [r.episodes for r in paper_point.runs],
+                            "success", f"w={best.weight:g}", f"w={paper_point.weight:g}")
+    claim = f"Success at the best w ({best.weight:g}) minus at w = {PAPER_MIX_WEIGHT:g}, val"
+    return Finding("Mixing-weight sweep", claim, paper, delta,
+                   INCONCLUSIVE if delta.contains(0.0) else REVERSED, note)
+
+
+def findings(results: dict[str, MethodResult], sel: Selection, boot: HierarchicalBootstrap,
+             profile: str) -> list[Finding]:
+    return pair_findings(results, boot, profile) + [sweep_finding(sel, boot, profile)]
+
+
+def _delta_md(f: Finding, metric_digits: int = 3) -> str:
+    if f.delta is None:
+        return "-"
+    d = f.delta
+    return (f"{d.mean:+.{metric_digits}f} [{d.low:+.{metric_digits}f}, {d.high:+.{metric_digits}f}] "
+            f"(n={d.n}, {d.seeds} seed{'s' if d.seeds != 1 else ''})")
+
+
+def _digits(f: Finding) -> int:
+    return DIGITS.get("collisions", 3) if "Collisions" in f.claim else 3
+
+
+def markdown_findings(items: list[Finding], confidence: float) -> str:
+    counts = {v: sum(f.verdict == v for f in items) for v in (HOLDS, REVERSED, INCONCLUSIVE, NOT_RUN)}
+    summary = ", ".join(f"{n} {v}" for v, n in counts.items())
+    lines = ["## Findings: the paper's claims", f"{len(items)} claims: {summary}. {VERDICT_RULE} "
+             f"Intervals: {confidence * 100:g}%.", "",
+             "| Source | Claim | Paper | Ours: Δ [CI] | Verdict | Note |", "|---|---|---|---|---|---|"]
+    for f in items:
+        lines.append(f"| {f.source} | {f.claim} | {f.paper} | {_delta_md(f, _digits(f))} | "
+                     f"**{f.verdict}** | {f.note} |")
+    return "\n".join(lines)
+
+
+def latex_findings(items: list[Finding], confidence: float, md_to_tex) -> str:
+    body = [r"\section*{Findings: the paper's claims}", md_to_tex(VERDICT_RULE)
+            + md_to_tex(f" Intervals: {confidence * 100:g}%."), "", r"{\small",
+            r"\begin{longtable}{p{0.12\linewidth}p{0.30\linewidth}p{0.17\linewidth}p{0.20\linewidth}l}",
+            r"\toprule", r"Source & Claim & Paper & Ours: $\Delta$ [CI] & Verdict \\", r"\midrule"]
+    for f in items:
+        delta = md_to_tex(_delta_md(f, _digits(f)))
+        note = (r"\newline {\scriptsize " + md_to_tex(f.note) + "}") if f.note else ""
+        body.append(" & ".join([md_to_tex(f.source), md_to_tex(f.claim) + note, md_to_tex(f.paper),
+                                delta, rf"\textbf{{{f.verdict}}}"]) + r" \\")
+    body += [r"\bottomrule", r"\end{longtable}}"]
+    return "\n".join(body)
+
