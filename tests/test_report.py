@@ -194,49 +194,57 @@ def test_debug_run_never_a_row(store):
     assert f"`{w['il_1']}`" in md
 
 
-def _written_store(tmp_path, runs):
-    uri = f"sqlite:///{tmp_path}/mlflow.db"
+@pytest.fixture(scope="module")
+def written_db(tmp_path_factory):
+    """One sqlite store for the small written-runs tests (each its own experiment): making a
+    store runs MLflow's migrations, seconds each."""
+    return f"sqlite:///{tmp_path_factory.mktemp('written')}/mlflow.db"
+
+
+def _written_store(uri, tmp_path, name, runs):
     client = MlflowClient(tracking_uri=uri)
-    exp = client.create_experiment("navllm-tiny")
+    exp = client.create_experiment(name)
     template = pd.DataFrame({"episode_id": [f"val_{i}" for i in range(4)], "scene_seed": [1, 1, 2, 2],
                              "goal_category": ["bed"] * 4})
     ids = [_log_run(client, exp, tmp_path, v, seed, _outcomes(template, np.ones(4)), episodes=4,
                     world=world, mode=mode, start=i) for i, (v, seed, world, mode) in enumerate(runs)]
-    return uri, ids
+    return ids
 
 
 EXPECT4 = Expected(4, MAX_STEPS, 4, MAX_STEPS, "test")
 
 
-def test_mixed_world_keys_of_one_method_name_the_runs(tmp_path):
-    uri, ids = _written_store(tmp_path, [("il", 0, "worldA", "sampled"), ("il", 1, "worldB", "sampled")])
+def test_mixed_world_keys_of_one_method_name_the_runs(written_db, tmp_path):
+    uri, name = written_db, "one-method"
+    ids = _written_store(uri, tmp_path, name, [("il", 0, "worldA", "sampled"), ("il", 1, "worldB", "sampled")])
     with pytest.raises(ReportError) as err:
-        select_runs(uri, "navllm-tiny", "tiny", EXPECT4, DEFAULT_WEIGHT, tmp_path / "s")
+        select_runs(uri, name, "tiny", EXPECT4, DEFAULT_WEIGHT, tmp_path / "s")
     text = str(err.value)
     assert ids[0] in text and ids[1] in text and "worldA" in text and "worldB" in text
     assert "(il)" in text and "report.world=" in text and "mlflow runs delete" in text
     # Pinning the world picks one.
-    sel = select_runs(uri, "navllm-tiny", "tiny", EXPECT4, DEFAULT_WEIGHT, tmp_path / "s", world="worldB")
+    sel = select_runs(uri, name, "tiny", EXPECT4, DEFAULT_WEIGHT, tmp_path / "s", world="worldB")
     assert [r.run_id for r in sel.rows["il"]] == [ids[1]]
 
 
-def test_methods_on_different_worlds_name_the_runs(tmp_path):
-    uri, ids = _written_store(tmp_path, [("il", 0, "worldA", "sampled"), ("rl", 0, "worldB", "sampled")])
+def test_methods_on_different_worlds_name_the_runs(written_db, tmp_path):
+    uri, name = written_db, "two-methods"
+    ids = _written_store(uri, tmp_path, name, [("il", 0, "worldA", "sampled"), ("rl", 0, "worldB", "sampled")])
     with pytest.raises(ReportError, match=r"2 different worlds") as err:
-        select_runs(uri, "navllm-tiny", "tiny", EXPECT4, DEFAULT_WEIGHT, tmp_path / "s")
+        select_runs(uri, name, "tiny", EXPECT4, DEFAULT_WEIGHT, tmp_path / "s")
     assert f"{ids[0]} (il)" in str(err.value) and f"{ids[1]} (rl)" in str(err.value)
 
 
-def test_store_without_identity_tags_builds_with_not_run_rows(tmp_path):
+def test_store_without_identity_tags_builds_with_not_run_rows(written_db, tmp_path):
     """A store logged before the eval-identity tags: no row, every claim `not run`, no crash."""
-    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    uri = written_db
     client = MlflowClient(tracking_uri=uri)
-    exp = client.create_experiment("navllm-tiny")
+    exp = client.create_experiment("legacy")
     template = pd.DataFrame({"episode_id": ["a", "b"], "scene_seed": [1, 2], "goal_category": ["bed"] * 2})
     legacy = _log_run(client, exp, tmp_path, "il", 0, _outcomes(template, np.ones(2)), world="w",
                       mode="sampled", tagged=False)
     cfg = OmegaConf.create({"profile": {"name": "tiny"},
-                            "tracking": {"uri": uri, "experiment": "navllm-tiny"},
+                            "tracking": {"uri": uri, "experiment": "legacy"},
                             "report": {"dir": str(tmp_path / "r"), "bootstrap_resamples": 100,
                                        "bootstrap_seed": 0, "confidence": 0.95,
                                        "default_mix_weight": DEFAULT_WEIGHT, "log_to_mlflow": False,
