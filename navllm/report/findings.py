@@ -25,7 +25,7 @@ HOLDS, REVERSED, INCONCLUSIVE, NOT_RUN = "holds", "reversed", "inconclusive", "n
 VERDICT_RULE = (
     "Δ = the claimed-better method minus the other, paired on the same episodes (same world, "
     "same episode ids; hierarchical bootstrap). **holds**: the interval excludes 0 in the "
-    "claimed direction; **reversed**: it excludes 0 the other way; **inconclusive**: it "
+    "claimed direction (Δ > 0; for fewer collisions Δ < 0); **reversed**: it excludes 0 the other way; **inconclusive**: it "
     "contains 0; **not run**: a row the claim needs has no run. Mixing weight: holds when "
     f"{PAPER_MIX_WEIGHT:g} has the best val success, else Δ = success(best w) − "
     f"success({PAPER_MIX_WEIGHT:g}) on val: inconclusive when its interval contains 0, "
@@ -74,7 +74,7 @@ def _paper_cell(better: str, worse: str, metric: str) -> str:
     def one(key):
         variant = ROWS[key].variant
         value = PAPER.get(variant, {}).get(metric)
-        return f"{METHODS[variant].label} " + ("-" if value is None else f"{value:.4f}")
+        return f"{METHODS[variant].label} " + ("not reported" if value is None else f"{value:.4f}")
 
     op = "<" if metric in LOWER_IS_BETTER else ">"
     return f"{one(better)} {op} {one(worse)}"
@@ -87,7 +87,8 @@ def pair_findings(results: dict[str, MethodResult], boot: HierarchicalBootstrap,
         b, w = results[better], results[worse]
         fewer = metric in LOWER_IS_BETTER
         word = "fewer" if fewer else "higher"
-        claim = f"{b.row.label} has {word} {METRIC_LABELS[metric]} than {w.row.label} ({b.mode} vs {w.mode})"
+        claim = (f"{METHODS[b.variant].label} has {word} {METRIC_LABELS[metric]} than "
+                 f"{METHODS[w.variant].label} ({b.mode} vs {w.mode})")
         paper = _paper_cell(better, worse, metric)
         missing = [r for r in (b, w) if not r.ran]
         if missing:

@@ -86,6 +86,41 @@ class HierarchicalBootstrap:
         self.resamples, self.seed, self.confidence = int(resamples), int(seed), float(confidence)
         self._weights: dict[tuple, np.ndarray] = {}
         self._seed_draws: dict[tuple, np.ndarray] = {}
+        self._frames: dict[int, tuple] = {}  # id(table) -> (table, indexed, positions, episode ids)
+
+    # --- the episode tables, indexed once ------------------------------------------------
+
+    def _frame(self, table: pd.DataFrame) -> tuple:
+        entry = self._frames.get(id(table))
+        if entry is None or entry[0] is not table:  # (the cache holds the table: ids stay unique)
+            indexed = table.assign(**{EPISODE: table[EPISODE].astype(str)}).drop_duplicates(EPISODE)
+            indexed = indexed.set_index(EPISODE)
+            entry = (table, indexed, {}, frozenset(indexed.index.tolist()))
+            self._frames[id(table)] = entry
+        return entry
+
+    def values(self, table: pd.DataFrame, ids: tuple, column: str) -> np.ndarray:
+        """The column's values at these episode ids (nan where the table lacks one)."""
+        _, indexed, positions, _ = self._frame(table)
+        if ids not in positions:
+            positions[ids] = indexed.index.get_indexer(list(ids))
+        pos = positions[ids]
+        out = indexed[column].to_numpy(dtype=float)[pos]
+        out[pos < 0] = np.nan
+        return out
+
+    def shared_episodes(self, tables: list[pd.DataFrame]) -> tuple[tuple, tuple]:
+        """(episode ids, their homes) that every table has, sorted by id. Without a scene_seed
+        column every episode is its own home (the naive bootstrap)."""
+        common = None
+        for t in tables:
+            ids = self._frame(t)[3]
+            common = ids if common is None else common & ids
+        ids = tuple(sorted(common or ()))
+        if HOME not in tables[0]:
+            return ids, ids
+        indexed = self._frame(tables[0])[1]
+        return ids, tuple(indexed[HOME].astype(str).to_numpy()[indexed.index.get_indexer(list(ids))])
 
     # --- the resampling plans ------------------------------------------------------------
 
@@ -119,17 +154,19 @@ class HierarchicalBootstrap:
 
     # --- the statistics --------------------------------------------------------------------
 
-    def _resampled(self, tables: list[pd.DataFrame], ids: list[str], metric: str,
+    def _resampled(self, tables: list[pd.DataFrame], ids: tuple, metric: str,
                    denominator: str | None, weights: np.ndarray, stream: str
                    ) -> tuple[float, np.ndarray]:
         """(point estimate, resampled estimates) of the mean of `metric`, or of the ratio
         sum(metric) / sum(denominator) when one is given (a rate per step, not per episode)."""
-        num = np.stack([_column(t, ids, metric) for t in tables])  # seeds x episodes
+        num = np.stack([self.values(t, ids, metric) for t in tables])  # seeds x episodes
         draws = self.seed_draws(len(tables), stream)  # resamples x seeds
-        top = np.einsum("rs,se,re->r", draws, num, weights, optimize=True)
+        # sum over seeds s and episodes e of draws[r, s] * weights[r, e] * num[s, e]: one
+        # (resamples x episodes) @ (episodes x seeds) product, then the seed draws
+        top = (draws * (weights @ num.T)).sum(axis=1)
         if denominator:
-            den = np.stack([_column(t, ids, denominator) for t in tables])
-            bottom = np.einsum("rs,se,re->r", draws, den, weights, optimize=True)
+            den = np.stack([self.values(t, ids, denominator) for t in tables])
+            bottom = (draws * (weights @ den.T)).sum(axis=1)
         else:  # a mean: the number of (seed, episode) draws
             den = np.ones_like(num)
             bottom = draws.sum(axis=1) * weights.sum(axis=1)
@@ -147,11 +184,11 @@ class HierarchicalBootstrap:
         tables = [t for t in tables if metric in t and (denominator is None or denominator in t)]
         if not tables:
             return NAN
-        ids, homes = shared_episodes(tables)
+        ids, homes = self.shared_episodes(tables)
         if not ids:
             return NAN
         w = self.episode_weights(ids, homes)
-        point, stats = self._resampled(tables, list(ids), metric, denominator, w, stream)
+        point, stats = self._resampled(tables, ids, metric, denominator, w, stream)
         return _interval(stats, point, self.confidence, len(ids), len(tables), len(set(homes)))
 
     def difference(self, tables_a: list[pd.DataFrame], tables_b: list[pd.DataFrame], metric: str,
@@ -165,34 +202,14 @@ class HierarchicalBootstrap:
         tables_a, tables_b = usable(tables_a), usable(tables_b)
         if not tables_a or not tables_b:
             return NAN
-        ids, homes = shared_episodes(tables_a + tables_b)
+        ids, homes = self.shared_episodes(tables_a + tables_b)
         if not ids:
             return NAN
         w = self.episode_weights(ids, homes)
-        point_a, a = self._resampled(tables_a, list(ids), metric, denominator, w, stream_a)
-        point_b, b = self._resampled(tables_b, list(ids), metric, denominator, w, stream_b)
+        point_a, a = self._resampled(tables_a, ids, metric, denominator, w, stream_a)
+        point_b, b = self._resampled(tables_b, ids, metric, denominator, w, stream_b)
         seeds = max(len(tables_a), len(tables_b))
         return _interval(a - b, point_a - point_b, self.confidence, len(ids), seeds, len(set(homes)))
-
-
-def shared_episodes(tables: list[pd.DataFrame]) -> tuple[tuple, tuple]:
-    """(episode ids, their homes) that every table has, sorted by id. Without a scene_seed
-    column every episode is its own home (the naive bootstrap)."""
-    common = None
-    for t in tables:
-        ids = set(t[EPISODE].astype(str))
-        common = ids if common is None else common & ids
-    ids = tuple(sorted(common or ()))
-    if HOME not in tables[0]:
-        return ids, ids
-    first = tables[0].assign(**{EPISODE: tables[0][EPISODE].astype(str)}).drop_duplicates(EPISODE)
-    homes = first.set_index(EPISODE)[HOME].astype(str).reindex(list(ids))
-    return ids, tuple(homes)
-
-
-def _column(table: pd.DataFrame, ids: list[str], metric: str) -> np.ndarray:
-    t = table.assign(**{EPISODE: table[EPISODE].astype(str)}).drop_duplicates(EPISODE)
-    return t.set_index(EPISODE)[metric].astype(float).reindex(ids).to_numpy()
 
 
 def hierarchical_mean(tables, metric: str, resamples: int = 2000, seed: int = 0,
