@@ -235,6 +235,30 @@ def test_methods_on_different_worlds_name_the_runs(written_db, tmp_path):
     assert f"{ids[0]} (il)" in str(err.value) and f"{ids[1]} (rl)" in str(err.value)
 
 
+@pytest.mark.parametrize("success_at, verdict_expected", [
+    ({0.2: [1, 0, 1, 0], 0.8: [1, 1, 1, 1]}, HOLDS),  # 0.8 is the best weight
+    ({0.5: [1, 1, 1, 1], 0.8: [1, 1, 1, 0]}, INCONCLUSIVE),  # 0.5 best, within noise of 0.8
+    ({0.5: [1, 1, 1, 1], 0.8: [0, 0, 0, 0]}, REVERSED),
+])
+def test_sweep_claim(written_db, tmp_path, success_at, verdict_expected):
+    from navllm.report.findings import sweep_finding
+
+    client = MlflowClient(tracking_uri=written_db)
+    name = f"sweep-{verdict_expected}"
+    exp = client.create_experiment(name)
+    parent = client.create_run(exp, tags={"navllm.stage": "sweep"}).info.run_id
+    template = pd.DataFrame({"episode_id": [f"val_{i}" for i in range(4)], "scene_seed": [1, 1, 2, 2],
+                             "goal_category": ["bed"] * 4})
+    for i, (w, success) in enumerate(success_at.items()):
+        _log_run(client, exp, tmp_path, "full", 0, _outcomes(template, success), split="val", world=VAL_WORLD,
+                 mode="argmax", episodes=4, weight=w, parent=parent, start=i)
+    sel = select_runs(written_db, name, "tiny", EXPECT4, DEFAULT_WEIGHT, tmp_path / "s")
+    found = sweep_finding(sel, HierarchicalBootstrap(2000, 0), "tiny")
+    assert found.verdict == verdict_expected, found
+    best = max(success_at, key=lambda w: (np.mean(success_at[w]), -w))
+    assert sel.chosen_weight == best and f"best w = {best:g}" in found.note
+
+
 def test_store_without_identity_tags_builds_with_not_run_rows(written_db, tmp_path):
     """A store logged before the eval-identity tags: no row, every claim `not run`, no crash."""
     uri = written_db
