@@ -1,7 +1,10 @@
 """`python -m navllm.ablate [profile=small] [ablate.jobs=2] [overrides]`: the paper's whole ablation.
 
-Runs every job in `ablate.jobs_order` (a variant or baseline from conf/variant, or
-`sweep:NAME` for a sweep in sweeps/), each as its own `python -m navllm.run` process,
+Runs every job in `ablate.jobs_order`, each as its own `python -m navllm.run` process: a variant
+or baseline from conf/variant, optionally with overrides (`il eval.mode=argmax`), `sweep:NAME` for
+a sweep in sweeps/ (its trials evaluate on val), or `best:NAME`, which waits for that sweep and
+evaluates its best point on test. Every job but a sweep runs once per training seed in
+`ablate.seeds` (`seed=S`); the sweep tunes at the first seed. Jobs run
 `ablate.jobs` of them at once, then builds the report. Jobs share upstream stages (homes,
 demonstrations, the IL collector, the LLM, the observation encoder) through the stage cache,
 whose per-stage lock makes a job that needs a stage another job is computing wait for it and
@@ -20,7 +23,7 @@ import shlex
 import subprocess
 import sys
 import time
-from concurrent.futures import ThreadPoolExecutor, as_completed
+from concurrent.futures import Future, ThreadPoolExecutor, as_completed
 from pathlib import Path
 
 from hydra.errors import HydraException
@@ -33,15 +36,74 @@ from navllm.validate import ConfigError, bad_value, check_config, exit_on_config
 
 log = logging.getLogger("navllm.ablate")
 SWEEP_PREFIX = "sweep:"
+BEST_PREFIX = "best:"
 
 
-def job_command(cfg: DictConfig, job: str, overrides: list[str], threads: int | None) -> list[str]:
-    """The `python -m navllm.run` command line of one ablation job."""
+def expand_jobs(cfg: DictConfig) -> list[str]:
+    """`ablate.jobs_order` with every job but a sweep repeated per training seed (`ablate.seeds`):
+    `il` with seeds [0, 1] gives `il seed=0`, `il seed=1`. The sweep tunes at the first seed only
+    (its trials are on val and choose one weight for all seeds)."""
+    seeds = [int(s) for s in cfg.ablate.seeds]
+    jobs = []
+    for job in (str(j) for j in cfg.ablate.jobs_order):
+        if job.startswith(SWEEP_PREFIX):
+            jobs.append(f"{job} seed={seeds[0]}")
+        else:
+            jobs += [f"{job} seed={seed}" for seed in seeds]
+    return jobs
+
+
+def split_job(job: str) -> tuple[str, list[str]]:
+    """`"il eval.mode=argmax seed=0"` -> ("il", ["eval.mode=argmax", "seed=0"])."""
+    name, *job_overrides = job.split()
+    return name, job_overrides
+
+
+def job_command(cfg: DictConfig, job: str, overrides: list[str], threads: int | None,
+                best: list[str] | None = None) -> list[str]:
+    """The `python -m navllm.run` command line of one ablation job (`best`: a `best:` job's
+    overrides, read from its sweep's study once it finished)."""
+    name, job_overrides = split_job(job)
     extra = [f"threads={threads}"] if threads is not None else []
-    if job.startswith(SWEEP_PREFIX):
-        return [sys.executable, "-m", "navllm.run", "-m", f"+sweep={job[len(SWEEP_PREFIX):]}", *overrides, *extra,
-                f"hydra.sweeper.n_trials={int(cfg.ablate.sweep_trials)}"]
-    return [sys.executable, "-m", "navllm.run", f"+variant={job}", *overrides, *extra]
+    if name.startswith(SWEEP_PREFIX):
+        return [sys.executable, "-m", "navllm.run", "-m", f"+sweep={name[len(SWEEP_PREFIX):]}", *overrides,
+                *job_overrides, *extra, f"hydra.sweeper.n_trials={int(cfg.ablate.sweep_trials)}"]
+    if name.startswith(BEST_PREFIX):  # the sweep's variant at its best point, on test
+        variant = str(sweep_variant(name[len(BEST_PREFIX):], overrides))
+        return [sys.executable, "-m", "navllm.run", f"+variant={variant}", *overrides, *job_overrides,
+                *(best or ["<the sweep's best point>"]), *extra]
+    return [sys.executable, "-m", "navllm.run", f"+variant={name}", *overrides, *job_overrides, *extra]
+
+
+def sweep_config(sweep: str, overrides: list[str]) -> DictConfig:
+    """A sweep's composed config, its `hydra.sweeper` node included."""
+    from hydra import compose, initialize_config_dir
+
+    from navllm.config import CONF_DIR, register_schemas
+
+    register_schemas()
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        return compose(config_name="config", overrides=[f"+sweep={sweep}", *overrides], return_hydra_config=True)
+
+
+def sweep_variant(sweep: str, overrides: list[str]) -> str:
+    return str(sweep_config(sweep, overrides).variant.name)
+
+
+def best_point(sweep: str, overrides: list[str], launch_dir: Path) -> list[str]:
+    """The best COMPLETE trial's parameters of a sweep's study, as overrides (`model.mix_weight=0.8`)."""
+    import optuna
+
+    from navllm.sweep.study import resolve_storage
+
+    sweeper = sweep_config(sweep, overrides).hydra.sweeper
+    storage = resolve_storage(sweeper.storage, str(sweeper.study_name), launch_dir)
+    study = optuna.load_study(study_name=str(sweeper.study_name), storage=storage)
+    done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+    if not done:
+        raise RuntimeError(f"sweep {sweep}: no COMPLETE trial in study {sweeper.study_name}; run the sweep first")
+    best = study.best_trial
+    return [f"{name}={value}" for name, value in sorted(best.params.items())]
 
 
 def run_job(command: list[str], log_path: Path) -> tuple[int, float]:
@@ -61,9 +123,15 @@ def _tail(path: Path, lines: int = 15) -> str:
 
 def job_config(job: str, overrides: list[str]) -> DictConfig:
     """The composed config the job's `navllm.run` process will see (its sweep's base config for a
-    sweep job)."""
-    choice = f"+sweep={job[len(SWEEP_PREFIX):]}" if job.startswith(SWEEP_PREFIX) else f"+variant={job}"
-    return load_config([choice, *overrides])
+    sweep or best-point job)."""
+    name, job_overrides = split_job(job)
+    if name.startswith(SWEEP_PREFIX):
+        choice = f"+sweep={name[len(SWEEP_PREFIX):]}"
+    elif name.startswith(BEST_PREFIX):
+        choice = f"+variant={sweep_variant(name[len(BEST_PREFIX):], overrides)}"
+    else:
+        choice = f"+variant={name}"
+    return load_config([choice, *overrides, *job_overrides])
 
 
 def check_jobs(cfg: DictConfig, jobs_order: list[str], overrides: list[str]) -> None:
@@ -71,6 +139,16 @@ def check_jobs(cfg: DictConfig, jobs_order: list[str], overrides: list[str]) -> 
     fails the ablation in seconds, not after the jobs before the one it breaks."""
     if int(cfg.ablate.jobs) < 1:
         raise bad_value("ablate.jobs", cfg.ablate.jobs, "run at least 1 job at a time", "set ablate.jobs=1 or more")
+    seeds = list(cfg.ablate.seeds)
+    if not seeds or any(not isinstance(s, int) or isinstance(s, bool) for s in seeds) or len(set(seeds)) < len(seeds):
+        raise bad_value("ablate.seeds", seeds, "must be a non-empty list of distinct integers",
+                        "set ablate.seeds=[0] or ablate.seeds=[0,1,2]")
+    sweeps = {split_job(j)[0][len(SWEEP_PREFIX):] for j in jobs_order if j.startswith(SWEEP_PREFIX)}
+    for job in jobs_order:
+        name = split_job(job)[0]
+        if name.startswith(BEST_PREFIX) and name[len(BEST_PREFIX):] not in sweeps:
+            raise ConfigError("ablate.jobs_order", f"job {name} evaluates the best point of a sweep the ablation "
+                              f"does not run. Fix: add sweep:{name[len(BEST_PREFIX):]} before it")
     for job in jobs_order:
         try:
             check_config(job_config(job, overrides))
@@ -85,7 +163,7 @@ def check_jobs(cfg: DictConfig, jobs_order: list[str], overrides: list[str]) -> 
 def main(overrides: list[str]) -> int:
     logging.basicConfig(level=logging.INFO, format="[%(asctime)s][%(name)s] %(message)s")
     cfg = exit_on_config_error(lambda: load_config(overrides))
-    jobs_order = [str(j) for j in cfg.ablate.jobs_order]
+    jobs_order = exit_on_config_error(lambda: expand_jobs(cfg))
     exit_on_config_error(lambda: check_jobs(cfg, jobs_order, overrides))
     n_jobs = int(cfg.ablate.jobs)
     if cfg.ablate.dry_run:  # the jobs' commands, each config checked; nothing runs
@@ -100,12 +178,32 @@ def main(overrides: list[str]) -> int:
              f" ({threads} torch thread(s) each)" if threads else "", log_dir)
 
     failed, started = [], time.time()
+    sweep_done: dict[str, Future] = {}  # sweep name -> its job's future, which best: jobs wait on
+
+    def play(job: str, log_path: Path) -> tuple[int, float]:
+        name, job_overrides = split_job(job)
+        best = None
+        if name.startswith(BEST_PREFIX):
+            sweep = name[len(BEST_PREFIX):]
+            code, _ = sweep_done[sweep].result()  # the sweep before it in jobs_order has been submitted
+            try:
+                best = best_point(sweep, [*overrides, *(o for o in job_overrides if not o.startswith("seed="))],
+                                  Path.cwd())
+            except Exception as error:  # noqa: BLE001 - reported as this job's failure, the rest go on
+                log_path.write_text(f"sweep {sweep} (exit {code}) gave no best point: {error}\n")
+                return 1, 0.0
+            log.info("%s: the sweep's best point is %s", job, " ".join(best))
+        return run_job(job_command(cfg, job, overrides, threads, best), log_path)
+
     with ThreadPoolExecutor(max_workers=n_jobs) as pool, tqdm(total=len(jobs_order), desc="ablation",
                                                                 unit="job") as bar:
         futures = {}
         for job in jobs_order:  # the pool starts them in this order as workers free up
-            log_path = log_dir / f"{job.replace(':', '_')}.log"
-            futures[pool.submit(run_job, job_command(cfg, job, overrides, threads), log_path)] = (job, log_path)
+            log_path = log_dir / f"{job.replace(':', '_').replace(' ', '_')}.log"
+            future = pool.submit(play, job, log_path)
+            futures[future] = (job, log_path)
+            if job.startswith(SWEEP_PREFIX):
+                sweep_done[split_job(job)[0][len(SWEEP_PREFIX):]] = future
         for future in as_completed(futures):
             job, log_path = futures[future]
             code, minutes = future.result()

@@ -1,10 +1,13 @@
 """One pipeline per variant kind: which stages (navllm/stages.py) it chains, in which order.
 
-    il       world -> demos -> train_il -> eval
-    rl       world -> train_rl -> eval                      (DD-PPO from scratch)
-    rl_ft    world -> demos -> train_il -> train_rl_ft -> eval   (PIRLNav's RL fine-tuning)
-    semexp   world -> eval                                  (nothing to train: frontier goal policy)
-    navllm   world -> demos -> llm, obs_encoder, train_il -> examples -> finetune -> eval
+    il       world_train -> demos -> train_il -> eval
+    rl       world_train -> train_rl -> eval                      (DD-PPO from scratch)
+    rl_ft    world_train -> demos -> train_il -> train_rl_ft -> eval   (PIRLNav's RL fine-tuning)
+    semexp   eval                                         (nothing to train: frontier goal policy)
+    navllm   world_train -> demos -> llm, obs_encoder, train_il -> examples -> finetune -> eval
+
+Every eval reads the world of its own split (`eval.split`: test; val in a sweep's trials), a stage
+of its own, so changing the test split recomputes that world and the evals, nothing trained.
 
 Every pipeline returns the eval metrics (`run.py` logs them; a sweep optimises one).
 """
@@ -16,7 +19,7 @@ from omegaconf import DictConfig
 
 from navllm.config_values import to_plain
 from navllm.stages import (
-    demos_stage, eval_metrics, eval_stage, examples_stage, finetune_stage, il_stage, llm_stage,
+    demos_stage, eval_metrics, eval_mode, eval_stage, examples_stage, finetune_stage, il_stage, llm_stage,
     navllm_agent_factory, obs_encoder_stage, policy_agent, semexp_agent_factory, setup_run,
     train_rl_ft_stage, train_rl_stage, world_stage,
 )
@@ -24,41 +27,40 @@ from navllm.stages import (
 
 def run_il(cfg: DictConfig) -> dict:
     ctx = setup_run(cfg)
-    world = world_stage(ctx)
+    world = world_stage(ctx, "train")
     demos = demos_stage(ctx, world)
     il = il_stage(ctx, world, demos)
     make, agent_config = policy_agent(cfg, il, "il")
-    return eval_metrics(eval_stage(ctx, world, il, make, agent_config))
+    return eval_metrics(eval_stage(ctx, eval_world(ctx), il, make, agent_config))
 
 
 def run_rl(cfg: DictConfig) -> dict:
     ctx = setup_run(cfg)
-    world = world_stage(ctx)
+    world = world_stage(ctx, "train")
     rl = train_rl_stage(ctx, world)
     make, agent_config = policy_agent(cfg, rl, "rl")
-    return eval_metrics(eval_stage(ctx, world, rl, make, agent_config))
+    return eval_metrics(eval_stage(ctx, eval_world(ctx), rl, make, agent_config))
 
 
 def run_rl_ft(cfg: DictConfig) -> dict:
     ctx = setup_run(cfg)
-    world = world_stage(ctx)
+    world = world_stage(ctx, "train")
     demos = demos_stage(ctx, world)
     il = il_stage(ctx, world, demos)
     rl_ft = train_rl_ft_stage(ctx, world, il)
     make, agent_config = policy_agent(cfg, rl_ft, "rl_ft")
-    return eval_metrics(eval_stage(ctx, world, rl_ft, make, agent_config))
+    return eval_metrics(eval_stage(ctx, eval_world(ctx), rl_ft, make, agent_config))
 
 
 def run_semexp(cfg: DictConfig) -> dict:
     ctx = setup_run(cfg)
-    world = world_stage(ctx)
-    agent_config = {"kind": "semexp", "agent": to_plain(cfg.semexp)}
-    return eval_metrics(eval_stage(ctx, world, None, semexp_agent_factory(cfg), agent_config))
+    agent_config = {"kind": "semexp", "agent": to_plain(cfg.semexp), "mode": eval_mode(cfg, "semexp")}
+    return eval_metrics(eval_stage(ctx, eval_world(ctx), None, semexp_agent_factory(cfg), agent_config))
 
 
 def run_navllm(cfg: DictConfig) -> dict:
     ctx = setup_run(cfg)
-    world = world_stage(ctx)
+    world = world_stage(ctx, "train")
     demos = demos_stage(ctx, world)
     llm = llm_stage(ctx)
     obs_enc = obs_encoder_stage(ctx, world, demos)
@@ -74,13 +76,18 @@ def run_navllm(cfg: DictConfig) -> dict:
         "kind": "navllm", "history": cfg.model.history, "output": cfg.model.output,
         "mix_weight": cfg.model.mix_weight, "collision_check": cfg.model.collision_check,
         "finetune": cfg.model.finetune, "llm": cfg.llm.name, "trainable": cfg.llm.trainable,
-        "decode": cfg.model.decode,
+        "decode": cfg.model.decode, "mode": eval_mode(cfg, "navllm"), "seed": int(cfg.seed),
         "checkpoint": finetuned.key if finetuned is not None else None,
         "history_collector": il.key if il is not None else None,
     }
     agent_stage = finetuned or il
     factory = navllm_agent_factory(cfg, llm, obs_enc, il, finetuned)
-    return eval_metrics(eval_stage(ctx, world, agent_stage, factory, agent_config))
+    return eval_metrics(eval_stage(ctx, eval_world(ctx), agent_stage, factory, agent_config))
+
+
+def eval_world(ctx) -> "StageOutput":
+    """The world of the split this run evaluates on (`eval.split`: test, or val in a sweep)."""
+    return world_stage(ctx, str(ctx.cfg.eval.split))
 
 
 # variant.kind (conf/variant/*.yaml) -> its pipeline

@@ -51,35 +51,49 @@ def setup_run(cfg: DictConfig) -> RunContext:
 # --- world ----------------------------------------------------------------------------
 
 
-def world_stage(ctx: RunContext) -> StageOutput:
-    """Homes are pure functions of their seeds; this stage fixes the episode sets."""
+SPLITS = ("train", "val", "test")
+
+
+def split_sim_config(sim_cfg, split: str) -> dict:
+    """The part of `sim` that one split's world depends on: everything but the other splits. A
+    stage keyed on it is not recomputed when another split changes (sim.splits.test.* reruns
+    the test world and the evals on it, nothing trained)."""
+    plain = to_plain(sim_cfg)
+    plain["splits"] = {split: plain["splits"][split]}
+    return plain
+
+
+def world_stage(ctx: RunContext, split: str) -> StageOutput:
+    """One split's episodes. Homes are pure functions of their seeds; this stage fixes the
+    episodes, from `sim.episodes_seed` (not the training `seed`, so every training seed meets the
+    same episodes)."""
     from navllm.sim.episodes import make_episodes, save_episodes
 
     cfg = ctx.cfg
+    if split not in SPLITS:
+        raise ValueError(f"unknown split {split!r}: one of {', '.join(SPLITS)}")
 
     def compute(workdir: Path) -> dict:
-        metrics = {}
-        for split in ("train", "val"):
-            episodes = make_episodes(split, cfg.sim, seed=int(cfg.seed))
-            save_episodes(workdir / EPISODES_FILE.format(split=split), episodes)
-            metrics[f"{split}_episodes"] = len(episodes)
-            metrics[f"{split}_mean_geodesic_start"] = float(
-                np.mean([e.geodesic_start for e in episodes])
-            )
-        _log_home_previews(cfg, workdir)
-        return metrics
+        episodes = make_episodes(split, cfg.sim, seed=int(cfg.sim.episodes_seed))
+        save_episodes(workdir / EPISODES_FILE.format(split=split), episodes)
+        if split != "train":
+            _log_home_previews(cfg, split, workdir)
+        return {"episodes": len(episodes), "homes": len({e.scene_seed for e in episodes}),
+                "mean_geodesic_start": float(np.mean([e.geodesic_start for e in episodes]))}
 
-    return run_stage(ctx, "world", {"sim": cfg.sim, "seed": cfg.seed}, {}, compute)
+    # version 2: one stage per split, episodes from sim.episodes_seed
+    return run_stage(ctx, f"world_{split}", {"sim": split_sim_config(cfg.sim, split)}, {}, compute,
+                     version=2)
 
 
-def _log_home_previews(cfg: DictConfig, workdir: Path, count: int = 2) -> None:
-    """Top-down maps of the first val homes, so a person can see what the agent faces."""
+def _log_home_previews(cfg: DictConfig, split: str, workdir: Path, count: int = 2) -> None:
+    """Top-down maps of a split's first homes, so a person can see what the agent faces."""
     from navllm.sim.home import generate_home
     from navllm.sim.navgrid import NavGrid
     from navllm.sim.topdown import render_topdown
 
-    seed0 = int(cfg.sim.splits.val.seed_offset)
-    for seed in range(seed0, seed0 + min(count, int(cfg.sim.splits.val.scenes))):
+    seed0 = int(cfg.sim.splits[split].seed_offset)
+    for seed in range(seed0, seed0 + min(count, int(cfg.sim.splits[split].scenes))):
         home = generate_home(seed, cfg.sim.home)
         grid = NavGrid(home, cfg.sim.cell_size, cfg.sim.agent_radius)
         out = workdir / f"home_{seed}.png"
@@ -110,7 +124,7 @@ def demos_stage(ctx: RunContext, world: StageOutput) -> StageOutput:
         save_demos(workdir / DEMOS_FILE, training_demos(demos, cfg.demos))
         return demo_stats(demos)  # over all demos, failed ones included
 
-    config = {"demos": cfg.demos, "sim": cfg.sim}
+    config = {"demos": cfg.demos, "sim": split_sim_config(cfg.sim, "train")}
     return run_stage(ctx, "demos", config, {"world": world}, compute)
 
 
@@ -305,6 +319,26 @@ def env_factory(cfg: DictConfig, split: str) -> Callable:
     return functools.partial(ObjectNavEnv, sim_cfg=sim_cfg, split=split)
 
 
+# Each method's own paper's evaluation mode (`eval.mode: default`): habitat-baselines (PIRLNav)
+# samples the IL / RL policies' actions; the NavLLM paper takes the most likely action; SemExp
+# plans deterministically.
+DEFAULT_EVAL_MODE = {"il": "sampled", "rl": "sampled", "rl_ft": "sampled", "navllm": "argmax", "semexp": "argmax"}
+EVAL_MODES = ("default", "sampled", "argmax")
+
+
+def eval_mode(cfg: DictConfig, kind: str) -> str:
+    """`sampled` or `argmax`: the mode an agent of `kind` is evaluated in (navllm/validate.py
+    refuses a mode the agent cannot play)."""
+    mode = str(cfg.eval.mode)
+    return DEFAULT_EVAL_MODE[kind] if mode == "default" else mode
+
+
+def eval_identity(cfg: DictConfig, world: StageOutput, mode: str) -> dict:
+    """What makes two eval runs comparable: the report's tables take only runs of one identity."""
+    return {"split": str(cfg.eval.split), "world": world.key, "episodes": int(cfg.eval.episodes),
+            "max_steps": int(cfg.eval.max_steps), "mode": mode}
+
+
 def eval_stage(
     ctx: RunContext,
     world: StageOutput,
@@ -312,17 +346,22 @@ def eval_stage(
     make_agent: Callable,
     agent_config: dict,
 ) -> StageOutput:
-    """Evaluate on `eval.split`'s episodes; the run is what every report reads."""
+    """Evaluate on the episodes of `world` (the `eval.split` world); the run is what every report
+    reads. `agent_config["mode"]` is the resolved evaluation mode."""
     from navllm.eval.evaluate import evaluate, summarize
     from navllm.sweep import reporter
 
     cfg = ctx.cfg
+    split = str(cfg.eval.split)
+    if world.name != f"world_{split}":
+        raise ValueError(f"eval.split={split} but the eval stage was given the {world.name} stage")
     upstream = {"world": world}
     if agent_stage is not None:
         upstream[agent_stage.name] = agent_stage
+    identity = eval_identity(cfg, world, str(agent_config["mode"]))
 
     def compute(workdir: Path) -> dict:
-        episodes = load_episodes_of(world, cfg.eval.split)[: int(cfg.eval.episodes)]
+        episodes = load_episodes_of(world, split)[: int(cfg.eval.episodes)]
         trial = reporter(cfg)
 
         def on_block(done: int, mean_success: float) -> None:
@@ -330,18 +369,18 @@ def eval_stage(
             trial.report(done, mean_success)
 
         records = evaluate(
-            make_agent(), episodes, env_factory(cfg, cfg.eval.split),
+            make_agent(), episodes, env_factory(cfg, split),
             num_envs=int(cfg.eval.num_envs), on_block=on_block,
             block_size=int(cfg.eval.block_size), progress=True,
         )
         _save_eval_artifacts(records, workdir)  # first: a failing summary keeps the records
         return summarize(records)
 
-    config = {"eval": cfg.eval, "agent": agent_config}
-    return run_stage(
-        ctx, "eval", config, upstream, compute,
-        tags={"navllm.agent": json.dumps(to_plain(agent_config), default=str)[:5000]},
-    )
+    # num_envs and block_size change no record (tests/test_eval.py), so they key nothing
+    config = {"eval": {k: identity[k] for k in ("split", "episodes", "max_steps")}, "agent": agent_config}
+    tags = {"navllm.agent": json.dumps(to_plain(agent_config), default=str)[:5000]}
+    tags.update({f"navllm.eval.{k}": str(v) for k, v in identity.items()})
+    return run_stage(ctx, "eval", config, upstream, compute, tags=tags)
 
 
 TRAJECTORY_KEYS = ("path", "collision_points", "actions")
@@ -386,15 +425,16 @@ def policy_checkpoint(stage: StageOutput) -> Path:
 
 def policy_agent(cfg: DictConfig, stage: StageOutput, kind: str) -> tuple[Callable, dict]:
     """(factory, agent config) of an ILAgent on a trained policy stage; the agent config keys the
-    eval stage. `eval.deterministic: false` samples the action, seeded by `seed`."""
-    deterministic, seed = bool(cfg.eval.deterministic), int(cfg.seed)
-    agent_config = {"kind": kind, "checkpoint": stage.key, "deterministic": deterministic, "seed": seed}
+    eval stage. In `sampled` mode each episode draws from its own generator, seeded by (`seed`,
+    episode id)."""
+    mode, seed = eval_mode(cfg, kind), int(cfg.seed)
+    agent_config = {"kind": kind, "checkpoint": stage.key, "mode": mode, "seed": seed}
     checkpoint = policy_checkpoint(stage)
 
     def make():
         from navllm.models.il_policy import ILAgent, load_policy
 
-        return ILAgent(load_policy(checkpoint), deterministic=deterministic, seed=seed)
+        return ILAgent(load_policy(checkpoint), deterministic=mode == "argmax", seed=seed)
 
     return make, agent_config
 
@@ -410,7 +450,8 @@ def navllm_agent_factory(cfg: DictConfig, llm, obs_enc, il, finetuned: StageOutp
         if finetuned is not None:
             load_trainable(model, finetuned.path(FINAL))
         collector = load_policy(policy_checkpoint(il)) if model.history == "collector" else None
-        return NavLLMAgent(model, collector)
+        # sampled mode draws from the decoded distribution with each episode's own generator
+        return NavLLMAgent(model, collector, sample=eval_mode(cfg, "navllm") == "sampled", seed=int(cfg.seed))
 
     return make
 

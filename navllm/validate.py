@@ -87,6 +87,14 @@ def check_eval(cfg: DictConfig) -> None:
                           f"must be a whole number from 1 to the {available} episodes split {split!r} holds",
                           f"set eval.episodes between 1 and {available}, or raise "
                           f"sim.splits.{split}.episodes")
+    modes = ("default", "sampled", "argmax")
+    if str(cfg.eval.mode) not in modes:
+        raise bad_value("eval.mode", cfg.eval.mode, f"not one of {', '.join(modes)}",
+                        "set eval.mode=default (each method's own), sampled or argmax")
+    kind = cfg.variant.kind if cfg.get("variant") is not None else None
+    if kind == "semexp" and str(cfg.eval.mode) == "sampled":
+        raise bad_value("eval.mode", "sampled", "SemExp plans deterministically: it has no action distribution "
+                        "to sample from", "set eval.mode=default or argmax for +variant=semexp")
     for key, low in (("num_envs", 1), ("block_size", 1), ("max_steps", 1)):
         value = cfg.eval[key]
         if not isinstance(value, int) or value < low:

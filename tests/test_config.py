@@ -88,8 +88,8 @@ def test_rl_ft_extends_ppo():
 
 def test_paper_profile_is_the_papers_scale():
     cfg = load_config(["+variant=full", "profile=paper"])
-    assert cfg.sim.splits.train.scenes == 80 and cfg.sim.splits.val.scenes == 20
-    assert cfg.sim.splits.val.episodes == 2000
+    assert cfg.sim.splits.train.scenes == 80 and cfg.sim.splits.test.scenes == 20
+    assert cfg.sim.splits.test.episodes == 2000 and cfg.eval.split == "test" and cfg.eval.episodes == 2000
     assert cfg.policy.visual.backbone == "resnet50" and cfg.policy.hidden_size == 2048
     assert cfg.training.finetune.iterations == 80000 and cfg.training.finetune.batch_size == 6
     assert cfg.llm.name == "hf" and cfg.obs_encoder.name == "blip2"

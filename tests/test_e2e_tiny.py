@@ -71,3 +71,29 @@ def test_navllm_variant_end_to_end(tiny_store, variant):
         # A fine-tuned model writes answers the parser reads: the fallback (the collector's
         # suggestion) must not be what acts.
         assert metrics["parse_failure_rate"] < 0.5, metrics
+
+
+def stage_runs(client: MlflowClient, stage: str) -> list:
+    exp = client.get_experiment_by_name("navllm-tiny")
+    return client.search_runs([exp.experiment_id], f"tags.`navllm.stage` = '{stage}'")
+
+
+def test_changing_the_test_split_recomputes_its_world_and_the_eval_only(tiny_store):
+    """Each split's world is its own stage: another test split is a new test world and a new eval,
+    on the same demonstrations, IL collector and fine-tuned model (nothing trained again)."""
+    client = MlflowClient(f"sqlite:///{tiny_store}/mlflow.db")
+    trained = ("world_train", "demos", "train_il", "llm", "obs_encoder", "examples", "finetune")
+    before = {s: len(stage_runs(client, s)) for s in (*trained, "world_test", "eval")}
+    overrides = [*store_overrides(tiny_store), *SHORT_EVAL, "sim.splits.test.scenes=3", "sim.splits.test.episodes=6"]
+    metrics = run(load_config(["+variant=full", *overrides]))
+    assert metrics["episodes"] == 4
+    after = {s: len(stage_runs(client, s)) for s in before}
+    assert {s: after[s] for s in trained} == {s: before[s] for s in trained}, (before, after)
+    assert after["world_test"] == before["world_test"] + 1 and after["eval"] == before["eval"] + 1
+    latest = max(stage_runs(client, "eval"), key=lambda r: r.info.start_time)
+    tags = latest.data.tags
+    assert tags["navllm.reused.finetune"] == "true" and tags["navllm.eval.split"] == "test"
+    world = client.get_run(tags["navllm.upstream.world"])
+    assert world.data.tags["navllm.stage"] == "world_test" and world.data.metrics["homes"] == 3
+    assert tags["navllm.eval.world"] == world.data.tags["navllm.cache_key"]
+    assert (tags["navllm.eval.episodes"], tags["navllm.eval.mode"]) == ("4", "argmax")

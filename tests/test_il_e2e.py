@@ -51,11 +51,11 @@ def test_tiny_il_pipeline_beats_random(tiny_store):
     assert np.mean(loss[-k:]) < 0.8 * np.mean(loss[:k]), (loss[:k], loss[-k:])
 
     ctx = setup_run(cfg)
-    world = world_stage(ctx)
+    world = world_stage(ctx, "train")
     policy = load_policy(policy_checkpoint(il_stage(ctx, world, demos_stage(ctx, world))))  # reused
-    episodes = make_episodes("val", cfg.sim, seed=int(cfg.seed), count=COMPARE_EPISODES)
+    episodes = make_episodes("val", cfg.sim, seed=int(cfg.sim.episodes_seed), count=COMPARE_EPISODES)
     success = {}
-    for name, agent in (("il", ILAgent(policy, deterministic=bool(cfg.eval.deterministic))),
+    for name, agent in (("il", ILAgent(policy, deterministic=False, seed=int(cfg.seed))),
                         ("random", RandomAgent(seed=0))):
         records = evaluate(agent, episodes, env_factory(cfg, "val"), num_envs=int(cfg.eval.num_envs),
                            progress=False)

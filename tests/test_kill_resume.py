@@ -20,7 +20,7 @@ REPO = Path(__file__).resolve().parent.parent
 # resume from every 2 steps.
 FAST = [
     "+variant=full", "profile=tiny", "sim.splits.train.scenes=4", "sim.splits.train.episodes=16",
-    "sim.splits.val.episodes=3", "sim.max_steps=40", "training.il.updates=6",
+    "sim.splits.test.episodes=3", "sim.max_steps=40", "training.il.updates=6",
     "training.il.checkpoint_every=2", "llm.pretrain.steps=40", "obs_encoder.pretrain.steps=6",
     "obs_encoder.pretrain.checkpoint_every=2", "obs_encoder.pretrain.episodes=4",
     "training.finetune.episodes=4", "training.finetune.iterations=6",
@@ -33,7 +33,7 @@ TRAINERS = {"obs_encoder", "train_il", "finetune", "train_rl"}
 
 # RL from scratch: PPO checkpoints its rollout (the envs mid-episode) every 2 updates
 FAST_RL = [
-    "+variant=rl", "profile=tiny", "sim.splits.val.episodes=3", "sim.max_steps=12",
+    "+variant=rl", "profile=tiny", "sim.splits.test.episodes=3", "sim.max_steps=12",
     "training.ppo.updates=4", "training.ppo.checkpoint_every=2", "training.ppo.num_workers=1",
     "training.ppo.envs_per_worker=2", "training.ppo.rollout_steps=8",
 ]

@@ -182,5 +182,6 @@ def test_episodes_reproducible_and_valid(tiny, tmp_path):
     assert hidden >= len(eps) / 2
     save_episodes(tmp_path / "eps.json", eps)
     assert load_episodes(tmp_path / "eps.json") == eps
+    assert not set(split_seeds("test", tiny)) & (set(split_seeds("train", tiny)) | set(split_seeds("val", tiny)))
     with pytest.raises(ValueError, match="unknown split"):
-        make_episodes("test", tiny)
+        make_episodes("holdout", tiny)

@@ -6,11 +6,16 @@
 # Jobs start in this order as workers free up: first the ones whose stages the others reuse
 # (il: homes, demonstrations, the collector; no_ft: the LLM and the observation encoder, while
 # il trains), the short baselines that need no IL, full (the fine-tuning examples), the sweep
-# after full (its w = 0.8 trial is full's stages). `sweep:NAME` is a sweep in sweeps/.
+# after full (its w = 0.8 trial is full's stages). A job is a variant with optional overrides
+# ("il eval.mode=argmax": the extra evaluation-mode rows), `sweep:NAME` (a sweep in sweeps/: its
+# trials evaluate on val) or `best:NAME` (waits for that sweep, evaluates its best point on test).
 jobs_order: [il, no_ft, rl, semexp, full, direct_action, "sweep:mixing_weight", no_collision_check,
-             consecutive_obs, rl_ft]
+             consecutive_obs, rl_ft, "il eval.mode=argmax", "full eval.mode=sampled", "best:mixing_weight"]
+# Training seeds: every job but the sweep runs once per seed (`seed=S`: every trained stage and the
+# eval's sampling); the report aggregates over seeds. Episodes do not depend on it (sim.episodes_seed).
+seeds: [0]
 jobs: 2                  # jobs at once; the laptop has 2 cores (each job then gets threads // jobs)
-sweep_trials: 4          # the study's total trials (relaunching adds none once reached)
+sweep_trials: 6          # the study's total trials: the grid's six weights (relaunching adds none once reached)
 log_dir: ablate_logs/${profile.name}   # one <job>.log each; relative to the launch directory
 report: true
 dry_run: false          # true: check every job's config and print its command; run nothing

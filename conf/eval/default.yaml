@@ -1,10 +1,13 @@
-# Evaluation on the val episodes (navllm/eval).
-split: val
-episodes: ${sim.splits.val.episodes}
+# Evaluation (navllm/eval). `navllm.run` evaluates on `test`; a sweep trial on `val` (its sweep
+# file sets eval.split), so defaults are chosen on val and every table reads test.
+split: test
+episodes: ${sim.splits.${eval.split}.episodes}
 num_envs: 8                 # envs on the vector env (several per process); results do not depend on it
 block_size: 10              # episodes per block: intermediate success is reported per block
-deterministic: false        # IL / RL / RL_Ft sample their action (seeded by `seed`), as habitat-baselines'
-                            # evaluation (PIRLNav's) does; argmax traps BC policies in turn-bump loops
-                            # (IL small: 0.775 sampled vs 0.400 argmax). NavLLM variants always take
-                            # the most likely action (the paper); SemExp is deterministic anyway.
+# How the agent turns its output into an action: `default` is each method's own paper's practice:
+# IL / RL / RL_Ft sample (habitat-baselines' evaluation, PIRLNav's: argmax traps a BC policy in
+# turn-bump loops), NavLLM variants take the most likely action (the paper), SemExp plans
+# deterministically. `sampled` / `argmax` force one mode (NavLLM samples from its decoded
+# distribution); samples are drawn from each episode's own generator, seeded by (seed, episode).
+mode: default
 max_steps: ${sim.max_steps}  # episode step limit (500, as Habitat); tests lower it to stay fast

@@ -4,7 +4,7 @@ defaults:
   # obs_encoder.path=/models/blip2 (both are required; a missing one is a clear error).
   - override /models/llm: hf
   - override /models/obs_encoder: blip2
-# The paper's scale (80 train / 20 val scenes, 2k val episodes, ResNet-50, GRU 2048,
+# The paper's scale (80 train / 20 test scenes, 2k test episodes, ResNet-50, GRU 2048,
 # LLaMA-13B + BLIP-2 from local paths, 80k iterations of batch 6). For a GPU cluster.
 profile:
   name: paper
@@ -14,7 +14,8 @@ sim:
     rooms: [4, 7]
   splits:
     train: {scenes: 80, episodes: 77000}
-    val: {scenes: 20, episodes: 2000}
+    val: {scenes: 10, episodes: 500}     # tuning homes of our own (HM3D has no third split)
+    test: {scenes: 20, episodes: 2000}   # HM3D val's size: the paper's evaluation set
 policy:                       # PIRLNav: ResNet-50 (32 base planes, 16 groups), GRU 2048
   visual: {downsample: 2}     # 480x640 frames average-pooled to 240x320, as habitat-baselines
 training:

@@ -8,7 +8,8 @@ sim:
     rooms: [3, 4]
   splits:
     train: {scenes: 16, episodes: 400}
-    val: {scenes: 4, episodes: 40}
+    val: {scenes: 6, episodes: 60}       # tuning: the sweep's objective
+    test: {scenes: 20, episodes: 200}    # every table and finding
 policy:                       # PIRLNav IL policy, shrunk for 64x64 frames and 2 CPU cores
   hidden_size: 512
   visual: {backbone: resnet10, base_planes: 16, groups: 8, stem_kernel: 3,
@@ -31,4 +32,4 @@ llm:
 obs_encoder:
   pretrain: {episodes: 120, steps: 600}
 ablate:
-  sweep_trials: 3
+  sweep_trials: 6

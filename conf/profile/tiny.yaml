@@ -11,6 +11,7 @@ sim:
   splits:
     train: {scenes: 16, episodes: 128}   # enough homes for IL to generalise to val
     val: {scenes: 2, episodes: 8}
+    test: {scenes: 2, episodes: 8}
 policy:                       # PIRLNav IL policy, shrunk for 32x32 frames and 2 CPU cores
   hidden_size: 256
   visual: {backbone: resnet10, layers: [1, 1, 1], base_planes: 16, groups: 8, stem_kernel: 3,

@@ -23,12 +23,22 @@ home:
   wall_thickness: 0.1
   door_width: 1.0
   distractors_per_room: [1, 3]
+# Which episodes each split's homes hold: a pure function of (split, home seed, episodes_seed).
+# Kept apart from the training `seed`, so that every training seed meets the same episodes and
+# two runs pair on (world key, episode id).
+episodes_seed: 0
+# Three splits, homes disjoint by seed: train (learning), val (tuning: sweeps and every choice of
+# a default), test (every table, figure and finding). Each split's world is its own stage.
 splits:
   train:
     scenes: 16
     seed_offset: 0          # train homes use seeds seed_offset .. seed_offset+scenes-1
     episodes: 400
   val:
-    scenes: 4
+    scenes: 6
     seed_offset: 100000     # disjoint from train by construction
-    episodes: 40
+    episodes: 60
+  test:
+    scenes: 20
+    seed_offset: 200000     # disjoint from train and val
+    episodes: 200

@@ -192,7 +192,7 @@ def grid_space(dims: Sequence, points: int) -> dict[str, list]:
             space[d.name] = list(d.choices)
             continue
         spread = np.geomspace if d.kind.startswith("log") else np.linspace
-        values = spread(float(d.low), float(d.high), points)
+        values = np.round(spread(float(d.low), float(d.high), points), 12)  # 0.6, not 0.6000000000000001
         if d.step is not None:  # onto the parameter's own grid
             values = float(d.low) + np.round((values - float(d.low)) / float(d.step)) * float(d.step)
         if d.kind in ("int", "log_int"):
