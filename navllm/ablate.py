@@ -41,9 +41,11 @@ BEST_PREFIX = "best:"
 
 def expand_jobs(cfg: DictConfig) -> list[str]:
     """`ablate.jobs_order` with every job but a sweep repeated per training seed (`ablate.seeds`):
-    `il` with seeds [0, 1] gives `il seed=0`, `il seed=1`. The sweep tunes at the first seed only
+    `il` with seeds [0, 1] gives `il seed=0`, `il seed=1` (one seed, the config's: `il`). The sweep tunes at the first seed only
     (its trials are on val and choose one weight for all seeds)."""
     seeds = [int(s) for s in cfg.ablate.seeds]
+    if seeds == [int(cfg.seed)]:  # one seed, the config's own: the jobs as written
+        return [str(j) for j in cfg.ablate.jobs_order]
     jobs = []
     for job in (str(j) for j in cfg.ablate.jobs_order):
         if job.startswith(SWEEP_PREFIX):

@@ -42,6 +42,7 @@ def check_config(cfg: DictConfig) -> None:
                           f"add +variant=NAME with NAME one of {', '.join(available_variants())}")
     check_schemas(cfg)
     check_mix_weight(cfg)
+    check_splits(cfg)
     check_eval(cfg)
     check_checkpoint_path(cfg, "llm", "a local causal-LM checkpoint saved with save_pretrained")
     check_checkpoint_path(cfg, "obs_encoder", "a local BLIP-2 checkpoint saved with save_pretrained")
@@ -72,6 +73,31 @@ def check_mix_weight(cfg: DictConfig) -> None:
     except ValueError as error:
         raise bad_value("model.mix_weight", cfg.model.mix_weight, "not a weight in [0, 1]",
                           str(error).split("; ", 1)[-1]) from None
+
+
+def check_splits(cfg: DictConfig) -> None:
+    """train, val and test exist and their homes are disjoint: a test home that was also a
+    training or tuning home would make every test number optimistic."""
+    splits = cfg.sim.splits
+    for name in ("train", "val", "test"):
+        if name not in splits:
+            raise bad_value(f"sim.splits.{name}", None, "missing: navllm needs train, val and test splits",
+                            f"define sim.splits.{name} with scenes, seed_offset and episodes (conf/sim/default.yaml)")
+        for key, low in (("scenes", 1), ("episodes", 1)):
+            value = splits[name][key]
+            if not isinstance(value, int) or isinstance(value, bool) or value < low:
+                raise bad_value(f"sim.splits.{name}.{key}", value, f"must be an integer >= {low}",
+                                f"set sim.splits.{name}.{key}={low} or more")
+    ranges = {n: range(int(splits[n].seed_offset), int(splits[n].seed_offset) + int(splits[n].scenes))
+              for n in ("train", "val", "test")}
+    names = list(ranges)
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            if set(ranges[a]) & set(ranges[b]):
+                raise bad_value(f"sim.splits.{b}.seed_offset", int(splits[b].seed_offset),
+                                f"its homes (seeds {ranges[b].start}..{ranges[b].stop - 1}) overlap the {a} split's "
+                                f"({ranges[a].start}..{ranges[a].stop - 1})",
+                                f"move sim.splits.{b}.seed_offset past {ranges[a].stop - 1} (splits must not share homes)")
 
 
 def check_eval(cfg: DictConfig) -> None:

@@ -21,6 +21,8 @@ BAD_INPUTS = [
     (["+variant=il", "training.il.updates=0"], "training.il.updates=0"),
     (["+variant=il", "llm=hf"], "models/llm=hf"),
     (["profile=tiny"], "+variant=NAME"),
+    (["+variant=il", "sim.splits.test.seed_offset=1"], "sim.splits.test.seed_offset=1"),  # shares train homes
+    (["+variant=semexp", "eval.mode=sampled"], "eval.mode='sampled'"),
 ]
 
 
