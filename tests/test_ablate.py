@@ -50,3 +50,36 @@ def test_parallel_jobs_share_stages_and_a_failing_job_does_not_stop_the_rest(tmp
     for job in ("semexp", "rl"):
         assert "computing" not in (tmp_path / "logs" / f"{job}.log").read_text()
     assert len(_eval_runs(tmp_path)) == 2
+
+
+def test_jobs_repeat_per_seed_and_the_sweep_tunes_once():
+    from navllm.config import load_config
+
+    cfg = load_config(["profile=tiny", "ablate.seeds=[0,1]",
+                       "ablate.jobs_order=[il,'il eval.mode=argmax','sweep:mixing_weight','best:mixing_weight']"])
+    assert ablate.expand_jobs(cfg) == ["il seed=0", "il seed=1", "il eval.mode=argmax seed=0",
+                                       "il eval.mode=argmax seed=1", "sweep:mixing_weight seed=0",
+                                       "best:mixing_weight seed=0", "best:mixing_weight seed=1"]
+    one = load_config(["profile=tiny", "ablate.jobs_order=[il,'sweep:mixing_weight']"])
+    assert ablate.expand_jobs(one) == ["il", "sweep:mixing_weight"]  # one seed, the config's own
+    command = ablate.job_command(cfg, "best:mixing_weight seed=1", ["profile=tiny"], None, ["model.mix_weight=0.6"])
+    assert command[3:] == ["+variant=full", "profile=tiny", "seed=1", "model.mix_weight=0.6"]
+
+
+def test_best_point_reads_the_sweeps_study(tmp_path):
+    """best:NAME evaluates the best COMPLETE trial of the sweep's own study (a real Optuna sqlite
+    storage where the sweep keeps it) on test."""
+    import optuna
+
+    study = optuna.create_study(study_name="mixing_weight-tiny", direction="maximize",
+                                storage=f"sqlite:///{tmp_path}/mixing_weight-tiny.optuna.db")
+    for weight, success in ((0.0, 0.25), (0.6, 0.75), (1.0, 0.5)):
+        study.add_trial(optuna.trial.create_trial(
+            params={"model.mix_weight": weight}, value=success,
+            distributions={"model.mix_weight": optuna.distributions.FloatDistribution(0.0, 1.0)}))
+    assert ablate.best_point("mixing_weight", ["profile=tiny"], tmp_path) == ["model.mix_weight=0.6"]
+    with pytest.raises(RuntimeError, match="no COMPLETE trial"):
+        optuna.create_study(study_name="mixing_weight-small", storage=f"sqlite:///{tmp_path}/mixing_weight-small.optuna.db")
+        ablate.best_point("mixing_weight", ["profile=small"], tmp_path)
+    with pytest.raises(SystemExit):  # best: without its sweep fails before any job starts
+        ablate.main(_overrides(tmp_path, ["semexp", "best:mixing_weight"]))
