@@ -42,6 +42,7 @@ def check_config(cfg: DictConfig) -> None:
                           f"add +variant=NAME with NAME one of {', '.join(available_variants())}")
     check_schemas(cfg)
     check_mix_weight(cfg)
+    check_splits(cfg)
     check_eval(cfg)
     check_checkpoint_path(cfg, "llm", "a local causal-LM checkpoint saved with save_pretrained")
     check_checkpoint_path(cfg, "obs_encoder", "a local BLIP-2 checkpoint saved with save_pretrained")
@@ -74,6 +75,31 @@ def check_mix_weight(cfg: DictConfig) -> None:
                           str(error).split("; ", 1)[-1]) from None
 
 
+def check_splits(cfg: DictConfig) -> None:
+    """train, val and test exist and their homes are disjoint: a test home that was also a
+    training or tuning home would make every test number optimistic."""
+    splits = cfg.sim.splits
+    for name in ("train", "val", "test"):
+        if name not in splits:
+            raise bad_value(f"sim.splits.{name}", None, "missing: navllm needs train, val and test splits",
+                            f"define sim.splits.{name} with scenes, seed_offset and episodes (conf/sim/default.yaml)")
+        for key, low in (("scenes", 1), ("episodes", 1)):
+            value = splits[name][key]
+            if not isinstance(value, int) or isinstance(value, bool) or value < low:
+                raise bad_value(f"sim.splits.{name}.{key}", value, f"must be an integer >= {low}",
+                                f"set sim.splits.{name}.{key}={low} or more")
+    ranges = {n: range(int(splits[n].seed_offset), int(splits[n].seed_offset) + int(splits[n].scenes))
+              for n in ("train", "val", "test")}
+    names = list(ranges)
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            if set(ranges[a]) & set(ranges[b]):
+                raise bad_value(f"sim.splits.{b}.seed_offset", int(splits[b].seed_offset),
+                                f"its homes (seeds {ranges[b].start}..{ranges[b].stop - 1}) overlap the {a} split's "
+                                f"({ranges[a].start}..{ranges[a].stop - 1})",
+                                f"move sim.splits.{b}.seed_offset past {ranges[a].stop - 1} (splits must not share homes)")
+
+
 def check_eval(cfg: DictConfig) -> None:
     split = str(cfg.eval.split)
     splits = cfg.sim.splits
@@ -87,6 +113,14 @@ def check_eval(cfg: DictConfig) -> None:
                           f"must be a whole number from 1 to the {available} episodes split {split!r} holds",
                           f"set eval.episodes between 1 and {available}, or raise "
                           f"sim.splits.{split}.episodes")
+    modes = ("default", "sampled", "argmax")
+    if str(cfg.eval.mode) not in modes:
+        raise bad_value("eval.mode", cfg.eval.mode, f"not one of {', '.join(modes)}",
+                        "set eval.mode=default (each method's own), sampled or argmax")
+    kind = cfg.variant.kind if cfg.get("variant") is not None else None
+    if kind == "semexp" and str(cfg.eval.mode) == "sampled":
+        raise bad_value("eval.mode", "sampled", "SemExp plans deterministically: it has no action distribution "
+                        "to sample from", "set eval.mode=default or argmax for +variant=semexp")
     for key, low in (("num_envs", 1), ("block_size", 1), ("max_steps", 1)):
         value = cfg.eval[key]
         if not isinstance(value, int) or value < low:
