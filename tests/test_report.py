@@ -9,9 +9,8 @@ The store holds two kinds of eval runs:
   outcomes (several training seeds, the other evaluation mode, sweep trials on val, a debug run
   with fewer episodes, a run without the eval-identity tags), so that the right answers are known.
 
-Each run carries the eval-identity tags (`navllm.eval.split/world/episodes/max_steps/mode`). The
-eval stage writes them itself; `_tag_identity` only adds those a run lacks (so these tests also
-run against an eval stage that predates them).
+Each run carries the eval-identity tags (`navllm.eval.split/world/episodes/max_steps/mode`): the
+eval stage writes them, and the written runs copy the real runs' test world key.
 """
 from __future__ import annotations
 
@@ -42,14 +41,6 @@ MAX_STEPS = 40
 DEFAULT_WEIGHT = 0.5
 VAL_WORLD = "valworld0000"
 IDENTITY = ("split", "world", "episodes", "max_steps", "mode")
-
-
-def _tag_identity(client, run_id, split, world, episodes, max_steps, mode):
-    have = client.get_run(run_id).data.tags
-    values = dict(split=split, world=world, episodes=episodes, max_steps=max_steps, mode=mode)
-    for k in IDENTITY:
-        if f"navllm.eval.{k}" not in have:
-            client.set_tag(run_id, f"navllm.eval.{k}", str(values[k]))
 
 
 def _log_run(client, experiment_id, tmp, variant, seed, table, *, split="test", world, mode,
@@ -107,18 +98,21 @@ def store(tmp_path_factory):
         "eval.num_envs=1", f"eval.episodes={EPISODES}", f"eval.max_steps={MAX_STEPS}", *_settings(tmp),
     ])
     ctx = RunContext.from_config(cfg)
-    world = stages.world_stage(ctx)
+    world = stages.world_stage(ctx, "test")
     client = MlflowClient(tracking_uri=uri)
     exp = client.get_experiment_by_name("navllm-tiny").experiment_id
 
     real = {}  # real RandomAgent evaluations (trajectories for the figures)
     for variant, seed in (("full", 4), ("direct_action", 6), ("no_collision_check", 7)):
-        agent = {"kind": "random", "seed": seed, "variant": variant, "mix_weight": DEFAULT_WEIGHT}
+        agent = {"kind": "random", "seed": seed, "variant": variant, "mix_weight": DEFAULT_WEIGHT,
+                 "mode": "argmax"}
         if variant == "full":
             agent.update(llm="random-stand-in", trainable=["projections"])
         out = stages.eval_stage(dataclasses.replace(ctx, variant=variant), world, None,
                                 lambda s=seed: RandomAgent(s), agent)
-        _tag_identity(client, out.run_id, "test", world.key, EPISODES, MAX_STEPS, "argmax")
+        tags = client.get_run(out.run_id).data.tags  # the eval stage's identity tags
+        assert [tags[f"navllm.eval.{k}"] for k in IDENTITY] == ["test", world.key, str(EPISODES),
+                                                               str(MAX_STEPS), "argmax"]
         real[variant] = out.run_id
     test_world = client.get_run(real["full"]).data.tags["navllm.eval.world"]
     template = _episodes(client, real["full"], tmp)

@@ -48,7 +48,8 @@ SELECTION_RULE = (
     "stops naming the runs. The mixing figure uses the sweep trials of `full` (runs with "
     "`mlflow.parentRunId`) on `val` (identity: split `val`, the composed `eval.episodes` / "
     "`eval.max_steps` for `eval.split=val`, mode argmax; one val world key), one point per "
-    "weight, and the chosen weight's (best val success) test run."
+    "weight, and the chosen weight's test run (the best val success; of tied weights the one "
+    "evaluated on test, else the lowest)."
 )
 PARENT_TAG = "mlflow.parentRunId"
 PROGRESS_ENV = "MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR"
@@ -387,17 +388,24 @@ def select_runs(
         by_weight[round(r.mix_weight, 9)].append(r)
     points = [SweepPoint(w, picked) for w in sorted(by_weight)
               if (picked := one_per_seed(by_weight[w], notes, f"sweep trial w={w:g}"))]
-    chosen_weight = max(points, key=lambda p: p.mean_success).weight if points else None  # ties: lowest w
-    chosen_test: list[EvalRun] = []
-    if chosen_weight is not None:
-        if same_weight(chosen_weight, default_mix_weight):
-            chosen_test = chosen_rows.get(OURS, [])
-        else:
-            at_weight = [r for r in tagged if r.variant == OURS and not r.is_sweep_trial
-                         and same_weight(r.mix_weight, chosen_weight)
-                         and r.matches("test", expected.episodes, expected.max_steps, "argmax")
-                         and (world_key is None or r.world_key == world_key)]
-            chosen_test = one_per_seed(at_weight, notes, f"full w={chosen_weight:g}")
+
+    def test_runs_at(weight: float) -> list[EvalRun]:
+        if same_weight(weight, default_mix_weight):
+            return chosen_rows.get(OURS, [])
+        at_weight = [r for r in tagged if r.variant == OURS and not r.is_sweep_trial
+                     and same_weight(r.mix_weight, weight)
+                     and r.matches("test", expected.episodes, expected.max_steps, "argmax")
+                     and (world_key is None or r.world_key == world_key)]
+        return one_per_seed(at_weight, notes, f"full w={weight:g}")
+
+    # The chosen weight: the best val success; of tied weights the one evaluated on test (the
+    # ablation's `best:` job takes Optuna's best trial, which breaks ties its own way), else the lowest.
+    chosen_weight, chosen_test = None, []
+    if points:
+        top = max(p.mean_success for p in points)
+        tied = [p.weight for p in points if p.mean_success >= top - 1e-12]
+        tested = [(w, runs) for w in tied if (runs := test_runs_at(w))]
+        chosen_weight, chosen_test = tested[0] if tested else (tied[0], [])
     return Selection(experiment, tracking_uri, chosen_rows, world_key, expected, points,
                      chosen_weight, chosen_test, default_mix_weight, notes, len(runs))
 
