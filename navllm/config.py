@@ -82,6 +82,7 @@ def schemas() -> list[Schema]:
     from navllm.training.il import ILTrainConfig
     from navllm.training.ppo import PPOConfig
     from navllm.training.rl_ft import RLFtConfig
+    from navllm.training.semexp import SemExpTrainConfig
 
     return [
         Schema("policy", "models/policy", PolicyConfig),           # conf/models/policy/pirlnav.yaml
@@ -90,6 +91,7 @@ def schemas() -> list[Schema]:
         Schema("training.finetune", "training", FinetuneConfig),   # conf/training/finetune.yaml
         Schema("training.ppo", "training", PPOConfig),             # conf/training/ppo.yaml
         Schema("training.rl_ft", "training", RLFtConfig),          # conf/training/rl_ft.yaml
+        Schema("training.semexp", "training", SemExpTrainConfig),  # conf/training/semexp.yaml
     ]
 
 

@@ -3,7 +3,7 @@
     il       world_train -> demos -> train_il -> eval
     rl       world_train -> train_rl -> eval                      (DD-PPO from scratch)
     rl_ft    world_train -> demos -> train_il -> train_rl_ft -> eval   (PIRLNav's RL fine-tuning)
-    semexp   eval                                         (nothing to train: frontier goal policy)
+    semexp   world_train -> train_semexp -> eval           (SemExp's global policy; frontier: eval only)
     navllm   world_train -> demos -> llm, obs_encoder, train_il -> examples -> finetune -> eval
 
 Every eval reads the world of its own split (`eval.split`: test; val in a sweep's trials), a stage
@@ -21,7 +21,7 @@ from navllm.config_values import to_plain
 from navllm.stages import (
     demos_stage, eval_metrics, eval_mode, eval_stage, examples_stage, finetune_stage, il_stage, llm_stage,
     navllm_agent_factory, obs_encoder_stage, policy_agent, semexp_agent_factory, setup_run,
-    train_rl_ft_stage, train_rl_stage, world_stage,
+    train_rl_ft_stage, train_rl_stage, train_semexp_stage, world_stage,
 )
 
 
@@ -54,8 +54,13 @@ def run_rl_ft(cfg: DictConfig) -> dict:
 
 def run_semexp(cfg: DictConfig) -> dict:
     ctx = setup_run(cfg)
-    agent_config = {"kind": "semexp", "agent": to_plain(cfg.semexp), "mode": eval_mode(cfg, "semexp")}
-    return eval_metrics(eval_stage(ctx, eval_world(ctx), None, semexp_agent_factory(cfg), agent_config))
+    goal_policy = None
+    if cfg.semexp.goal_policy == "learned":  # SemExp's global policy, trained with PPO on train homes
+        goal_policy = train_semexp_stage(ctx, world_stage(ctx, "train"))
+    agent_config = {"kind": "semexp", "agent": to_plain(cfg.semexp), "mode": eval_mode(cfg, "semexp"),
+                    "checkpoint": goal_policy.key if goal_policy is not None else None}
+    factory = semexp_agent_factory(cfg, goal_policy)
+    return eval_metrics(eval_stage(ctx, eval_world(ctx), goal_policy, factory, agent_config))
 
 
 def run_navllm(cfg: DictConfig) -> dict:

@@ -179,6 +179,24 @@ def train_rl_ft_stage(ctx: RunContext, world: StageOutput, il: StageOutput) -> S
     return run_stage(ctx, "train_rl_ft", config, {"world": world, "train_il": il}, compute)
 
 
+# --- SemExp's global policy (PPO over the semantic map) ---------------------------------------
+
+
+def train_semexp_stage(ctx: RunContext, world: StageOutput) -> StageOutput:
+    from navllm.training.semexp import train_semexp
+
+    cfg = ctx.cfg
+
+    def compute(workdir: Path) -> dict:
+        episodes = load_episodes_of(world, "train")
+        train_semexp(cfg.semexp, cfg.training.semexp, cfg.sim, episodes, int(cfg.seed), workdir,
+                     log_metric=log_metric, progress=True)
+        return {}
+
+    config = {"semexp": cfg.semexp, "train": cfg.training.semexp, "seed": cfg.seed}
+    return run_stage(ctx, "train_semexp", config, {"world": world}, compute)
+
+
 # --- NavLLM (the paper's method and its variants) -------------------------------------
 
 
@@ -456,13 +474,27 @@ def navllm_agent_factory(cfg: DictConfig, llm, obs_enc, il, finetuned: StageOutp
     return make
 
 
-def semexp_agent_factory(cfg: DictConfig) -> Callable:
+def semexp_agent_factory(cfg: DictConfig, goal_policy: StageOutput | None) -> Callable:
+    """SemExp with its learned global policy (the train_semexp stage) or, with
+    `semexp.goal_policy=frontier` (goal_policy None), the frontier rule."""
     agent_cfg = OmegaConf.to_container(cfg.semexp, resolve=True)
     sim_cfg = OmegaConf.to_container(cfg.sim, resolve=True)
+    net_file = None
+    if goal_policy is not None:
+        from navllm.models.semexp_goal import GOAL_NET_FILE
+
+        net_file = goal_policy.path(GOAL_NET_FILE)
 
     def make():
-        from navllm.models.semexp import SemExpAgent
+        from navllm.models.semexp import SemExpAgent, SemExpConfig
+        from navllm.config_values import to_dataclass
+        from navllm.models.semexp_goal import LearnedGoalPolicy, load_goal_net
 
-        return SemExpAgent(agent_cfg, sim_cfg)
+        typed = to_dataclass(SemExpConfig, agent_cfg)
+        policy = None
+        if net_file is not None:
+            policy = LearnedGoalPolicy(load_goal_net(net_file, typed.goal_net), typed.goal_net,
+                                       frontier_reached_m=typed.frontier_reached_m)
+        return SemExpAgent(typed, sim_cfg, goal_policy=policy)
 
     return make

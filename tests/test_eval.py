@@ -78,8 +78,15 @@ def make_navllm_window(cfg, policy, tmp_path_factory):
 def make_semexp(cfg, policy, tmp_path_factory):
     from navllm.models.semexp import SemExpAgent
 
+    import torch
+
+    from navllm.models.semexp_goal import GoalNet, GoalNetConfig, LearnedGoalPolicy
+
+    torch.manual_seed(0)  # an untrained global policy: what matters here is that it is per-episode pure
+    net_cfg = GoalNetConfig(**cfg.semexp.goal_net)
     return SemExpAgent(OmegaConf.to_container(cfg.semexp, resolve=True),
-                       OmegaConf.to_container(cfg.sim, resolve=True))
+                       OmegaConf.to_container(cfg.sim, resolve=True),
+                       goal_policy=LearnedGoalPolicy(GoalNet(net_cfg), net_cfg))
 
 
 @pytest.mark.parametrize("make_agent,max_steps",

@@ -106,7 +106,7 @@ def play(monkeypatch, home, start, heading, goal_category, max_steps=300, image_
     env = ObjectNavEnv(sim_cfg=sim, split="val")
     ep = Episode("hand_0", "val", -1, start, heading, goal_category, 0.0)
     obs, info = env.reset(options={"episode": ep})
-    agent = SemExpAgent({}, sim)
+    agent = SemExpAgent({"goal_policy": "frontier"}, sim)  # the planner, with the frontier rule
     agent.reset(1)
     agent.start_episode(0, ep)
     actions, distances = [], []
@@ -165,3 +165,72 @@ def test_config_errors_name_the_key():
         SemExpConfig(inflations=[])
     with pytest.raises(KeyError, match="hfov_deg"):
         Camera.from_sim({k: v for k, v in SIM.items() if k != "hfov_deg"})
+
+
+def test_learned_goal_policy_needs_its_network():
+    with pytest.raises(ValueError, match="train_semexp"):
+        SemExpAgent({"goal_policy": "learned"}, SIM)
+
+
+def test_learned_goal_policy_picks_a_block_with_candidates_never_its_own():
+    """The global policy's choices on a hand-made map: blocks with no usable cell are masked, the
+    agent's own (centre) block is never a goal, and the goal cells lie in the chosen block."""
+    import torch
+
+    from navllm.models.semexp import SemanticMap
+    from navllm.models.semexp_goal import GoalNet, GoalNetConfig, LearnedGoalPolicy
+
+    cfg = SemExpConfig()
+    m = SemanticMap(cfg, Camera.from_sim(SIM))
+    m.obstacle[:] = True                     # everything known to be wall ...
+    iy, ix = m.cell_of((0.0, 0.0, 0.0))
+    m.obstacle[iy - 10: iy + 10, ix - 10: ix + 60] = False  # ... but a corridor towards +x
+    m.explored[iy - 10: iy + 10, ix - 10: ix + 30] = True
+    net_cfg = GoalNetConfig()
+    torch.manual_seed(0)
+    policy = LearnedGoalPolicy(GoalNet(net_cfg), net_cfg)
+    cells = policy.choose(m, (0.0, 0.0, 0.0))
+    assert len(cells) and not m.obstacle[cells[:, 0], cells[:, 1]].any()
+    block = 2.0  # m: crop_m / grid
+    xy = m.cell_center(cells[:, 0], cells[:, 1])
+    assert (xy[:, 0] > block / 2 - 0.05).all()  # east of the agent's block: the only open way
+    assert np.array_equal(cells, policy.choose(m, (0.0, 0.0, 0.0)))  # argmax: deterministic
+    sampler = LearnedGoalPolicy(GoalNet(net_cfg), net_cfg, sample=True, generator=torch.Generator().manual_seed(1))
+    sampler.choose(m, (0.0, 0.0, 0.0), category=PLANT)
+    (d,) = sampler.decisions
+    assert d["mask"].sum() >= 1 and not d["mask"][12] and d["mask"][d["block"]]  # 12: the centre of 5 x 5
+
+
+def test_semexp_ppo_advantages_and_exact_resume(tmp_path):
+    """GAE stops at an episode's end; a run resumed from its checkpoint ends with the same weights
+    as one that was never interrupted (episodes and samples are functions of (seed, update))."""
+    import shutil
+
+    from omegaconf import OmegaConf
+
+    from navllm.checkpoints import load_weights
+    from navllm.config import load_config
+    from navllm.models.semexp_goal import GOAL_NET_FILE
+    from navllm.sim.episodes import make_episodes
+    from navllm.training.semexp import CHECKPOINT_DIR, gae, train_semexp
+
+    adv = gae(np.array([1.0, 0.0, 2.0]), np.array([0.5, 0.5, 0.5, 9.0]), np.array([False, True, True]), 1.0, 1.0)
+    assert np.allclose(adv, [1.0 + 0.0 - 0.5, -0.5, 1.5])
+
+    cfg = load_config(["+variant=semexp", "profile=tiny", "sim.max_steps=30"])
+    episodes = make_episodes("train", cfg.sim)[:3]
+    train = {**OmegaConf.to_container(cfg.training.semexp), "updates": 2, "episodes_per_update": 1,
+             "max_steps": 30, "checkpoint_every": 1}
+    whole = train_semexp(cfg.semexp, train, cfg.sim, episodes, 0, tmp_path / "whole")
+    # interrupted after update 1: its work dir holds the checkpoint the whole run wrote then
+    shutil.copytree(tmp_path / "whole" / CHECKPOINT_DIR, tmp_path / "resumed" / CHECKPOINT_DIR)
+    resumed = train_semexp(cfg.semexp, train, cfg.sim, episodes, 0, tmp_path / "resumed")
+    a, b = load_weights(whole), load_weights(resumed)
+    assert whole.name == GOAL_NET_FILE and a.keys() == b.keys()
+    assert all(torch_equal(a[k], b[k]) for k in a)
+
+
+def torch_equal(x, y) -> bool:
+    import torch
+
+    return bool(torch.equal(x, y))

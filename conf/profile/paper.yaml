@@ -23,5 +23,6 @@ training:
   il: {updates: 40000, batch_episodes: 32}  # PIRLNav: 20k updates x 2 mini-batches of 32 envs x 64 steps
   ppo: {updates: 100000, num_workers: 8, envs_per_worker: 4}   # DD-PPO: ~200M frames (64 x 4 x 8 per update)
   rl_ft: {updates: 150000, num_workers: 8, envs_per_worker: 4}  # PIRLNav RL-FT: ~300M frames; 50 critic-only updates
+  semexp: {updates: 1250, episodes_per_update: 16, max_steps: 500}   # ~10M frames, SemExp's budget
 semexp:
   map_size_m: 64.0            # homes of up to 7 rooms: the map must hold twice their extent

@@ -23,6 +23,7 @@ training:
   ppo: {updates: 12, num_workers: 2, envs_per_worker: 2, rollout_steps: 64}      # ~3k frames, a few minutes
   rl_ft: {updates: 12, num_workers: 2, envs_per_worker: 2, rollout_steps: 64,
           actor_frozen_updates: 4, actor_warmup_updates: 4}
+  semexp: {updates: 30, episodes_per_update: 4, max_steps: 300}   # SemExp's global policy
 llm:
   # The tiny backbone has no language pretraining worth the name (300 LM steps on the
   # prompt corpus): frozen, it cannot learn to write the answer from soft tokens (every

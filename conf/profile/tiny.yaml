@@ -25,6 +25,7 @@ training:
   ppo: {updates: 3, num_workers: 2, envs_per_worker: 1, rollout_steps: 16, checkpoint_every: 2}
   rl_ft: {updates: 3, num_workers: 1, envs_per_worker: 2, rollout_steps: 16, checkpoint_every: 2,
           actor_frozen_updates: 1, actor_warmup_updates: 1}
+  semexp: {updates: 2, episodes_per_update: 2, max_steps: 60, checkpoint_every: 1}
 llm:
   # The tiny backbone has no language pretraining worth the name (300 LM steps on the
   # prompt corpus): frozen, it cannot learn to write the answer from soft tokens (every

@@ -9,9 +9,10 @@
            collision  cells in front of the agent after a forward step that did not move it
     long-term goal (every `goal_interval` = 25 steps, or when reached / unreachable):
       - the goal category's cells, as soon as it is on the map;
-      - else a frontier (explored free cells next to unknown ones), the `nearest` (geodesic)
-        or `largest` cluster (`goal_policy: frontier`; SemExp's PPO-trained policy over the
-        map, `goal_policy: learned`, is not implemented yet);
+      - else SemExp's global policy, learned with PPO over the map (`goal_policy: learned`,
+        navllm/models/semexp_goal.py), picks a block of the map around the agent; or, with
+        `goal_policy: frontier`, a frontier rule: the `nearest` (geodesic) or `largest`
+        cluster of explored free cells next to unknown ones;
     local planner (deterministic): Dijkstra (8-connected, no corner cutting; navllm.sim.grid) on
       the obstacle + collision map inflated by the agent radius, unknown cells optimistic; a waypoint
       `lookahead_m` down the distance field; turn if it is off by more than 15 deg, else forward.
@@ -33,11 +34,12 @@ import numpy as np
 from scipy import ndimage
 
 from navllm.config_values import to_dataclass, to_plain
+from navllm.models.semexp_goal import GoalNetConfig
 from navllm.sim.actions import MOVE_FORWARD, NUM_ACTIONS, STOP, TURN_LEFT, TURN_RIGHT
 from navllm.sim.categories import NUM_CATEGORIES
 from navllm.sim.grid import descend, distance_field, wrap_angle
 
-GOAL_POLICIES = ("frontier",)  # "learned" (PPO on exploration reward) is not implemented yet
+GOAL_POLICIES = ("learned", "frontier")  # SemExp's PPO-trained global policy | a frontier rule
 FRONTIER_MODES = ("nearest", "largest")
 
 
@@ -56,7 +58,7 @@ class Inflation:
 class SemExpConfig:
     """Defaults are conf/models/semexp/default.yaml's values."""
 
-    goal_policy: str = "frontier"       # frontier (learned: PPO on exploration reward, not implemented yet)
+    goal_policy: str = "learned"        # learned (SemExp's global policy, PPO: the train_semexp stage) | frontier
     frontier: str = "nearest"           # nearest (geodesic) | largest cluster
     goal_interval: int = 25             # steps between long-term goal choices (SemExp: 25)
     map_cell_size: float = 0.05         # m per map cell (SemExp: 5 cm)
@@ -75,11 +77,9 @@ class SemExpConfig:
     frontier_reached_m: float = 0.5     # a frontier goal this close counts as reached
     initial_spin: bool = True           # look around (360 deg) at the start of an episode
     plan_margin_m: float = 1.0          # planning window = known map bbox + this margin
+    goal_net: GoalNetConfig = field(default_factory=GoalNetConfig)  # the learned policy's input and network
 
     def __post_init__(self) -> None:
-        if self.goal_policy == "learned":
-            raise ValueError("semexp.goal_policy=learned: the PPO-trained long-term-goal policy is not "
-                             "implemented yet; use semexp.goal_policy=frontier (with semexp.frontier=nearest|largest)")
         if self.goal_policy not in GOAL_POLICIES:
             raise ValueError(f"semexp.goal_policy={self.goal_policy!r}: expected one of {GOAL_POLICIES}")
         if self.frontier not in FRONTIER_MODES:
@@ -358,7 +358,7 @@ class FrontierGoalPolicy:
     def __init__(self, cfg: SemExpConfig):
         self.cfg = cfg
 
-    def choose(self, m: SemanticMap, pose, avoid: list[np.ndarray] = ()) -> np.ndarray:
+    def choose(self, m: SemanticMap, pose, avoid: list[np.ndarray] = (), category: int | None = None) -> np.ndarray:
         """Goal cells (K, 2) [iy, ix] of the chosen frontier cluster; empty if none is reachable."""
         for inflation in self.cfg.inflations:
             cells = self._choose(m, pose, avoid, inflation.scale, inflation.collisions)
@@ -414,6 +414,7 @@ class _EnvState:
     goal_cells: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))
     goal_kind: str = "none"   # none | frontier | object
     goal_age: int = 0
+    category: int | None = None
     last_pose: tuple | None = None
     last_action: int | None = None
     unreachable: list = field(default_factory=list)
@@ -423,8 +424,9 @@ class _EnvState:
 class SemExpAgent:
     """Keeps one map per env; needs `depth`, `semantic`, `gps`, `compass`, `objectgoal`.
 
-    `goal_policy` may be given as an object with `choose(map, pose, avoid) -> cells`; by
-    default the config's frontier policy."""
+    `goal_policy` is an object with `choose(map, pose, avoid, category) -> cells`: the learned
+    policy (navllm.models.semexp_goal.LearnedGoalPolicy, which `goal_policy: learned` needs) or,
+    by default with `goal_policy: frontier`, the frontier rule."""
 
     def __init__(self, cfg: SemExpConfig | Mapping[str, Any] | None, sim_cfg: Mapping[str, Any],
                  goal_policy=None):
@@ -432,6 +434,10 @@ class SemExpAgent:
         self.cam = Camera.from_sim(sim_cfg)
         self.planner = LocalPlanner(self.cfg)
         if goal_policy is None:
+            if self.cfg.goal_policy == "learned":
+                raise ValueError("semexp.goal_policy=learned needs the trained global policy (the train_semexp "
+                                 "stage's checkpoint); pass goal_policy=LearnedGoalPolicy(...) or set "
+                                 "semexp.goal_policy=frontier")
             goal_policy = FrontierGoalPolicy(self.cfg)
         self.goal_policy = goal_policy
         self.num_envs = 0
@@ -467,6 +473,7 @@ class SemExpAgent:
             m.mark_collision(s.last_pose)
         m.update(o["depth"], o["semantic"], pose, s.tilt)
         category = int(o["objectgoal"].reshape(-1)[0])
+        s.category = category
         action = self._decide(s, pose, category)
         s.steps += 1
         s.last_pose, s.last_action = pose, action
@@ -507,7 +514,7 @@ class SemExpAgent:
         return TURN_LEFT if collided or s.steps % 6 < 3 else MOVE_FORWARD
 
     def _new_frontier(self, s: _EnvState, pose) -> None:
-        s.goal_cells = self.goal_policy.choose(s.map, pose, s.unreachable[-10:])
+        s.goal_cells = self.goal_policy.choose(s.map, pose, s.unreachable[-10:], category=s.category)
         s.goal_kind, s.goal_age = "frontier", 0
 
     def _reached(self, s: _EnvState, pose) -> bool:

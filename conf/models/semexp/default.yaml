@@ -1,14 +1,13 @@
 # @package semexp
 # SemExp, the modular baseline (navllm/models/semexp.py; SemExpConfig there is the schema).
-# Perception: the simulator's ground-truth semantic image stands in for SemExp's Mask R-CNN
-# (one map channel per goal category), so the baseline's failures are exploration and
-# planning failures, not recognition ones. Nothing trains: the goal policy and the planner
-# are deterministic.
+# Long-term goals: SemExp's global policy, learned with PPO over the map (navllm/models/semexp_goal.py,
+# the train_semexp stage, conf/training/semexp.yaml); `goal_policy: frontier` is a rule instead.
+# The local planner is deterministic.
 defaults:
   - semexp_schema
   - _self_
 
-goal_policy: frontier       # frontier (learned, SemExp's PPO goal policy, is not implemented yet)
+goal_policy: learned        # learned (SemExp's global policy, PPO: the train_semexp stage) | frontier
 frontier: nearest           # frontier option: nearest (geodesic) | largest cluster
 goal_interval: 25           # steps between long-term goal choices (SemExp: 25)
 map_cell_size: 0.05         # m (SemExp: 5 cm)
@@ -27,3 +26,8 @@ min_frontier_cells: 4
 frontier_reached_m: 0.5
 initial_spin: true          # a 360 deg look-around at the start of each episode
 plan_margin_m: 1.0          # planning window = known part of the map + this margin
+goal_net:                   # the learned global policy (goal_policy: learned)
+  crop_m: 10.0              # side of the agent-centred map crop it sees
+  grid: 5                   # it picks one of grid x grid blocks of the crop (2 m each)
+  pool: 5                   # map cells max-pooled into one input pixel
+  channels: 32
