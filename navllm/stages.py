@@ -69,7 +69,8 @@ def world_stage(ctx: RunContext) -> StageOutput:
         _log_home_previews(cfg, workdir)
         return metrics
 
-    return run_stage(ctx, "world", {"sim": cfg.sim, "seed": cfg.seed}, {}, compute)
+    # version 2: geodesic_start (and the min_geodesic filter) any-angle (navllm.sim.navgrid)
+    return run_stage(ctx, "world", {"sim": cfg.sim, "seed": cfg.seed}, {}, compute, version=2)
 
 
 def _log_home_previews(cfg: DictConfig, workdir: Path, count: int = 2) -> None:

@@ -34,7 +34,10 @@ def test_corridor_geodesic_distance():
     assert d == pytest.approx(8.6 - 1.0, abs=0.08)
     assert grid.distance_to_goal(9.0, 0.5, PLANT) == 0.0
     path = grid.geodesic_path((1.0, 0.5), PLANT)
-    assert np.linalg.norm(np.diff(path, axis=0), axis=1).sum() == pytest.approx(d, abs=1e-6)
+    # the demonstrators' grid path; DistanceToGoal measures from the position itself, any angle
+    grid_d = grid.geodesic_to_goal(PLANT)[grid.world_to_cell(1.0, 0.5)]
+    assert np.linalg.norm(np.diff(path, axis=0), axis=1).sum() == pytest.approx(grid_d, abs=1e-6)
+    assert d <= grid_d
     assert grid.view_points(PLANT)[grid.world_to_cell(*path[-1])]
     assert math.isinf(grid.distance_to_goal(1.0, 0.5, SOFA))  # no sofa in the corridor
     assert len(grid.geodesic_path((1.0, 0.5), SOFA)) == 0
@@ -47,7 +50,7 @@ def test_detour_around_obstacle_is_longer_than_straight_line():
     home = Home([Room(0, "room", bounds)], walls_around(bounds), [goal, barrier])
     grid = NavGrid(home, 0.05, 0.18, 1.0)
     d = grid.distance_to_goal(1.0, 1.5, CHAIR)
-    assert d > (4.6 - 1.0) + 0.5  # has to go up through the gap and back down
+    assert d > (4.6 - 1.0) + 0.3  # has to go up through the gap and back down
 
 
 def test_distance_from_a_pocket_cut_off_by_the_grid_snaps_to_the_reachable_part():

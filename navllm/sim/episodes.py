@@ -82,7 +82,7 @@ def _scene_episodes(split, scene_seed, count, sim_cfg, seed, first_index) -> lis
         order += [int(c) for c in rng.permutation(goals)]
     episodes = []
     for k, goal in enumerate(order[:count]):
-        field = grid.geodesic_to_goal(goal)
+        field = grid.anyangle_to_goal(goal)  # what d0 measures (any angle)
         want_hidden = rng.random() < float(samp["out_of_view_fraction"])
         min_geo = float(samp["min_geodesic"])
         cand = np.argwhere(main & np.isfinite(field) & (field >= min_geo))

@@ -111,3 +111,91 @@ def descend(field: np.ndarray, start: tuple[int, int], max_steps: int = 10_000) 
         r, c = best
         path.append(best)
     return path
+
+
+# --- any-angle distances (what the metrics measure) -------------------------------------------
+# Habitat's geodesic is the shortest path on its navmesh, at any angle. The 8-connected graph
+# above overstates it by up to 8% (a path at 22.5 deg must zig-zag), so the metrics use a finer
+# stencil: an edge from each cell to every cell at a primitive offset (dy, dx) with
+# max(|dy|, |dx|) <= reach, costing its straight length, allowed only when every cell the
+# straight segment between the two centres touches (its supercover, corners included) is
+# passable. reach 5 (NavGrid's default) gives 80 directions at most 11.3 deg apart: a straight
+# line between two of them costs at most 1 / cos(5.7 deg) - 1 = 0.49% more than its length (0%
+# along a stencil direction); with `fine_free` paths round corners within a fine lattice step.
+
+
+def stencil_offsets(reach: int) -> list[tuple[int, int]]:
+    """The primitive offsets (dy, dx) with max(|dy|, |dx|) <= reach, one of each +- pair
+    (dy > 0, or dy == 0 and dx > 0): each undirected edge is stored once."""
+    if reach < 1:
+        raise ValueError(f"stencil reach {reach}: must be >= 1 (1 = the 8-connected grid)")
+    return [(dy, dx) for dy in range(0, reach + 1) for dx in range(-reach, reach + 1)
+            if (dy > 0 or dx > 0) and math.gcd(dy, abs(dx)) == 1]
+
+
+def segment_cells(dy: int, dx: int) -> list[tuple[int, int]]:
+    """Cells (unit squares centred on integer points) that the closed segment from (0, 0) to
+    (dy, dx) touches, its two end cells included (a Liang-Barsky clip against each square)."""
+    cells = []
+    for cy in range(min(0, dy), max(0, dy) + 1):
+        for cx in range(min(0, dx), max(0, dx) + 1):
+            t0, t1 = 0.0, 1.0  # the part of the segment t * (dy, dx), t in [0, 1], inside the square
+            for d, c in ((dy, cy), (dx, cx)):
+                lo, hi = c - 0.5 - 1e-9, c + 0.5 + 1e-9
+                if d == 0:
+                    if not lo <= 0.0 <= hi:
+                        t0, t1 = 1.0, 0.0
+                    continue
+                a, b = sorted((lo / d, hi / d))
+                t0, t1 = max(t0, a), min(t1, b)
+            if t0 <= t1:
+                cells.append((cy, cx))
+    return cells
+
+
+def anyangle_graph(passable: np.ndarray, cell_size: float = 1.0, reach: int = 4,
+                   fine_free: np.ndarray | None = None, fine: int = 5) -> csr_matrix:
+    """The multi-direction graph over the True cells of `passable` (see above), nodes numbered
+    as in `grid_graph`, each edge stored once (search it with directed=False). reach=1 without
+    `fine_free` is `grid_graph`'s 8-connected, no-corner-cutting graph.
+
+    Without `fine_free` an edge needs its segment's whole supercover passable. That stays a cell
+    clear of the true free-space boundary and so rounds every corner a cell wide (+1% on a path
+    that turns a corner). `fine_free`, the same free-space test on a lattice `fine` (odd) times
+    finer whose point (fine * iy + fine // 2, fine * ix + fine // 2) is cell (iy, ix)'s centre,
+    replaces it: an edge needs every lattice point nearest to its segment's samples (one per
+    lattice step) free, so paths may pass within a lattice step of the boundary, as the agent does."""
+    ny, nx = passable.shape
+    node = np.full(passable.shape, -1, np.int64)
+    node[passable] = np.arange(int(passable.sum()))
+    if fine_free is not None:
+        if fine % 2 != 1 or fine_free.shape != (fine * ny, fine * nx):
+            raise ValueError(f"fine_free {fine_free.shape} must be ({fine} * {ny}, {fine} * {nx}), fine odd")
+        m = fine * reach  # margin: no sample leaves the padded lattice
+        fine_pad = np.zeros((fine * ny + 2 * m, fine * nx + 2 * m), bool)
+        fine_pad[m: m + fine * ny, m: m + fine * nx] = fine_free
+    pad = np.zeros((ny + 2 * reach, nx + 2 * reach), bool)  # False outside the grid
+    pad[reach: reach + ny, reach: reach + nx] = passable
+
+    def shifted(oy, ox):  # shifted(oy, ox)[y, x] = passable[y + oy, x + ox], False outside
+        return pad[reach + oy: reach + oy + ny, reach + ox: reach + ox + nx]
+
+    rows, cols, costs = [], [], []
+    cy, cx = np.nonzero(passable)
+    for dy, dx in stencil_offsets(reach):
+        ok = passable[cy, cx] & shifted(dy, dx)[cy, cx]  # both ends passable
+        if fine_free is None:
+            for oy, ox in segment_cells(dy, dx):
+                ok &= shifted(oy, ox)[cy, cx]
+        else:
+            steps = fine * max(abs(dy), abs(dx))
+            fy, fx = fine * cy + fine // 2 + m, fine * cx + fine // 2 + m
+            for k in range(1, steps):
+                ok &= fine_pad[fy + round(k * fine * dy / steps), fx + round(k * fine * dx / steps)]
+        ys, xs = cy[ok], cx[ok]
+        rows.append(node[ys, xs])
+        cols.append(node[ys + dy, xs + dx])
+        costs.append(np.full(len(ys), cell_size * math.hypot(dy, dx)))
+    n = int(passable.sum())
+    return coo_matrix((np.concatenate(costs), (np.concatenate(rows), np.concatenate(cols))),
+                      shape=(n, n)).tocsr()
