@@ -138,14 +138,16 @@ def il_stage(ctx: RunContext, world: StageOutput, demos: StageOutput) -> StageOu
 
 
 def train_rl_stage(ctx: RunContext, world: StageOutput) -> StageOutput:
+    from navllm.config_values import to_dataclass
     from navllm.training.ddppo import train_rl
+    from navllm.training.ppo import PPOConfig
 
     cfg = ctx.cfg
 
     def compute(workdir: Path) -> dict:
         episodes = load_episodes_of(world, "train")
         train_rl(cfg, episodes, workdir, log_metric=log_metric, progress=True)
-        return {}
+        return {"frames": to_dataclass(PPOConfig, cfg.training.ppo).frames}
 
     config = {"policy": cfg.policy, "ppo": cfg.training.ppo, "seed": cfg.seed}
     return run_stage(ctx, "train_rl", config, {"world": world}, compute)
@@ -153,14 +155,15 @@ def train_rl_stage(ctx: RunContext, world: StageOutput) -> StageOutput:
 
 
 def train_rl_ft_stage(ctx: RunContext, world: StageOutput, il: StageOutput) -> StageOutput:
-    from navllm.training.rl_ft import train_rl_ft
+    from navllm.config_values import to_dataclass
+    from navllm.training.rl_ft import RLFtConfig, train_rl_ft
 
     cfg = ctx.cfg
 
     def compute(workdir: Path) -> dict:
         episodes = load_episodes_of(world, "train")
         train_rl_ft(cfg, policy_checkpoint(il), episodes, workdir, log_metric=log_metric, progress=True)
-        return {}
+        return {"frames": to_dataclass(RLFtConfig, cfg.training.rl_ft).frames}
 
     config = {"rl_ft": cfg.training.rl_ft, "seed": cfg.seed}
     return run_stage(ctx, "train_rl_ft", config, {"world": world, "train_il": il}, compute)

@@ -60,7 +60,7 @@ def check_eval(variant, objective):
 def check_curves(run_id, steps):
     client = MlflowClient()
     for name in ("train/episode_return", "train/success", "train/policy_loss", "train/value_loss",
-                 "train/entropy"):
+                 "train/entropy", "train/frames"):
         history = client.get_metric_history(run_id, name)
         assert [m.step for m in history] == list(range(steps)), name
 
@@ -80,6 +80,10 @@ def test_rl_end_to_end(store):
     assert run.data.tags["navllm.upstream.train_rl"] == train.info.run_id
     check_curves(train.info.run_id, int(cfg.training.ppo.updates))
     assert train.data.params["ppo.num_workers"] == "2"  # two gloo DD-PPO workers
+    ppo = cfg.training.ppo
+    frames = ppo.updates * ppo.rollout_steps * ppo.envs_per_worker * ppo.num_workers
+    assert train.data.metrics["frames"] == frames
+    assert MlflowClient().get_metric_history(train.info.run_id, "train/frames")[-1].value == frames
 
 
 @pytest.mark.slow
@@ -90,7 +94,10 @@ def test_rl_ft_end_to_end(store):
     assert train.data.tags["navllm.upstream.train_il"] == stage_run("train_il", "rl_ft").info.run_id
     check_curves(train.info.run_id, int(cfg.training.rl_ft.updates))
     lrs = [m.value for m in MlflowClient().get_metric_history(train.info.run_id, "train/lr_actor")]
-    assert lrs[0] == 0.0 and lrs[-1] == pytest.approx(cfg.training.rl_ft.actor_lr)  # frozen, then warmed up
+    # frozen, warmed up, then decayed to 0 at the last update
+    assert lrs[0] == 0.0 and max(lrs) == pytest.approx(cfg.training.rl_ft.actor_lr) and lrs[-1] == 0.0
+    ft = cfg.training.rl_ft
+    assert train.data.metrics["frames"] == ft.updates * ft.rollout_steps * ft.envs_per_worker * ft.num_workers
 
 
 @pytest.mark.slow

@@ -81,7 +81,7 @@ def test_rl_ft_extends_ppo():
     """rl_ft.yaml states only what differs from ppo.yaml; the rest is ppo.yaml's."""
     cfg = load_config(["~profile"]).training
     differs = {k for k in cfg.ppo if cfg.ppo[k] != cfg.rl_ft[k]}
-    assert differs == {"num_workers", "update_obs_norm", "reward"}
+    assert differs == {"num_workers", "update_obs_norm", "reward", "linear_lr_decay"}
     assert set(cfg.rl_ft) - set(cfg.ppo) == {"critic_lr", "critic_warmup_updates", "actor_lr",
                                              "actor_frozen_updates", "actor_warmup_updates"}
 

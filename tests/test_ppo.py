@@ -104,7 +104,7 @@ def test_frozen_group_does_not_move():
 
 def test_rl_ft_learning_rate_schedule():
     cfg = RLFtConfig(critic_lr=2.5e-4, actor_lr=1.5e-5, critic_warmup_updates=4,
-                     actor_frozen_updates=50, actor_warmup_updates=10)
+                     actor_frozen_updates=50, actor_warmup_updates=10, linear_lr_decay=False)
     lr = [learning_rates(u, cfg) for u in range(70)]
     # critic warm-up: linear over the first 4 updates, then constant
     assert [round(x["critic"] / 2.5e-4, 6) for x in lr[:5]] == [0.25, 0.5, 0.75, 1.0, 1.0]
@@ -116,6 +116,34 @@ def test_rl_ft_learning_rate_schedule():
     assert lr[59]["actor"] == pytest.approx(1.5e-5)
     assert all(x["actor"] == pytest.approx(1.5e-5) for x in lr[59:])
     assert np.all(np.diff([x["actor"] for x in lr]) >= 0)
+
+
+def test_rl_ft_learning_rates_decay_to_zero_after_their_warm_ups():
+    cfg = RLFtConfig(updates=30, critic_lr=2.5e-4, actor_lr=1.5e-5, critic_warmup_updates=0,
+                     actor_frozen_updates=10, actor_warmup_updates=10)
+    assert cfg.linear_lr_decay  # PIRLNav's default
+    lr = [learning_rates(u, cfg) for u in range(30)]
+    assert lr[0]["critic"] == pytest.approx(2.5e-4 * (1 - 1 / 30)) and lr[29]["critic"] == 0.0
+    assert all(x["actor"] == 0.0 for x in lr[:10])
+    assert lr[19]["actor"] == pytest.approx(1.5e-5)  # warm-up done ...
+    assert lr[20]["actor"] == pytest.approx(1.5e-5 * 0.9) and lr[29]["actor"] == 0.0  # ... then decay
+    assert np.all(np.diff([x["critic"] for x in lr]) < 0)
+
+
+def test_a_failed_stop_pays_the_slack_it_skips():
+    """Stopping at once must not beat walking: a failed stop is charged the skipped steps' slack."""
+    r = ObjectNavReward(RewardConfig(), num_envs=1, max_steps=500)
+    r.reset(0, {"distance_to_goal": 3.0})
+    assert r(0, {"distance_to_goal": 3.0, "success": 0.0, "steps": 1}, stopped=True) == pytest.approx(-0.01 * 500)
+    r.reset(0, {"distance_to_goal": 3.0})
+    walked = sum(r(0, {"distance_to_goal": 3.0, "success": 0.0, "steps": t}) for t in range(1, 500))
+    walked += r(0, {"distance_to_goal": 3.0, "success": 0.0, "steps": 500}, stopped=True)
+    assert walked == pytest.approx(-0.01 * 500)  # every failure costs the same, whenever it ends
+    r.reset(0, {"distance_to_goal": 0.05})
+    assert r(0, {"distance_to_goal": 0.05, "success": 1.0, "steps": 3}, stopped=True) == pytest.approx(2.5 - 0.01)
+    old = ObjectNavReward(RewardConfig(charge_skipped_slack=False), num_envs=1)
+    old.reset(0, {"distance_to_goal": 3.0})
+    assert old(0, {"distance_to_goal": 3.0, "success": 0.0, "steps": 1}, stopped=True) == pytest.approx(-0.01)
 
 
 def test_rl_ft_config_defaults_follow_pirlnav():

@@ -104,8 +104,19 @@ def store(tmp_path_factory):
         stages.eval_stage(dataclasses.replace(ctx, variant="full"), world, None,
                             _failing_agent, failing)
 
+    # RL's training curve, logged as PPOTrainer logs it (per update: train/frames, train/success,
+    # train/episode_return), on a train_rl run the rl eval run names as its upstream
+    train_rl = client.create_run(client.get_experiment_by_name("navllm-tiny").experiment_id,
+                                 tags={"navllm.stage": "train_rl", "navllm.variant": "rl"}).info.run_id
+    for update in range(5):
+        for key, value in (("frames", 256 * (update + 1)), ("success", 0.05 * update), ("episode_return", update - 5.0)):
+            client.log_metric(train_rl, f"train/{key}", value, step=update)
+    client.set_terminated(train_rl, "FINISHED")
+    client.set_tag(runs[("rl", None, False)], "navllm.upstream.train_rl", train_rl)
+
     report = build_report(cfg)
-    return {"cfg": cfg, "uri": uri, "tmp": tmp, "runs": runs, "report": report, "client": client}
+    return {"cfg": cfg, "uri": uri, "tmp": tmp, "runs": runs, "report": report, "client": client,
+            "train_rl": train_rl}
 
 
 def _episodes(client, run_id, tmp) -> pd.DataFrame:
@@ -213,12 +224,13 @@ def test_figures_non_empty(store):
     fig_dir = store["report"].dir / "figures"
     names = {p.name for p in fig_dir.glob("*.png")}
     assert names == {"mix_weight.png", "category_success.png", "trajectories_direct_action.png",
-                     "trajectories_no_collision_check.png"}
+                     "trajectories_no_collision_check.png", "learning_curves.png"}
     for p in fig_dir.glob("*.png"):
         assert p.stat().st_size > 15_000, p
     md = store["report"].markdown.read_text()
     assert "![Success and SoftSPL against the mixing weight](figures/mix_weight.png)" in md
     assert "Figure skipped" not in md
+    assert f"RL: 1,280 frames (run `{store['train_rl'][:8]}`)" in md  # each baseline's frames, in the text
 
 
 def test_missing_run_skips_figure_with_command(store):
@@ -234,7 +246,7 @@ def test_report_run_logged(store):
     assert run.data.tags["navllm.report.full"] == report.selection.chosen["full"].run_id
     top = {a.path for a in client.list_artifacts(report.run_id)}
     assert {"report.md", "report.tex", "figures"} <= top
-    assert len(client.list_artifacts(report.run_id, "figures")) == 4
+    assert len(client.list_artifacts(report.run_id, "figures")) == 5
 
 
 def test_no_experiment_says_which_command(tmp_path):

@@ -19,9 +19,11 @@ policy:                       # PIRLNav IL policy, shrunk for 64x64 frames and 2
 training:
   finetune: {episodes: 120, iterations: 800, batch_size: 6, lr: 3.0e-3, warmup: 50, checkpoint_every: 200}
   il: {updates: 900, batch_episodes: 8}      # val success 0.775 sampled (40 episodes)
-  ppo: {updates: 12, num_workers: 2, envs_per_worker: 2, rollout_steps: 64}      # ~3k frames, a few minutes
-  rl_ft: {updates: 12, num_workers: 2, envs_per_worker: 2, rollout_steps: 64,
-          actor_frozen_updates: 4, actor_warmup_updates: 4}
+  # RL budgets (frames = updates x rollout_steps x envs_per_worker x num_workers), sized to
+  # about 10 min of 2 cores each; the paper's DD-PPO trained on billions (README)
+  ppo: {updates: 80, num_workers: 2, envs_per_worker: 2, rollout_steps: 64}      # 20,480 frames
+  rl_ft: {updates: 48, num_workers: 2, envs_per_worker: 2, rollout_steps: 64,    # 12,288 frames
+          actor_frozen_updates: 12, actor_warmup_updates: 12}                   # critic-only, warm-up, decay
 llm:
   # The tiny backbone has no language pretraining worth the name (300 LM steps on the
   # prompt corpus): frozen, it cannot learn to write the answer from soft tokens (every

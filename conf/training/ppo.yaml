@@ -32,3 +32,4 @@ reward:                     # Habitat's ObjectNav reward (navllm/training/reward
   success_reward: 2.5
   slack_reward: -0.01
   distance_coef: 1.0
+  charge_skipped_slack: true  # a failed stop pays the slack of the steps it skipped (rewards.py: why)

@@ -16,8 +16,10 @@ critic_warmup_updates: 0
 actor_lr: 1.5e-5            # actor head + GRU: frozen for actor_frozen_updates (critic-only phase),
 actor_frozen_updates: 50    # then ramps 0 -> actor_lr over actor_warmup_updates
 actor_warmup_updates: 50
+linear_lr_decay: true       # after its warm-up each rate decays linearly to 0 at `updates` (PIRLNav)
 reward:                     # sparse success reward (PIRLNav)
   kind: success
   success_reward: 2.5
   slack_reward: 0.0
   distance_coef: 0.0
+  charge_skipped_slack: true  # no effect without slack

@@ -133,7 +133,7 @@ def render_markdown(sel: Selection, results: dict[str, MethodResult], figures: d
               tables.markdown_category_table(results, profile),
               _figure_md(figures["category"])]
     parts += ["## Figures", _figure_md(figures["mix_weight"]), _figure_md(figures["direct_action"]),
-              _figure_md(figures["no_collision_check"])]
+              _figure_md(figures["no_collision_check"]), _figure_md(figures["learning_curves"])]
     parts += ["## Appendix: where every number comes from",
               "Every cell traces to the eval run below (open it with `mlflow ui "
               f"--backend-store-uri {sel.tracking_uri}`).", tables.markdown_appendix(results)]
@@ -184,7 +184,7 @@ def render_latex(sel: Selection, results: dict[str, MethodResult], figures: dict
         tables.latex_table3(results, profile),
         tables.latex_category_table(results, profile),
     ]
-    for key in ("category", "mix_weight", "direct_action", "no_collision_check"):
+    for key in ("category", "mix_weight", "direct_action", "no_collision_check", "learning_curves"):
         item = figures[key]
         if isinstance(item, figs.Figure):
             body += [r"\begin{figure}[t!]", r"\centering",
@@ -269,6 +269,8 @@ def build_report(cfg: DictConfig) -> Report:
                 lambda: figs.trajectory_figure(sel.chosen.get(OURS),
                                                sel.chosen.get("no_collision_check"),
                                                "no_collision_check", "collisions", out_dir, profile))
+        attempt("learning_curves", "Learning curves of the RL baselines",
+                lambda: figs.learning_curve_figure(sel.chosen, out_dir, profile))
 
         client = run_id = None
         if bool(settings.get("log_to_mlflow", True)):

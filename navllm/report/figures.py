@@ -274,3 +274,48 @@ def trajectory_figure(ours: EvalRun | None, other: EvalRun | None, other_variant
     return Figure(name, f"Trajectories: Ours vs {METHODS[other_variant].label}", caption)
 
 
+
+
+# --- the RL baselines' learning curves ----------------------------------------------------
+
+RL_TRAIN_STAGES = {"rl": "train_rl", "rl_ft": "train_rl_ft"}  # baseline -> its training stage
+
+
+def learning_curve_figure(chosen: dict[str, EvalRun | None], out_dir: Path, profile: str) -> Figure:
+    """Training success and episode return (means over the last `stats_window` finished episodes,
+    logged per PPO update as train/success, train/episode_return) against env frames
+    (train/frames), one line per RL baseline, from the eval run's upstream training run."""
+    curves = {}
+    for variant, stage in RL_TRAIN_STAGES.items():
+        run = chosen.get(variant)
+        train_id = run.upstream.get(stage) if run is not None else None
+        if train_id is None:
+            continue
+        history = {key: {m.step: m.value for m in run.client.get_metric_history(train_id, f"train/{key}")}
+                   for key in ("frames", "success", "episode_return")}
+        steps = sorted(set(history["frames"]) & set(history["success"]))
+        if steps:
+            curves[variant] = (train_id, {k: np.array([h.get(s, np.nan) for s in steps]) for k, h in history.items()})
+    if not curves:
+        raise Skipped("no eval run of rl or rl_ft with a training run that logged train/frames "
+                      f"(`python -m navllm.run +variant=rl profile={profile}`)")
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    for variant, (_, c) in curves.items():
+        label = METHODS[variant].label if variant in METHODS else variant
+        axes[0].plot(c["frames"], c["success"], marker=".", label=label)
+        axes[1].plot(c["frames"], c["episode_return"], marker=".", label=label)
+    axes[0].set_ylabel("training success")
+    axes[1].set_ylabel("training episode return")
+    for ax in axes:
+        ax.set_xlabel("env frames")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    name = "figures/learning_curves.png"
+    _save(fig, out_dir / name)
+    frames = ", ".join(f"{METHODS[v].label if v in METHODS else v}: {int(c['frames'][-1]):,} frames "
+                       f"(run `{rid[:8]}`)" for v, (rid, c) in curves.items())
+    caption = ("Per PPO update, the mean success and return of the last finished training episodes "
+               f"(sampled actions, training homes). Frames trained: {frames}. The paper's DD-PPO and "
+               "RL-FT baselines trained on hundreds of millions of frames.")
+    return Figure(name, "Learning curves of the RL baselines", caption)

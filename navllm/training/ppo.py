@@ -102,6 +102,11 @@ class PPOConfig:
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
+    @property
+    def frames(self) -> int:
+        """Env frames (steps) the whole run takes: updates x rollout_steps x envs of all workers."""
+        return self.updates * self.rollout_steps * self.envs_per_worker * self.num_workers
+
 
 # --- GAE ------------------------------------------------------------------------------------
 
@@ -340,7 +345,7 @@ class RolloutCollector:
 
     def __init__(self, envs: Sequence, samplers: Sequence[EpisodeSampler], reward: RewardConfig):
         self.envs, self.samplers = list(envs), list(samplers)
-        self.reward = ObjectNavReward(reward, len(self.envs))
+        self.reward = ObjectNavReward(reward, len(self.envs), max_steps=getattr(self.envs[0], "max_steps", 500))
         self.obs: list[dict] = [None] * len(self.envs)  # type: ignore[list-item]
         self.episodes: list = [None] * len(self.envs)
         self.actions: list[list[int]] = [[] for _ in self.envs]  # per env, since its last reset
@@ -365,7 +370,7 @@ class RolloutCollector:
 
     def _step_env(self, i: int, action: int) -> tuple[float, bool]:
         obs, _, terminated, truncated, info = self.envs[i].step(action)
-        reward = np.float32(self.reward(i, info))
+        reward = np.float32(self.reward(i, info, stopped=bool(terminated)))
         self.returns[i] += reward
         self.lengths[i] += 1
         self.obs[i] = obs
@@ -581,7 +586,9 @@ class PPOTrainer:
             stats["value_mean"] = float(storage.values[:-1].mean())
             for name, lr in lrs.items():
                 stats[f"lr_{name}"] = float(lr)
-            stats["fps"] = frames * (self.dist.world_size if self.dist else 1) / max(time.time() - t0, 1e-6)
+            world_size = self.dist.world_size if self.dist else 1
+            stats["fps"] = frames * world_size / max(time.time() - t0, 1e-6)
+            stats["frames"] = float((update + 1) * storage.T * storage.N * world_size)  # the curve's x
             if self.rank == 0 and self.log_metric is not None and (
                     update % cfg.log_every == 0 or update + 1 == cfg.updates):
                 for k, v in stats.items():

@@ -10,6 +10,8 @@ From the train_il checkpoint:
     actor   (actor head + GRU): frozen (no step, no Adam moments) for the first
             `actor_frozen_updates` updates (the critic-only phase), then warmed up linearly
             from 0 to `actor_lr` over `actor_warmup_updates`, then constant;
+  with `linear_lr_decay` (rl_ft.yaml: true, as PIRLNav) both rates then fall linearly to 0
+  at the last update, each from where its warm-up ended;
 - PPO clip 0.2, 4 epochs, 2 minibatches, value coef 0.5, entropy 0.01, grad clip 0.2,
   64-step rollouts, GAE gamma 0.99 lambda 0.95; reward = sparse success (2.5 on success).
 
@@ -55,6 +57,7 @@ class RLFtConfig(PPOConfig):
     actor_lr: float = 1.5e-5
     actor_frozen_updates: int = 50     # critic-only phase (PIRLNav: 50 updates)
     actor_warmup_updates: int = 50     # then actor lr ramps 0 -> actor_lr over these updates
+    linear_lr_decay: bool = True       # after its warm-up, each rate decays linearly to 0 (PIRLNav)
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -81,10 +84,18 @@ def _ramp(update: int, start: int, length: int) -> float:
 
 def learning_rates(update: int, cfg: RLFtConfig) -> dict[str, float]:
     """{critic, actor} learning rates for 0-based `update`. Actor lr is 0 (frozen) for updates
-    0 .. actor_frozen_updates-1, then ramps linearly to actor_lr."""
+    0 .. actor_frozen_updates-1, then ramps linearly to actor_lr; with linear_lr_decay each
+    rate then decays linearly, reaching 0 after the last update."""
+    def decay(warm_end: int) -> float:
+        if not cfg.linear_lr_decay or update < warm_end:
+            return 1.0
+        return max(0.0, 1.0 - (update - warm_end + 1) / max(cfg.updates - warm_end, 1))
+
+    actor_warm_end = cfg.actor_frozen_updates + cfg.actor_warmup_updates
     return {
-        "critic": cfg.critic_lr * _ramp(update, 0, cfg.critic_warmup_updates),
-        "actor": cfg.actor_lr * _ramp(update, cfg.actor_frozen_updates, cfg.actor_warmup_updates),
+        "critic": cfg.critic_lr * _ramp(update, 0, cfg.critic_warmup_updates) * decay(cfg.critic_warmup_updates),
+        "actor": cfg.actor_lr * _ramp(update, cfg.actor_frozen_updates, cfg.actor_warmup_updates)
+        * decay(actor_warm_end),
     }
 
 
