@@ -1,9 +1,9 @@
 """DistanceToGoal at any angle (navllm.sim.navgrid.anyangle_to_goal, navllm.sim.grid.anyangle_graph)
 against closed forms on hand-built homes and against an independent finer reference on generated ones.
 
-Run with -s to see the errors. Measured (reach 5, 0.05 m cells): wall with a gap 0.35-0.48% over
-the closed form (the 8-connected grid: 2.1-6.3%); open room 0.17-0.91% (8-connected: 2.6-9.4%),
-of which up to 0.37% is the view-point region's rounding to cell centres.
+Run with -s to see the errors. Measured (reach 5, 0.05 m cells): wall with a gap +0.26% to +0.37%
+over the closed form (the 8-connected grid: +2.1% to +6.3%); open room +0.06% to +0.51%
+(8-connected: +2.6% to +9.4%).
 """
 import math
 
