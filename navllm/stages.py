@@ -81,9 +81,10 @@ def world_stage(ctx: RunContext, split: str) -> StageOutput:
         return {"episodes": len(episodes), "homes": len({e.scene_seed for e in episodes}),
                 "mean_geodesic_start": float(np.mean([e.geodesic_start for e in episodes]))}
 
-    # version 2: one stage per split, episodes from sim.episodes_seed
+    # version 3: one stage per split, episodes from sim.episodes_seed (2); geodesic_start and the
+    # min_geodesic filter any-angle (navllm.sim.navgrid) (3)
     return run_stage(ctx, f"world_{split}", {"sim": split_sim_config(cfg.sim, split)}, {}, compute,
-                     version=2)
+                     version=3)
 
 
 def _log_home_previews(cfg: DictConfig, split: str, workdir: Path, count: int = 2) -> None:
@@ -151,14 +152,16 @@ def il_stage(ctx: RunContext, world: StageOutput, demos: StageOutput) -> StageOu
 
 
 def train_rl_stage(ctx: RunContext, world: StageOutput) -> StageOutput:
+    from navllm.config_values import to_dataclass
     from navllm.training.ddppo import train_rl
+    from navllm.training.ppo import PPOConfig
 
     cfg = ctx.cfg
 
     def compute(workdir: Path) -> dict:
         episodes = load_episodes_of(world, "train")
         train_rl(cfg, episodes, workdir, log_metric=log_metric, progress=True)
-        return {}
+        return {"frames": to_dataclass(PPOConfig, cfg.training.ppo).frames}
 
     config = {"policy": cfg.policy, "ppo": cfg.training.ppo, "seed": cfg.seed}
     return run_stage(ctx, "train_rl", config, {"world": world}, compute)
@@ -166,14 +169,15 @@ def train_rl_stage(ctx: RunContext, world: StageOutput) -> StageOutput:
 
 
 def train_rl_ft_stage(ctx: RunContext, world: StageOutput, il: StageOutput) -> StageOutput:
-    from navllm.training.rl_ft import train_rl_ft
+    from navllm.config_values import to_dataclass
+    from navllm.training.rl_ft import RLFtConfig, train_rl_ft
 
     cfg = ctx.cfg
 
     def compute(workdir: Path) -> dict:
         episodes = load_episodes_of(world, "train")
         train_rl_ft(cfg, policy_checkpoint(il), episodes, workdir, log_metric=log_metric, progress=True)
-        return {}
+        return {"frames": to_dataclass(RLFtConfig, cfg.training.rl_ft).frames}
 
     config = {"rl_ft": cfg.training.rl_ft, "seed": cfg.seed}
     return run_stage(ctx, "train_rl_ft", config, {"world": world, "train_il": il}, compute)
