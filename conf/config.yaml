@@ -30,6 +30,11 @@ cache_dir: .navllm_cache
 # ~1.3x in training and slows small-op decoding down). Results can differ in the last digits
 # between thread counts, and stage keys do not include it: keep one value per cache.
 threads: 1
+# The device of every stage that computes (IL, PPO / DD-PPO, RL-FT, the observation encoder,
+# the LLM's fine-tuning, every evaluated agent): auto (CUDA when present, else the CPU) | cpu |
+# cuda | cuda:N (navllm/devices.py). Like `threads`, stage keys do not include it: a stage
+# computed on one device is reused on the other (results differ in the last digits; README).
+device: auto
 # Worker processes for CPU-parallel work (replaying demonstrations).
 workers: 2
 

@@ -15,6 +15,14 @@ recomputes nothing. A job that fails is reported with the tail of its log and th
 Each job's output goes to `<ablate.log_dir>/<job>.log`; the console shows one line per job.
 With `jobs` > 1 each job gets `threads // jobs` torch threads (at least 1; the default `threads`
 is 1 already), so the jobs share the cores instead of fighting over them.
+
+Where the jobs run: by default each is a local subprocess. `hydra/launcher=slurm` (conf/hydra/
+launcher/slurm.yaml, as for sweeps) or `hydra/launcher=submitit_local` submits each job through
+submitit instead: the submitted function is `run_job` itself, so a SLURM job (or a submitit
+local job) runs the very same `navllm.run` command and writes the same log. `ablate.jobs` still
+caps how many are queued at once (on a cluster: as many as you like). The jobs then share the
+stage cache on a shared filesystem and one tracking store (tracking.uri=http://... or
+postgresql+psycopg2://...), see the README.
 """
 from __future__ import annotations
 
@@ -25,13 +33,14 @@ import sys
 import time
 from concurrent.futures import Future, ThreadPoolExecutor, as_completed
 from pathlib import Path
+from typing import Callable
 
 from hydra.errors import HydraException
 from omegaconf import DictConfig
 from omegaconf.errors import OmegaConfBaseException
 from tqdm import tqdm
 
-from navllm.config import load_config
+from navllm.config import load_config, load_hydra_config
 from navllm.validate import ConfigError, bad_value, check_config, exit_on_config_error
 
 log = logging.getLogger("navllm.ablate")
@@ -108,14 +117,74 @@ def best_point(sweep: str, overrides: list[str], launch_dir: Path) -> list[str]:
     return [f"{name}={value}" for name, value in sorted(best.params.items())]
 
 
-def run_job(command: list[str], log_path: Path) -> tuple[int, float]:
-    """Run one job with its output in `log_path`; returns (exit code, minutes)."""
+def run_job(command: list[str], log_path: Path, cwd: Path | None = None) -> tuple[int, float]:
+    """Run one job with its output in `log_path`; returns (exit code, minutes). Called here by
+    the local runner, or inside a submitit job (then `cwd` is the launch directory)."""
     started = time.time()
     with open(log_path, "w") as out:
         out.write("$ " + " ".join(command[1:]) + "\n")
         out.flush()
-        code = subprocess.run(command, stdout=out, stderr=subprocess.STDOUT).returncode
+        code = subprocess.run(command, stdout=out, stderr=subprocess.STDOUT, cwd=cwd).returncode
     return code, (time.time() - started) / 60
+
+
+# --- submitit: the ablation's jobs on SLURM (hydra/launcher=slurm) or one machine (submitit_local)
+
+SUBMITIT_LAUNCHERS = {"SlurmLauncher": "slurm", "LocalLauncher": "local"}  # hydra-submitit-launcher's
+LAUNCHER_OVERRIDES = ("hydra/launcher=", "hydra.launcher.")  # the ablation's, not its jobs'
+
+
+def submitit_cluster(launcher: DictConfig | None) -> str | None:
+    """"slurm" or "local" when `hydra.launcher` is one of hydra-submitit-launcher's, else None
+    (Hydra's basic or joblib launcher: the jobs run as local subprocesses)."""
+    target = str((launcher or {}).get("_target_", ""))
+    return SUBMITIT_LAUNCHERS.get(target.rsplit(".", 1)[-1])
+
+
+def submitit_parameters(cluster: str, launcher: DictConfig) -> tuple[dict, dict]:
+    """(AutoExecutor's init keywords, its update_parameters keywords) from `hydra.launcher`, mapped
+    the way hydra-submitit-launcher maps them: the shared keys (timeout_min, cpus_per_task,
+    gpus_per_node, mem_gb, ...) as they are, the others with the executor's prefix
+    (partition -> slurm_partition)."""
+    from hydra_plugins.hydra_submitit_launcher.config import BaseQueueConf
+    from omegaconf import OmegaConf
+
+    params = OmegaConf.to_container(launcher, resolve=False)  # hydra.* interpolations resolve only in a job
+    init = {f"{cluster}_max_num_timeout": params.pop("max_num_timeout")} if "max_num_timeout" in params else {}
+    for key in ("_target_", "submitit_folder", "name"):  # the folder and the job names are the ablation's
+        params.pop(key, None)
+    shared = set(OmegaConf.structured(BaseQueueConf).keys())
+    return init, {k if k in shared else f"{cluster}_{k}": v for k, v in params.items()}
+
+
+def submitit_executor(cluster: str, launcher: DictConfig, folder: Path, name: str):
+    import submitit
+
+    init, params = submitit_parameters(cluster, launcher)
+    try:
+        executor = submitit.AutoExecutor(folder=str(folder), cluster=cluster, **init)
+    except RuntimeError as error:  # e.g. no srun: not on a SLURM cluster
+        raise ConfigError("hydra/launcher", f"hydra/launcher: submitit cannot submit {cluster} jobs here ({error}). "
+                          f"Fix: run from a SLURM login node, or use hydra/launcher=submitit_local "
+                          f"(one machine) or leave hydra/launcher out (local subprocesses)") from None
+    executor.update_parameters(name=name, **params)
+    return executor
+
+
+def submitit_runner(cluster: str, launcher: DictConfig, folder: Path, say: Callable[[str], None]) -> Callable:
+    """A drop-in for `run_job` that submits it as a submitit job and waits for its result."""
+    def run_submitted(command: list[str], log_path: Path) -> tuple[int, float]:
+        started, name = time.time(), f"navllm-{log_path.stem}"
+        job = submitit_executor(cluster, launcher, folder, name).submit(run_job, command, log_path, Path.cwd())
+        say(f"{log_path.stem}: submitted as {cluster} job {job.job_id} (submitit logs: {folder})")
+        try:
+            return job.result()
+        except Exception as error:  # the job itself died (timeout, pre-emption, node failure)
+            with open(log_path, "a") as out:
+                out.write(f"\nsubmitit job {job.job_id} failed: {error}\n(see {job.paths.stderr})\n")
+            return -1, (time.time() - started) / 60
+
+    return run_submitted
 
 
 def _tail(path: Path, lines: int = 15) -> str:
@@ -165,6 +234,9 @@ def check_jobs(cfg: DictConfig, jobs_order: list[str], overrides: list[str]) -> 
 def main(overrides: list[str]) -> int:
     logging.basicConfig(level=logging.INFO, format="[%(asctime)s][%(name)s] %(message)s")
     cfg = exit_on_config_error(lambda: load_config(overrides))
+    launcher = load_hydra_config(overrides).hydra.get("launcher")
+    cluster = submitit_cluster(launcher)
+    overrides = [o for o in overrides if not o.startswith(LAUNCHER_OVERRIDES)]  # not the jobs' launcher
     jobs_order = exit_on_config_error(lambda: expand_jobs(cfg))
     exit_on_config_error(lambda: check_jobs(cfg, jobs_order, overrides))
     n_jobs = int(cfg.ablate.jobs)
@@ -176,8 +248,13 @@ def main(overrides: list[str]) -> int:
     threads = max(1, int(cfg.threads) // n_jobs) if n_jobs > 1 and int(cfg.threads) > 1 else None
     log_dir = Path(str(cfg.ablate.log_dir)).expanduser().resolve()
     log_dir.mkdir(parents=True, exist_ok=True)
-    log.info("ablation: %d jobs, %d at a time%s; logs in %s", len(jobs_order), n_jobs,
-             f" ({threads} torch thread(s) each)" if threads else "", log_dir)
+    log.info("ablation: %d jobs, %d at a time%s%s; logs in %s", len(jobs_order), n_jobs,
+             f" ({threads} torch thread(s) each)" if threads else "",
+             f", each a submitit {cluster} job" if cluster else "", log_dir)
+    runner = run_job
+    if cluster is not None:
+        exit_on_config_error(lambda: submitit_executor(cluster, launcher, log_dir / ".submitit", "check"))
+        runner = submitit_runner(cluster, launcher, log_dir / ".submitit", tqdm.write)
 
     failed, started = [], time.time()
     sweep_done: dict[str, Future] = {}  # sweep name -> its job's future, which best: jobs wait on
@@ -195,7 +272,7 @@ def main(overrides: list[str]) -> int:
                 log_path.write_text(f"sweep {sweep} (exit {code}) gave no best point: {error}\n")
                 return 1, 0.0
             log.info("%s: the sweep's best point is %s", job, " ".join(best))
-        return run_job(job_command(cfg, job, overrides, threads, best), log_path)
+        return runner(job_command(cfg, job, overrides, threads, best), log_path)
 
     with ThreadPoolExecutor(max_workers=n_jobs) as pool, tqdm(total=len(jobs_order), desc="ablation",
                                                                 unit="job") as bar:

@@ -58,6 +58,13 @@ def load_config(overrides: Sequence[str] = ()) -> DictConfig:
         return compose(config_name="config", overrides=list(overrides))
 
 
+def load_hydra_config(overrides: Sequence[str] = ()) -> DictConfig:
+    """`load_config` with the `hydra` node (e.g. hydra.launcher, for navllm.ablate)."""
+    register_schemas()
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        return compose(config_name="config", overrides=list(overrides), return_hydra_config=True)
+
+
 # --- schemas ---------------------------------------------------------------------------------
 
 

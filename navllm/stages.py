@@ -28,6 +28,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from navllm.config_values import to_plain
+from navllm.devices import resolve_device
 from navllm.tracking.stage_cache import RunContext, StageOutput, run_stage
 
 log = logging.getLogger(__name__)
@@ -140,7 +141,7 @@ def il_stage(ctx: RunContext, world: StageOutput, demos: StageOutput) -> StageOu
     def compute(workdir: Path) -> dict:
         demo_list = load_demos(demos.path(DEMOS_FILE))
         arrays = replay(demo_list, cfg.sim, num_workers=int(cfg.workers), progress=True)
-        train_il(arrays, cfg, workdir, log_metric=log_metric, progress=True)
+        train_il(arrays, cfg, workdir, log_metric=log_metric, progress=True, device=resolve_device(cfg.device))
         return {}
 
     config = {"policy": cfg.policy, "il": cfg.training.il, "seed": cfg.seed}
@@ -157,7 +158,7 @@ def train_rl_stage(ctx: RunContext, world: StageOutput) -> StageOutput:
 
     def compute(workdir: Path) -> dict:
         episodes = load_episodes_of(world, "train")
-        train_rl(cfg, episodes, workdir, log_metric=log_metric, progress=True)
+        train_rl(cfg, episodes, workdir, log_metric=log_metric, progress=True, device=cfg.device)
         return {}
 
     config = {"policy": cfg.policy, "ppo": cfg.training.ppo, "seed": cfg.seed}
@@ -172,7 +173,8 @@ def train_rl_ft_stage(ctx: RunContext, world: StageOutput, il: StageOutput) -> S
 
     def compute(workdir: Path) -> dict:
         episodes = load_episodes_of(world, "train")
-        train_rl_ft(cfg, policy_checkpoint(il), episodes, workdir, log_metric=log_metric, progress=True)
+        train_rl_ft(cfg, policy_checkpoint(il), episodes, workdir, log_metric=log_metric, progress=True,
+                    device=cfg.device)
         return {}
 
     config = {"rl_ft": cfg.training.rl_ft, "seed": cfg.seed}
@@ -202,7 +204,7 @@ def train_semexp_stage(ctx: RunContext, world: StageOutput) -> StageOutput:
 
 LLM_DIR = "llm"
 EXAMPLES_FILE = "examples.safetensors"
-BUILD_ONLY_LLM_KEYS = ("trainable", "lora", "dtype")  # how the LLM is used, not how it is built
+BUILD_ONLY_LLM_KEYS = ("trainable", "lora", "dtype", "autocast")  # how the LLM is used, not how it is built
 
 
 def llm_stage(ctx: RunContext) -> StageOutput | None:
@@ -252,7 +254,7 @@ def obs_encoder_stage(ctx: RunContext, world: StageOutput, demos: StageOutput) -
         arrays = replay(subset, cfg.sim, num_workers=int(cfg.workers), progress=True)
         cat = lambda key: np.concatenate([a[key] for a in arrays])  # noqa: E731
         pretrain_obs_encoder(cat("rgb"), cat("semantic"), cat("depth"), cfg.obs_encoder, workdir,
-                             log_metric=log_metric)
+                             log_metric=log_metric, device=resolve_device(cfg.device))
         return {"frames": sum(len(a["actions"]) for a in arrays)}
 
     config = {"obs_encoder": cfg.obs_encoder, "sim_image_size": cfg.sim.image_size}
@@ -278,8 +280,9 @@ def examples_stage(ctx: RunContext, world: StageOutput, demos: StageOutput, il: 
     def compute(workdir: Path) -> dict:
         subset = demo_subset(demos, cfg.training.finetune.episodes)
         arrays = replay(subset, cfg.sim, num_workers=int(cfg.workers), progress=True)
-        examples = collect_examples(arrays, load_policy(policy_checkpoint(il)),
-                                    load_obs_encoder_of(cfg, obs_enc))
+        device = resolve_device(cfg.device)
+        examples = collect_examples(arrays, load_policy(policy_checkpoint(il)).to(device),
+                                    load_obs_encoder_of(cfg, obs_enc).to(device))
         save_examples(workdir / EXAMPLES_FILE, examples)
         return {"examples": len(examples["actions"]), "episodes": len(arrays)}
 
@@ -300,8 +303,10 @@ def build_navllm_of(cfg: DictConfig, llm: StageOutput | None, obs_enc: StageOutp
     model_llm, tokenizer = load_llm(llm_config(cfg, llm), str(RunContext.from_config(cfg).cache_dir),
                                     log=log.info)
     history_dim = load_policy(policy_checkpoint(il)).hidden_size if il is not None else None
-    return NavLLM(cfg.model, model_llm, tokenizer, load_obs_encoder_of(cfg, obs_enc),
-                  history_dim=history_dim, prompt_cfg=cfg.get("prompt"))
+    model = NavLLM(cfg.model, model_llm, tokenizer, load_obs_encoder_of(cfg, obs_enc),
+                   history_dim=history_dim, prompt_cfg=cfg.get("prompt"))
+    model.llm_autocast = bool(cfg.llm.get("autocast", True))  # bf16 autocast on CUDA (navllm.devices)
+    return model.to(resolve_device(cfg.device))
 
 
 def finetune_stage(ctx: RunContext, examples: StageOutput, llm: StageOutput | None,
@@ -452,7 +457,8 @@ def policy_agent(cfg: DictConfig, stage: StageOutput, kind: str) -> tuple[Callab
     def make():
         from navllm.models.il_policy import ILAgent, load_policy
 
-        return ILAgent(load_policy(checkpoint), deterministic=mode == "argmax", seed=seed)
+        return ILAgent(load_policy(checkpoint), deterministic=mode == "argmax", seed=seed,
+                       device=resolve_device(cfg.device))
 
     return make, agent_config
 
@@ -467,7 +473,7 @@ def navllm_agent_factory(cfg: DictConfig, llm, obs_enc, il, finetuned: StageOutp
         model = build_navllm_of(cfg, llm, obs_enc, il)
         if finetuned is not None:
             load_trainable(model, finetuned.path(FINAL))
-        collector = load_policy(policy_checkpoint(il)) if model.history == "collector" else None
+        collector = load_policy(policy_checkpoint(il)).to(model.device) if model.history == "collector" else None
         # sampled mode draws from the decoded distribution with each episode's own generator
         return NavLLMAgent(model, collector, sample=eval_mode(cfg, "navllm") == "sampled", seed=int(cfg.seed))
 

@@ -17,7 +17,7 @@ BAD_INPUTS = [
     (["+variant=full", "models/llm=hf"], "llm.path=None"),
     (["+variant=full", "models/obs_encoder=blip2", "obs_encoder.path=/nonexistent"],
      "obs_encoder.path='/nonexistent'"),
-    (["+variant=il", "training.il.device=cuda:7"], "training.il.device='cuda:7'"),
+    (["+variant=il", "device=cuda:7"], "device='cuda:7'"),
     (["+variant=il", "training.il.updates=0"], "training.il.updates=0"),
     (["+variant=il", "llm=hf"], "models/llm=hf"),
     (["profile=tiny"], "+variant=NAME"),

@@ -55,7 +55,7 @@ def config(updates=150, augment=False, **il):
             "augment": {"enabled": augment},
         },
         "training": {"il": {"updates": updates, "batch_episodes": 4, "rollout_length": 16,
-                            "lr": 1e-2, "checkpoint_every": 50, "seed": 0, "device": "cpu", **il}},
+                            "lr": 1e-2, "checkpoint_every": 50, "seed": 0, **il}},
     }
 
 

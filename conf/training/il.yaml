@@ -18,4 +18,3 @@ inflection_coef: null       # null: 1 / inflection rate of the demos (~3.5 on HM
 checkpoint_every: 100       # updates between resumable checkpoints in the stage workdir
 keep_checkpoints: 2
 seed: ${seed}
-device: auto                # auto | cpu | cuda

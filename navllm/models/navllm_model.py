@@ -41,6 +41,7 @@ API:
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -53,6 +54,7 @@ from navllm.models.decoding import (AnswerTemplate, PrefixCache, answer_length, 
 from navllm.models.prompt import HISTORY_BLOCKS, Prompter, splice
 from navllm.sim.actions import NUM_ACTIONS
 from navllm.checkpoints import load_weights, save_weights
+from navllm.devices import autocast
 
 OUTPUTS = ("distribution", "action")
 DECODES = ("constrained", "generate")
@@ -105,7 +107,17 @@ class NavLLMOutput:
     parse_failures: int = 0
 
 
+def _llm_autocast(method):
+    """Run `method` under bf16 autocast on CUDA when `llm_autocast` (the `llm.autocast` key)."""
+    @functools.wraps(method)
+    def wrapped(self, *args, **kwargs):
+        with autocast(self.device, self.llm_autocast):
+            return method(self, *args, **kwargs)
+    return wrapped
+
+
 class NavLLM(nn.Module):
+    llm_autocast = True  # bf16 autocast on CUDA (set from llm.autocast); nothing changes on the CPU
     def __init__(self, cfg, llm, tokenizer, obs_encoder=None, obs_dim: int | None = None,
                  history_dim: int | None = None, prompt_cfg=None):
         super().__init__()
@@ -222,12 +234,14 @@ class NavLLM(nn.Module):
         return [self.template.encode_action(int(a)) for a in actions]
 
     # ------------------------------------------------------------------ training / acting
+    @_llm_autocast
     def forward(self, batch) -> torch.Tensor:
         sp = self.splice(batch, self.answer_ids(batch), "right", training=True)
         return self.llm(inputs_embeds=sp.inputs_embeds, attention_mask=sp.attention_mask,
                         position_ids=sp.position_ids, labels=sp.labels).loss
 
     @torch.no_grad()
+    @_llm_autocast
     def act(self, batch, decode: str | None = None) -> NavLLMOutput:
         decode = decode or self.decode
         if decode not in DECODES:

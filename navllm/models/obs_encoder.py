@@ -229,7 +229,7 @@ def _restore_training_state(path: Path, enc, heads, opt) -> int:
     return saved.step
 
 
-def pretrain_obs_encoder(frames, semantic, depth, cfg, workdir, log_metric=None) -> Path:
+def pretrain_obs_encoder(frames, semantic, depth, cfg, workdir, log_metric=None, device="cpu") -> Path:
     """Pretrain the sim_pretrained encoder on frames (N, H, W, 3) uint8 with their semantic
     (N, H, W, 1) int8 and depth (N, H, W, 1) in [0, 1]; returns the encoder directory
     (workdir/OBS_ENCODER_DIR). Resumes from the latest checkpoint in workdir; deterministic by
@@ -250,7 +250,8 @@ def pretrain_obs_encoder(frames, semantic, depth, cfg, workdir, log_metric=None)
     frames = np.asarray(frames)
     if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
         raise ValueError(f"frames must be uint8 (N, H, W, 3), got {frames.dtype} {frames.shape}")
-    presence, cells, cell_depth = pretrain_targets(semantic, depth, grid)
+    device = torch.device(device)
+    presence, cells, cell_depth = (t.to(device) for t in pretrain_targets(semantic, depth, grid))
     n = len(frames)
     n_val = int(round(n * float(_get(pre, "val_fraction", 0.1)))) if n >= 10 else 0
     perm = np.random.default_rng(seed).permutation(n)
@@ -258,6 +259,7 @@ def pretrain_obs_encoder(frames, semantic, depth, cfg, workdir, log_metric=None)
 
     enc = build_sim_encoder(cfg, seed)
     heads = PretrainHeads(enc.num_queries, enc.dim, grid)
+    enc.to(device), heads.to(device)  # minibatches are drawn on the CPU (seeded), frames moved by enc
     params = list(enc.parameters()) + list(heads.parameters())
     lr = float(_get(pre, "lr", 3e-4))
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=float(_get(pre, "weight_decay", 0.01)))
@@ -266,7 +268,7 @@ def pretrain_obs_encoder(frames, semantic, depth, cfg, workdir, log_metric=None)
 
     def losses(idx):
         pl, cl, dl = heads(enc(frames[idx]))
-        i = torch.as_tensor(idx)
+        i = torch.as_tensor(idx, device=device)
         l_p = F.binary_cross_entropy_with_logits(pl, presence[i])
         l_c = F.binary_cross_entropy_with_logits(cl, cells[i])
         l_d = F.l1_loss(dl, cell_depth[i])
@@ -298,7 +300,7 @@ def pretrain_obs_encoder(frames, semantic, depth, cfg, workdir, log_metric=None)
                     log_metric(f"obs_encoder/val_{k}", v, step)
         if (step + 1) % every == 0 and step + 1 < steps:
             _save_training_state(workdir, step + 1, enc, heads, opt)
-    enc.eval()
+    enc.eval().cpu()
     tmp = workdir / (OBS_ENCODER_DIR + ".partial")
     save_obs_encoder(enc, tmp)
     os.replace(tmp, final)

@@ -23,7 +23,7 @@ import mlflow
 from omegaconf import DictConfig
 
 from navllm.config_values import to_plain
-from navllm.locks import file_lock
+from navllm.locks import announced_lock
 from navllm.tracking import mlflow_store
 
 log = logging.getLogger(__name__)
@@ -146,7 +146,9 @@ def run_stage(
     final_dir = ctx.cache_dir / name / key
     partial_dir = ctx.cache_dir / name / f"{key}.partial"
 
-    with file_lock(ctx.cache_dir / name / f"{key}.lock"):
+    # a job that needs a stage another job is computing waits here, and says so in its log
+    waiting = lambda message: log.info("stage %-12s %s", name, message)  # noqa: E731
+    with announced_lock(ctx.cache_dir / name / f"{key}.lock", f"variant {ctx.variant}", waiting):
         finished = _load_finished(final_dir, name, key)
         if finished is not None:
             log.info("stage %-12s reused  (key %s, run %s)", name, key, finished.run_id)

@@ -37,6 +37,7 @@ import torch.multiprocessing as mp
 import torch.nn as nn
 
 from navllm.config_values import to_dataclass
+from navllm.devices import resolve_device
 from navllm.training.ppo import EpisodeSampler, PPOConfig, PPOTrainer, RolloutCollector, linear_decay_lr
 
 log = logging.getLogger(__name__)
@@ -225,6 +226,7 @@ class PPOJob:
     build_args: dict
     threads_per_worker: int = 1
     progress: bool = False
+    device: str = "cpu"        # the run's `device` (navllm.devices); cuda: each rank its own GPU
     config_cls: type = PPOConfig  # PPOConfig or a subclass (RLFtConfig) that types `ppo`
 
 
@@ -242,6 +244,7 @@ def ppo_worker(rank: int, world_size: int, job: PPOJob, dist_ctx: DistContext | 
     torch.set_num_threads(max(1, int(job.threads_per_worker)))
     torch.manual_seed(cfg.seed + rank)
     policy, optimizer, schedule = job.build(job, rank)
+    policy.to(rank_device(job.device, rank))  # in place: the optimizer keeps its parameters
     envs = make_envs(job.sim_cfg, cfg.envs_per_worker)
     num_shards = world_size * cfg.envs_per_worker
     samplers = [EpisodeSampler(job.episodes, rank * cfg.envs_per_worker + i, num_shards, cfg.seed)
@@ -255,6 +258,16 @@ def ppo_worker(rank: int, world_size: int, job: PPOJob, dist_ctx: DistContext | 
     finally:
         collector.close()
         torch.set_num_threads(previous_threads)
+
+
+def rank_device(name: str, rank: int) -> torch.device:
+    """This worker's device: `cuda` (no index) gives rank r the GPU LOCAL_RANK (torchrun) or
+    r mod the GPU count (workers spawned here); `cpu` and `cuda:N` as named."""
+    device = resolve_device(name)
+    if device.type == "cuda" and device.index is None:
+        local = int(os.environ.get("LOCAL_RANK", rank))
+        device = torch.device("cuda", local % torch.cuda.device_count())
+    return device
 
 
 def build_rl(job: PPOJob, rank: int):
@@ -274,7 +287,7 @@ def build_rl(job: PPOJob, rank: int):
 
 
 def train_rl(cfg, episodes: list, workdir: Path, log_metric: Callable | None = None,
-             progress: bool = False) -> Path:
+             progress: bool = False, device: str = "cpu") -> Path:
     """DD-PPO from scratch on the training episodes; returns the final policy checkpoint
     (`workdir/rl_policy.safetensors`, ILPolicy format). Resumes from `workdir`."""
     from omegaconf import OmegaConf
@@ -284,6 +297,7 @@ def train_rl(cfg, episodes: list, workdir: Path, log_metric: Callable | None = N
     job = PPOJob(ppo=ppo.to_dict(), sim_cfg=OmegaConf.to_container(cfg.sim, resolve=True),
                  episodes=list(episodes), workdir=str(workdir), final_checkpoint=RL_CHECKPOINT,
                  build=build_rl, build_args={"policy": policy_cfg},
-                 threads_per_worker=max(1, int(cfg.threads) // ppo.num_workers), progress=progress)
+                 threads_per_worker=max(1, int(cfg.threads) // ppo.num_workers), progress=progress,
+                 device=str(device))
     launch(ppo_worker, ppo.num_workers, job, log_metric)
     return Path(workdir) / RL_CHECKPOINT

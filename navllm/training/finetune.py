@@ -81,9 +81,9 @@ def collect_examples(episodes: Sequence[Mapping[str, np.ndarray]], il_policy, ob
         start = torch.zeros(T, 1, dtype=torch.bool)
         start[0] = True
         out = il_policy(obs, prev, None, start)
-        parts["history_features"].append(out.features[:, 0].float())
-        parts["p_sota"].append(torch.softmax(out.logits[:, 0].float(), dim=-1))
-        parts["obs_features"].append(obs_encoder.encode(np.asarray(ep["rgb"])).half())
+        parts["history_features"].append(out.features[:, 0].float().cpu())  # examples live on the CPU
+        parts["p_sota"].append(torch.softmax(out.logits[:, 0].float(), dim=-1).cpu())
+        parts["obs_features"].append(obs_encoder.encode(np.asarray(ep["rgb"])).half().cpu())
         parts["goal"].append(torch.as_tensor(np.asarray(ep["objectgoal"]).reshape(T)).long())
         parts["actions"].append(torch.as_tensor(np.asarray(ep["actions"])).long())
         parts["collision_mask"].append(torch.as_tensor(np.asarray(ep["collision_mask"])).bool())

@@ -35,6 +35,7 @@ import torch.nn.functional as F
 from tqdm.auto import tqdm
 
 from navllm import checkpoints
+from navllm.devices import resolve_device
 from navllm.config_values import to_dataclass, to_plain
 from navllm.models.il_policy import ILPolicy, PolicyConfig, save_policy
 
@@ -55,10 +56,9 @@ class ILTrainConfig:
     checkpoint_every: int = 100          # updates between resumable checkpoints
     keep_checkpoints: int = 2            # older checkpoints are deleted
     seed: int = 0
-    device: str = "auto"                 # auto | cpu | cuda | cuda:N
 
     # Keys that may change between an interrupted run and its resumption.
-    RESUMABLE_CHANGES = ("checkpoint_every", "keep_checkpoints", "device")
+    RESUMABLE_CHANGES = ("checkpoint_every", "keep_checkpoints")
 
     def __post_init__(self) -> None:
         for key in ("updates", "batch_episodes", "rollout_length", "checkpoint_every", "keep_checkpoints"):
@@ -292,16 +292,9 @@ def _check_resumable(path: Path, expected: Mapping[str, str], tcfg: ILTrainConfi
 # --- training ---------------------------------------------------------------------------
 
 
-def _device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise RuntimeError(f"training.il.device={name!r} but CUDA is not available; use 'auto' or 'cpu'")
-    return torch.device(name)
-
-
 def train_il(episodes: Sequence[Mapping[str, np.ndarray]], cfg: Mapping[str, Any], workdir: str | Path,
-             log_metric: Callable[[str, float, int], None] | None = None, progress: bool = True) -> Path:
+             log_metric: Callable[[str, float, int], None] | None = None, progress: bool = True,
+             device: torch.device | str = "auto") -> Path:
     """Behaviour-clone an ILPolicy on replayed demos; returns the final safetensors checkpoint
     (`workdir/il_policy.safetensors`, loadable by `navllm.models.il_policy.load_policy`).
 
@@ -314,7 +307,7 @@ def train_il(episodes: Sequence[Mapping[str, np.ndarray]], cfg: Mapping[str, Any
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     log = log_metric or (lambda name, value, step: None)
-    device = _device(tcfg.device)
+    device = resolve_device(device)  # the run's `device` key (navllm.devices)
 
     data = _prepare_episodes(episodes, pcfg)
     coef = float(tcfg.inflection_coef) if tcfg.inflection_coef is not None else inflection_coef(

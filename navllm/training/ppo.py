@@ -239,9 +239,16 @@ def clipped_surrogate(policy: nn.Module, storage: RolloutStorage, cfg: PPOConfig
     with torch.no_grad():
         obs = {k: v[:-1] for k, v in storage.obs.items()}
         out = policy(obs, storage.prev_actions[:-1], storage.hidden[0], storage.episode_start[:-1])
-        logp = Categorical(logits=out.logits.float()).log_prob(storage.actions)
+        logp = Categorical(logits=out.logits.float().cpu()).log_prob(storage.actions)
         ratio = torch.exp(logp - storage.logprobs)
         return float(torch.min(ratio * adv, ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * adv).mean())
+
+
+def _to_device(tree: Any, device: torch.device) -> Any:
+    """A minibatch (nested dicts of tensors) on `device`; no copy when already there."""
+    if isinstance(tree, Mapping):
+        return {k: _to_device(v, device) for k, v in tree.items()}
+    return tree.to(device)
 
 
 def _normalized(adv: torch.Tensor, cfg: PPOConfig) -> torch.Tensor:
@@ -264,9 +271,11 @@ def ppo_update(policy: nn.Module, optimizer: torch.optim.Optimizer, storage: Rol
     frozen = [p for g in optimizer.param_groups if g.get("name") in frozen_groups for p in g["params"]]
     totals: dict[str, float] = {}
     n = 0
+    device = next(policy.parameters()).device
     try:
         for _ in range(cfg.epochs):
             for mb in storage.minibatches(cfg.num_minibatches, generator):
+                mb = _to_device(mb, device)  # the storage stays on the CPU, the update on the policy's device
                 loss, stats = ppo_loss(policy, mb, cfg, mb["advantages"])
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
@@ -432,20 +441,22 @@ def collect_rollout(policy: nn.Module, collector: RolloutCollector, storage: Rol
             for t in range(storage.T):
                 obs, prev, hidden, start = storage.inputs(t)
                 out = policy(obs, prev, hidden, start)
-                dist = Categorical(logits=out.logits.float())
+                # sampled on the CPU from the CPU generator whatever the policy's device: the
+                # rollout (and the storage) stay on the CPU, the actions seeded the same way
+                dist = Categorical(logits=out.logits.float().cpu())
                 action = torch.multinomial(dist.probs, 1, generator=generator).view(-1)
                 storage.actions[t] = action
                 storage.logprobs[t] = dist.log_prob(action)
-                storage.values[t] = out.value.float()
+                storage.values[t] = out.value.float().cpu()
                 rewards, dones = collector.step(action.numpy())
                 storage.rewards[t] = torch.as_tensor(rewards)
                 storage.dones[t] = torch.as_tensor(dones)
                 done_t = torch.as_tensor(dones)
-                storage.set_inputs(t + 1, collector.observations(), action + 1, done_t, out.hidden)
+                storage.set_inputs(t + 1, collector.observations(), action + 1, done_t, out.hidden.cpu())
             obs, prev, hidden, start = storage.inputs(storage.T)
             if isinstance(norm, nn.Module):
                 norm.eval()
-            storage.values[storage.T] = policy(obs, prev, hidden, start).value.float()
+            storage.values[storage.T] = policy(obs, prev, hidden, start).value.float().cpu()
     finally:
         policy.eval()
 

@@ -120,7 +120,7 @@ def build_rl_ft(job: PPOJob, rank: int):
 
 
 def train_rl_ft(cfg, il_checkpoint: Path, episodes: list, workdir: Path,
-                log_metric: Callable | None = None, progress: bool = False) -> Path:
+                log_metric: Callable | None = None, progress: bool = False, device: str = "cpu") -> Path:
     """Fine-tune the IL checkpoint; returns `workdir/rl_ft_policy.safetensors` (ILPolicy format)."""
     from omegaconf import OmegaConf
 
@@ -129,6 +129,6 @@ def train_rl_ft(cfg, il_checkpoint: Path, episodes: list, workdir: Path,
                  episodes=list(episodes), workdir=str(workdir), final_checkpoint=RL_FT_CHECKPOINT,
                  build=build_rl_ft, build_args={"il_checkpoint": str(il_checkpoint)},
                  threads_per_worker=max(1, int(cfg.threads) // ft.num_workers), progress=progress,
-                 config_cls=RLFtConfig)
+                 config_cls=RLFtConfig, device=str(device))
     launch(ppo_worker, ft.num_workers, job, log_metric)
     return Path(workdir) / RL_FT_CHECKPOINT

@@ -6,6 +6,7 @@ name: hf
 path: null                 # required: llm.path=DIR (a missing path is an error naming llm.path)
 trainable: projections     # projections (the paper: LLM frozen) | lora | all
 dtype: bfloat16            # float32 on CPU
+autocast: true             # bf16 autocast of the LLM on CUDA (navllm.devices.autocast); no effect on the CPU
 lora:
   r: 16
   alpha: 32.0

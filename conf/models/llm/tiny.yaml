@@ -6,6 +6,7 @@ name: tiny
 path: null                 # null: built once into <cache_dir>/llm_tiny/<hash of the keys below>
 trainable: projections     # projections (the paper: LLM frozen) | lora | all
 dtype: float32
+autocast: true             # bf16 autocast of the LLM on CUDA (navllm.devices.autocast); no effect on the CPU
 seed: 0
 vocab_size: 512            # BPE trained on the prompt/answer corpus; digits are single tokens
 hidden_size: 128
