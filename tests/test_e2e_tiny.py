@@ -1,5 +1,6 @@
 """The CLI and every NavLLM variant end to end on the tiny profile, on real stages."""
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -97,3 +98,35 @@ def test_changing_the_test_split_recomputes_its_world_and_the_eval_only(tiny_sto
     assert world.data.tags["navllm.stage"] == "world_test" and world.data.metrics["homes"] == 3
     assert tags["navllm.eval.world"] == world.data.tags["navllm.cache_key"]
     assert (tags["navllm.eval.episodes"], tags["navllm.eval.mode"]) == ("4", "argmax")
+
+
+UPSTREAM_COMPUTED = re.compile(r"stage (world_\w+|demos|train_il|llm|obs_encoder|examples|finetune) +computing")
+
+
+def test_ablation_through_submitit_local_reuses_the_tiny_store_and_builds_the_report(tiny_store, tmp_path,
+                                                                                      monkeypatch, capsys):
+    """`navllm.ablate hydra/launcher=submitit_local` end to end on the store the tests above filled:
+    every job is submitted through submitit (a job folder and result each), reuses every stage it
+    can, logs its runs, and the report is built."""
+    from navllm import ablate
+
+    monkeypatch.chdir(tmp_path)  # the report and the jobs' Hydra output dirs land here
+    jobs = ["il", "full", "no_ft"]
+    overrides = [*store_overrides(tiny_store), *SHORT_EVAL, "hydra/launcher=submitit_local",
+                 f"ablate.log_dir={tmp_path}/logs", "ablate.jobs=2", f"ablate.jobs_order=[{','.join(jobs)}]"]
+    il_evals = len(eval_runs(tiny_store, "il")[1])
+    assert ablate.main(overrides) == 0
+    out = capsys.readouterr().out
+    for job in jobs:
+        assert f"{job}: submitted as local job" in out and f"{job}: done" in out, out
+        log = (tmp_path / "logs" / f"{job}.log").read_text()
+        assert "hydra/launcher" not in log.splitlines()[0]  # the job itself runs plainly
+        assert not UPSTREAM_COMPUTED.search(log), (job, UPSTREAM_COMPUTED.findall(log))
+        if job != "il":  # il's eval at SHORT_EVAL is new; the NavLLM variants ran it above
+            assert f"stage {'eval':<12} reused" in log, job
+    assert len(list((tmp_path / "logs" / ".submitit").glob("*_result.pkl"))) == len(jobs)
+    assert len(eval_runs(tiny_store, "il")[1]) == il_evals + 1  # il at SHORT_EVAL, logged once
+    report = (tmp_path / "reports" / "tiny" / "report.md").read_text()
+    assert "not run" in report  # rl, semexp, ...: with the command that fills them
+    for name in ("IL", "Ours"):
+        assert name in report

@@ -1,4 +1,11 @@
-"""DD-PPO: two real gloo worker processes end a PPO update with identical weights."""
+"""DD-PPO: two real gloo worker processes end a PPO update with identical weights, spawned by
+`launch` itself or started by `torchrun` (env://, the many-machines launch) on 127.0.0.1."""
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
 import torch
 
 from navllm.models.il_policy import ILPolicy
@@ -59,3 +66,32 @@ def test_two_gloo_workers_end_update_with_identical_weights():
     assert torch.equal(w0, w1)
     w0, w1 = launch(_unsynced, 2, None, timeout_s=120)
     assert not torch.equal(w0, w1)
+
+
+def test_torchrun_env_launch_two_processes_end_update_with_identical_weights(tmp_path):
+    """`torchrun --nnodes=1 --nproc_per_node=2 --master_addr=127.0.0.1` (what a two-machine run
+    does with --nnodes=2 --node_rank=K --master_addr=<rank 0's host>): each process is one rank,
+    `launch` joins it through env:// (RANK, WORLD_SIZE, MASTER_ADDR, MASTER_PORT from torchrun)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    tests_dir = Path(__file__).resolve().parent
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tests_dir), str(tests_dir.parent),
+                                                        os.environ.get("PYTHONPATH", "")]),
+           "GLOO_SOCKET_IFNAME": "lo", "OMP_NUM_THREADS": "1"}
+    command = [sys.executable, "-m", "torch.distributed.run", "--nnodes=1", "--nproc_per_node=2",
+               "--master_addr=127.0.0.1", f"--master_port={port}", __file__, str(tmp_path)]
+    done = subprocess.run(command, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
+    ranks = [torch.load(tmp_path / f"rank{r}.pt") for r in range(2)]
+    assert [r["world_size"] for r in ranks] == [2, 2]
+    assert ranks[0]["moved"] > 0
+    mine = [r["weights"][r["rank"]] for r in ranks]  # each rank's own weights after the update
+    assert torch.equal(mine[0], mine[1])
+
+
+if __name__ == "__main__":  # one torchrun rank (the test above): run the synced update, save it
+    out_dir = Path(sys.argv[1])
+    result = launch(_worker, 2, None, timeout_s=120)  # RANK / WORLD_SIZE set: this rank only
+    rank = int(os.environ["RANK"])
+    torch.save({**result, "rank": rank, "world_size": int(os.environ["WORLD_SIZE"])}, out_dir / f"rank{rank}.pt")

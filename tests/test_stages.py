@@ -111,3 +111,40 @@ def test_stage_keys_hash_resolved_values(ctx):
     assert stage_key("eval", 1, {"eval": cfg.eval}, {}) == stage_key("eval", 1, plain, {})
     cfg.sim.episodes = 9  # the interpolation now points elsewhere: another key
     assert stage_key("eval", 1, {"eval": cfg.eval}, {}) != stage_key("eval", 1, plain, {})
+
+
+def test_a_stage_another_process_holds_is_waited_for_and_the_wait_is_logged(ctx, caplog, tmp_path):
+    """Another process (another job, maybe on another machine) holds the stage's lock: the stage
+    logs what it waits on and for whom, then goes on once the lock is free."""
+    import subprocess
+    import sys
+    import threading
+    import time
+
+    from navllm.tracking.stage_cache import stage_key
+
+    lock = ctx.cache_dir / "world" / f"{stage_key('world', 1, {'a': 1}, {})}.lock"
+    go, held = tmp_path / "go", tmp_path / "held"
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import sys, time, pathlib\n"
+        "from navllm.locks import announced_lock\n"
+        f"with announced_lock({str(lock)!r}, 'variant other', print):\n"
+        f"    pathlib.Path({str(held)!r}).touch()\n"
+        f"    while not pathlib.Path({str(go)!r}).exists(): time.sleep(0.05)\n")])
+    try:
+        deadline = time.time() + 60
+        while not held.exists():
+            assert holder.poll() is None and time.time() < deadline, "the holder did not take the lock"
+            time.sleep(0.05)
+        threading.Timer(1.0, go.touch).start()  # the holder lets go a second after we start waiting
+        with caplog.at_level("INFO", logger="navllm.tracking.stage_cache"):
+            out = run_stage(ctx, "world", {"a": 1}, {}, lambda d: None)
+        assert holder.wait(timeout=30) == 0
+    finally:
+        go.touch()
+        holder.wait(timeout=30)
+    assert not out.reused  # the holder computed nothing: this process did
+    waiting = [r.getMessage() for r in caplog.records if "waiting for" in r.getMessage()]
+    assert len(waiting) == 1 and f"pid {holder.pid} (variant other)" in waiting[0], caplog.text
+    assert any("after waiting" in r.getMessage() for r in caplog.records)
+    assert not lock.with_name(lock.name + ".holder").exists()  # cleared when released

@@ -15,7 +15,6 @@ import subprocess
 import sys
 import tempfile
 import time
-import urllib.request
 from pathlib import Path
 
 import optuna
@@ -24,6 +23,7 @@ import yaml
 from omegaconf import OmegaConf
 from optuna.trial import TrialState
 
+from conftest import running_mlflow_server
 from navllm.sweep import Reporter, reporter
 from navllm.sweep.space import ACCEPTED_FORMS, SearchSpaceError, parse_space
 from navllm.sweep.study import make_pruner, make_sampler, resolve_storage
@@ -360,50 +360,7 @@ def test_bad_configs_fail_before_any_trial(work):
 # --- many machines: PostgreSQL storage, MLflow tracking server -------------------------
 
 
-def _pg_bindir() -> Path | None:
-    for d in sorted(Path("/usr/lib/postgresql").glob("*/bin"), reverse=True):
-        if (d / "initdb").exists():
-            return d
-    found = shutil.which("initdb")
-    return Path(found).parent if found else None
-
-
-@pytest.fixture(scope="module")
-def postgres_url():
-    """A throw-away PostgreSQL cluster on 127.0.0.1 (stopped and deleted afterwards)."""
-    bindir = _pg_bindir()
-    if bindir is None:
-        msg = "PostgreSQL server binaries not found: run .ci/postgres.sh"
-        if os.environ.get("NAVLLM_REQUIRE_POSTGRES"):
-            pytest.fail(msg)
-        pytest.skip(msg)
-    as_user: list[str] = []
-    data = _fast_dir("navllm-pg-")
-    if os.geteuid() == 0:  # postgres refuses to run as root
-        shutil.chown(data, "postgres", "postgres")
-        as_user = ["runuser", "-u", "postgres", "--"]
-
-    def pg(*args: str) -> None:
-        subprocess.run(as_user + list(args), check=True, capture_output=True, timeout=60)
-
-    port = free_port()
-    pg(str(bindir / "initdb"), "-D", str(data / "db"), "-U", "navllm", "--auth=trust",
-       "-E", "UTF8", "--no-sync")
-    opts = f"-p {port} -c listen_addresses=127.0.0.1 -k {data} -c fsync=off"
-    pg(str(bindir / "pg_ctl"), "-D", str(data / "db"), "-l", str(data / "server.log"),
-       "-o", opts, "-w", "-t", "60", "start")
-    try:
-        import psycopg2
-
-        conn = psycopg2.connect(host="127.0.0.1", port=port, user="navllm", dbname="postgres")
-        conn.autocommit = True
-        conn.cursor().execute("CREATE DATABASE sweeps")
-        conn.close()
-        yield f"postgresql+psycopg2://navllm@127.0.0.1:{port}/sweeps"
-    finally:
-        subprocess.run(as_user + [str(bindir / "pg_ctl"), "-D", str(data / "db"), "-m", "fast",
-                                  "-w", "-t", "60", "stop"], capture_output=True, timeout=90)
-        shutil.rmtree(data, ignore_errors=True)
+# postgres_url: the throw-away PostgreSQL cluster of tests/conftest.py
 
 
 def test_two_workers_share_one_postgres_study(work, postgres_url, mlflow_template):
@@ -449,45 +406,10 @@ def test_two_workers_share_one_postgres_study(work, postgres_url, mlflow_templat
 
 @pytest.fixture
 def mlflow_server(work, mlflow_template):
-    """`mlflow server` on a free port (bounded wait for /health; always stopped)."""
+    """`mlflow server` on a free port in front of a copy of the template sqlite store."""
     shutil.copy(mlflow_template, work / "server.db")  # skip the schema migrations
-    port = free_port()
-    exe = Path(sys.executable).with_name("mlflow")
-    log = open(work / "mlflow-server.log", "w")
-    proc = subprocess.Popen(
-        [str(exe), "server", "--host", "127.0.0.1", "--port", str(port), "--workers", "1",
-         "--backend-store-uri", f"sqlite:///{work / 'server.db'}",
-         "--default-artifact-root", str(work / "artifacts")],
-        # no job-execution consumers (8 extra processes, unused by tracking)
-        cwd=work, env={**env(), "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"},
-        stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
-    )
-    url = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + 90
-        while True:
-            if proc.poll() is not None:
-                pytest.fail("mlflow server exited:\n" + (work / "mlflow-server.log").read_text())
-            try:
-                with urllib.request.urlopen(url + "/health", timeout=2) as r:
-                    if r.status == 200:
-                        break
-            except OSError:
-                pass
-            if time.monotonic() > deadline:
-                pytest.fail("mlflow server not healthy after 90 s:\n"
-                            + (work / "mlflow-server.log").read_text())
-            time.sleep(0.5)
+    with running_mlflow_server(f"sqlite:///{work / 'server.db'}", work, env()) as url:
         yield url
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGTERM)
-            try:
-                proc.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait()
-        log.close()
 
 
 def test_sweep_tracks_to_an_mlflow_server(work, mlflow_server):

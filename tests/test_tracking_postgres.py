@@ -1,0 +1,69 @@
+"""Tracking on a real database: two navllm jobs at once write to one PostgreSQL-backed MLflow
+store, one through MLflow's own SQL store (tracking.uri=postgresql+psycopg2://...), the other
+through an MLflow tracking server in front of the same database (tracking.uri=http://...).
+Every run and every metric must arrive exactly once. Real PostgreSQL (tests/conftest.py's
+throw-away cluster on 127.0.0.1), real `mlflow server`, real tiny SemExp jobs (the cheapest
+that run every part of a stage: world + eval)."""
+import json
+import os
+import subprocess
+import sys
+
+import pandas as pd
+import pytest
+from mlflow.tracking import MlflowClient
+
+from conftest import create_database, fast_dir, running_mlflow_server
+
+JOB = ["+variant=semexp", "profile=tiny", "eval.episodes=2", "eval.max_steps=20"]
+
+
+def _env() -> dict:
+    e = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"}
+    return {**e, "MLFLOW_DISABLE_TELEMETRY": "true", "DO_NOT_TRACK": "1", "PYTHONUNBUFFERED": "1"}
+
+
+def test_two_jobs_write_at_once_to_postgres_directly_and_through_a_server(postgres_url):
+    work = fast_dir("navllm-pg-tracking-")
+    database = create_database(postgres_url, "tracking")
+    with running_mlflow_server(database, work, _env()) as server:  # creates the schema first
+        uris = {"sql": database, "server": server}
+        jobs = {}
+        for seed, (name, uri) in enumerate(uris.items()):  # two seeds: two sets of stages
+            command = [sys.executable, "-m", "navllm.run", *JOB, f"seed={seed}", f"tracking.uri={uri}",
+                       f"cache_dir={work / name / 'cache'}"]
+            (work / name).mkdir()
+            jobs[name] = subprocess.Popen(command, cwd=work / name, env=_env(), text=True,
+                                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        outs = {name: job.communicate(timeout=600)[0] for name, job in jobs.items()}
+        for name, job in jobs.items():
+            assert job.returncode == 0, f"{name} job failed:\n{outs[name][-3000:]}"
+
+        # both clients see the same store; nothing is in any sqlite file
+        assert not list(work.rglob("mlflow.db"))
+        for uri in uris.values():
+            client = MlflowClient(uri)
+            exp = client.get_experiment_by_name("navllm-tiny")
+            runs = client.search_runs([exp.experiment_id], max_results=100)
+            by_seed = sorted((r.data.tags["navllm.seed"], r.data.tags["navllm.stage"]) for r in runs)
+            assert by_seed == [("0", "eval"), ("0", "world"), ("1", "eval"), ("1", "world")], by_seed
+            assert all(r.info.status == "FINISHED" for r in runs)
+            for run in runs:
+                for key in run.data.metrics:
+                    history = client.get_metric_history(run.info.run_id, key)
+                    steps = [m.step for m in history]
+                    assert len(steps) == len(set(steps)), f"{key} of {run.data.tags['navllm.stage']} logged twice"
+                    if key != "success_running":  # the final metrics: one value each
+                        assert len(history) == 1, (key, history)
+            # each eval run holds its own job's numbers: those its cache entry's table gives
+            for name, seed in (("sql", "0"), ("server", "1")):
+                run = next(r for r in runs if r.data.tags["navllm.seed"] == seed and r.data.tags["navllm.stage"] == "eval")
+                entry = next((work / name / "cache" / "eval").glob("*/stage.json")).parent
+                assert json.loads((entry / "stage.json").read_text())["run_id"] == run.info.run_id
+                table = pd.read_csv(entry / "episodes.csv")
+                assert run.data.metrics["episodes"] == len(table) == 2
+                assert run.data.metrics["success"] == pytest.approx(table["success"].mean())
+                assert {a.path for a in client.list_artifacts(run.info.run_id)} >= {"episodes.csv", "config.yaml"}
+        print(f"postgres tracking: 2 jobs at once, {len(runs)} runs, "
+              f"{sum(len(r.data.metrics) for r in runs)} metrics, each once; "
+              f"eval success {[r.data.metrics['success'] for r in runs if 'success' in r.data.metrics]}")
