@@ -83,3 +83,30 @@ def test_best_point_reads_the_sweeps_study(tmp_path):
         ablate.best_point("mixing_weight", ["profile=small"], tmp_path)
     with pytest.raises(SystemExit):  # best: without its sweep fails before any job starts
         ablate.main(_overrides(tmp_path, ["semexp", "best:mixing_weight"]))
+
+
+def test_launcher_configs_map_to_submitit_parameters_it_accepts(tmp_path, capsys):
+    """hydra/launcher=slurm and submitit_local give submitit parameters that submitit itself
+    validates (it names any unknown one); without SLURM here, slurm fails in one line."""
+    import shutil
+
+    import submitit
+
+    from navllm.config import load_hydra_config
+
+    assert ablate.submitit_cluster(load_hydra_config(["profile=tiny"]).hydra.launcher) is None  # the default
+    for launcher, cluster in (("slurm", "slurm"), ("submitit_local", "local")):
+        node = load_hydra_config(["profile=tiny", f"hydra/launcher={launcher}"]).hydra.launcher
+        assert ablate.submitit_cluster(node) == cluster
+        init, params = ablate.submitit_parameters(cluster, node)
+        # AutoExecutor checks every key, other clusters' prefixed ones included
+        submitit.AutoExecutor(folder=str(tmp_path / "sub"), cluster="local").update_parameters(**params)
+        if cluster == "slurm":  # conf/hydra/launcher/slurm.yaml's values, under submitit's names
+            assert params["slurm_partition"] == "gpu" and params["gpus_per_node"] == 1
+            assert params["timeout_min"] == 240 and init == {"slurm_max_num_timeout": 0}
+    if shutil.which("srun") is None:
+        with pytest.raises(SystemExit) as stopped:
+            ablate.main([*_overrides(tmp_path, ["semexp"]), "hydra/launcher=slurm"])
+        err = capsys.readouterr().err
+        assert stopped.value.code == 2 and "hydra/launcher" in err and "Fix:" in err
+        assert not (tmp_path / "logs" / "semexp.log").exists()

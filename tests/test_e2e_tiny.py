@@ -46,8 +46,9 @@ def test_cli_runs_il_end_to_end_from_another_directory(tiny_store, tmp_path):
     assert upstream.data.tags["navllm.stage"] == "train_il"
     assert upstream.data.tags["navllm.upstream.demos"]
 
-    # A second run recomputes nothing: every stage is reused, no new eval run appears.
-    second = subprocess.run(command, cwd=tmp_path, capture_output=True, text=True, env=env, timeout=300)
+    # A second run recomputes nothing: every stage is reused, no new eval run appears; the
+    # device (auto above) is no part of any stage key.
+    second = subprocess.run([*command, "device=cpu"], cwd=tmp_path, capture_output=True, text=True, env=env, timeout=300)
     assert second.returncode == 0, second.stderr[-3000:]
     log = second.stdout + second.stderr
     assert log.count("reused") >= 4 and "computing" not in log

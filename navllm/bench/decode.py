@@ -1,6 +1,7 @@
 """Benchmark: constrained answer decoding vs transformers' generate of the whole answer.
 
     python -m navllm.bench decode [--envs 8] [--train-steps 200] [--reps 5] [--seed 0] [--threads N]
+                                  [--device cpu|auto|cuda|cuda:N]
 
 Builds the tiny LLM (random init), trains the whole NavLLM (llm.trainable=all) for a few
 hundred seeded steps on synthetic batches through the real path (collector prompt with
@@ -69,6 +70,11 @@ def train(model, steps: int, batch_size: int, lr: float, seed: int, obs_dim: int
     return loss.item()
 
 
+def _sync() -> None:
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        torch.cuda.synchronize()
+
+
 def _rates(fns: dict, n_envs: int, reps: int, threads=(None,)) -> dict:
     """env-steps/s of each function on each thread count, {(name, threads): rate}: the fastest of
     `reps` timed calls after one warm-up, all settings taking turns in every repetition so that a
@@ -80,8 +86,10 @@ def _rates(fns: dict, n_envs: int, reps: int, threads=(None,)) -> dict:
             if n_threads is not None:
                 torch.set_num_threads(n_threads)
             for name, fn in fns.items():
+                _sync()
                 t = time.perf_counter()
                 outs[(name, n_threads)] = fn()
+                _sync()  # a CUDA call returns before its kernels finish
                 if rep > 0:  # rep 0 is the warm-up
                     key = (name, n_threads)
                     best[key] = min(best.get(key, float("inf")), time.perf_counter() - t)
@@ -107,7 +115,10 @@ def run(argv=None) -> dict:
     ap.add_argument("--layers", type=int, default=2)
     ap.add_argument("--threads", type=int, default=torch.get_num_threads(),
                     help="torch threads to try besides 1 (default: torch's default, the machine's cores)")
+    ap.add_argument("--device", default="cpu", help="auto | cpu | cuda | cuda:N (as the `device` key)")
     args = ap.parse_args(argv)
+    from navllm.devices import resolve_device
+    device = resolve_device(args.device)
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     from transformers.utils import logging as hf_logging
@@ -128,7 +139,7 @@ def run(argv=None) -> dict:
         llm, tok = load_llm({**llm_cfg, "path": f"{tmp}/llm", "trainable": "all"})
     model = NavLLM({"history": "collector", "output": "distribution", "seed": args.seed,
                     "history_qformer": {"hidden_size": 64, "num_layers": 1, "num_heads": 4, "intermediate_size": 128}},
-                   llm, tok, obs_dim=obs_dim, history_dim=hist_dim)
+                   llm, tok, obs_dim=obs_dim, history_dim=hist_dim).to(device)
     t0 = time.perf_counter()
     final_loss = train(model, args.train_steps, args.batch_size, args.lr, args.seed, obs_dim, hist_dim, log)
     train_s = time.perf_counter() - t0
@@ -174,7 +185,7 @@ def run(argv=None) -> dict:
         "act_naive_steps_per_s": round(act[("naive", None)], 2),
         "act_constrained_steps_per_s": round(act[("constrained", None)], 2),
         "distinct_actions": int(len(set(cons.actions.tolist()))), "constrained_forwards": res["forwards"],
-        "device": "cpu", "naive_threads": best["naive"], "constrained_threads": best["constrained"],
+        "device": str(device), "naive_threads": best["naive"], "constrained_threads": best["constrained"],
         "by_threads": {str(t): {"naive_steps_per_s": round(rates[("naive", t)], 2),
                                 "constrained_steps_per_s": round(rates[("constrained", t)], 2),
                                 "speedup": round(rates[("constrained", t)] / rates[("naive", t)], 2)}
