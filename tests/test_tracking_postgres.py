@@ -2,8 +2,8 @@
 store, one through MLflow's own SQL store (tracking.uri=postgresql+psycopg2://...), the other
 through an MLflow tracking server in front of the same database (tracking.uri=http://...).
 Every run and every metric must arrive exactly once. Real PostgreSQL (tests/conftest.py's
-throw-away cluster on 127.0.0.1), real `mlflow server`, real tiny SemExp jobs (the cheapest
-that run every part of a stage: world + eval)."""
+throw-away cluster on 127.0.0.1), real `mlflow server`, real tiny SemExp jobs with the frontier
+rule (the cheapest that run every part of a stage: a world and an eval)."""
 import json
 import os
 import subprocess
@@ -15,7 +15,7 @@ from mlflow.tracking import MlflowClient
 
 from conftest import create_database, fast_dir, running_mlflow_server
 
-JOB = ["+variant=semexp", "profile=tiny", "eval.episodes=2", "eval.max_steps=20"]
+JOB = ["+variant=semexp", "semexp.goal_policy=frontier", "profile=tiny", "eval.episodes=2", "eval.max_steps=20"]
 
 
 def _env() -> dict:
@@ -46,7 +46,7 @@ def test_two_jobs_write_at_once_to_postgres_directly_and_through_a_server(postgr
             exp = client.get_experiment_by_name("navllm-tiny")
             runs = client.search_runs([exp.experiment_id], max_results=100)
             by_seed = sorted((r.data.tags["navllm.seed"], r.data.tags["navllm.stage"]) for r in runs)
-            assert by_seed == [("0", "eval"), ("0", "world"), ("1", "eval"), ("1", "world")], by_seed
+            assert by_seed == [("0", "eval"), ("0", "world_test"), ("1", "eval"), ("1", "world_test")], by_seed
             assert all(r.info.status == "FINISHED" for r in runs)
             for run in runs:
                 for key in run.data.metrics:
