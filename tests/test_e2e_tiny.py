@@ -128,6 +128,7 @@ def test_ablation_through_submitit_local_reuses_the_tiny_store_and_builds_the_re
     assert len(list((tmp_path / "logs" / ".submitit").glob("*_result.pkl"))) == len(jobs)
     assert len(eval_runs(tiny_store, "il")[1]) == il_evals + 1  # il at SHORT_EVAL, logged once
     report = (tmp_path / "reports" / "tiny" / "report.md").read_text()
-    assert "not run" in report  # rl, semexp, ...: with the command that fills them
-    for name in ("IL", "Ours"):
-        assert name in report
+    for row in ("IL (`il`)", "Ours (`full`)", "LLM_no_ft (`no_ft`)"):  # each job's row has its numbers
+        line = next(line for line in report.splitlines() if line.startswith(f"| {row} |"))
+        assert re.match(r"\| [^|]+ \| [^|]+ \| [^|]+ \| \d\.\d{3} \[", line), line
+    assert "not run: `python -m navllm.run +variant=rl profile=tiny`" in report  # not in this ablation
