@@ -11,7 +11,7 @@ defaults:
   - models/obs_encoder: sim_pretrained  # cfg.obs_encoder: its observation encoder
   - models/prompt: default            # cfg.prompt: its text prompt
   - models/semexp: default            # cfg.semexp: the SemExp baseline's map, goals and planner
-  - training: [il, finetune, ppo, rl_ft]  # cfg.training.<name>
+  - training: [il, finetune, align, ppo, rl_ft]  # cfg.training.<name>
   - eval: default
   - tracking: default
   - report: default

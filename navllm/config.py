@@ -78,6 +78,7 @@ def schemas() -> list[Schema]:
     module, so that composing a config imports them only when it is asked to."""
     from navllm.models.il_policy import PolicyConfig
     from navllm.models.semexp import SemExpConfig
+    from navllm.training.align import AlignConfig
     from navllm.training.finetune import FinetuneConfig
     from navllm.training.il import ILTrainConfig
     from navllm.training.ppo import PPOConfig
@@ -88,6 +89,7 @@ def schemas() -> list[Schema]:
         Schema("semexp", "models/semexp", SemExpConfig),           # conf/models/semexp/default.yaml
         Schema("training.il", "training", ILTrainConfig),          # conf/training/il.yaml
         Schema("training.finetune", "training", FinetuneConfig),   # conf/training/finetune.yaml
+        Schema("training.align", "training", AlignConfig),         # conf/training/align.yaml
         Schema("training.ppo", "training", PPOConfig),             # conf/training/ppo.yaml
         Schema("training.rl_ft", "training", RLFtConfig),          # conf/training/rl_ft.yaml
     ]

@@ -4,7 +4,7 @@
     rl       world -> train_rl -> eval                      (DD-PPO from scratch)
     rl_ft    world -> demos -> train_il -> train_rl_ft -> eval   (PIRLNav's RL fine-tuning)
     semexp   world -> eval                                  (nothing to train: frontier goal policy)
-    navllm   world -> demos -> llm, obs_encoder, train_il -> examples -> finetune -> eval
+    navllm   world -> demos -> llm, obs_encoder -> align, train_il -> examples -> finetune -> eval
 
 Every pipeline returns the eval metrics (`run.py` logs them; a sweep optimises one).
 """
@@ -16,7 +16,7 @@ from omegaconf import DictConfig
 
 from navllm.config_values import to_plain
 from navllm.stages import (
-    demos_stage, eval_metrics, eval_stage, examples_stage, finetune_stage, il_stage, llm_stage,
+    align_stage, demos_stage, eval_metrics, eval_stage, examples_stage, finetune_stage, il_stage, llm_stage,
     navllm_agent_factory, obs_encoder_stage, policy_agent, semexp_agent_factory, setup_run,
     train_rl_ft_stage, train_rl_stage, world_stage,
 )
@@ -60,8 +60,9 @@ def run_navllm(cfg: DictConfig) -> dict:
     ctx = setup_run(cfg)
     world = world_stage(ctx)
     demos = demos_stage(ctx, world)
-    llm = llm_stage(ctx)
+    llm = llm_stage(ctx, world)
     obs_enc = obs_encoder_stage(ctx, world, demos)
+    align = align_stage(ctx, world, demos, llm, obs_enc)  # MiniGPT-4's first stage: no_ft's model
     # the IL collector: the history source, and the source of the fine-tuning examples' P_SOTA.
     # After llm and obs_encoder, so that a parallel job computes those while another trains IL.
     needs_il = cfg.model.history == "collector" or bool(cfg.model.finetune)
@@ -69,18 +70,18 @@ def run_navllm(cfg: DictConfig) -> dict:
     finetuned = None
     if cfg.model.finetune:
         examples = examples_stage(ctx, world, demos, il, obs_enc)
-        finetuned = finetune_stage(ctx, examples, llm, obs_enc, il)
+        finetuned = finetune_stage(ctx, examples, llm, obs_enc, il, align)
     agent_config = {
         "kind": "navllm", "history": cfg.model.history, "output": cfg.model.output,
         "mix_weight": cfg.model.mix_weight, "collision_check": cfg.model.collision_check,
         "finetune": cfg.model.finetune, "llm": cfg.llm.name, "trainable": cfg.llm.trainable,
         "decode": cfg.model.decode,
-        "checkpoint": finetuned.key if finetuned is not None else None,
+        "checkpoint": finetuned.key if finetuned is not None else None, "align": align.key,
         "history_collector": il.key if il is not None else None,
     }
     agent_stage = finetuned or il
-    factory = navllm_agent_factory(cfg, llm, obs_enc, il, finetuned)
-    return eval_metrics(eval_stage(ctx, world, agent_stage, factory, agent_config))
+    factory = navllm_agent_factory(cfg, llm, obs_enc, il, finetuned, align)
+    return eval_metrics(eval_stage(ctx, world, agent_stage, factory, agent_config, also_upstream=(align,)))
 
 
 # variant.kind (conf/variant/*.yaml) -> its pipeline

@@ -4,7 +4,7 @@
       │                     └──────> train_rl_ft ──> eval              (rl_ft)
       ├──> train_rl ──> eval                                           (rl)
       ├──> eval                                                        (semexp)
-      └──> demos, train_il ──> llm, obs_encoder ──> examples ──> finetune ──> eval
+      └──> demos, train_il ──> llm, obs_encoder ──> align, examples ──> finetune ──> eval
                                                                        (NavLLM variants)
 
 A stage function takes the run context and the upstream stages it reads, and returns the
@@ -173,9 +173,11 @@ EXAMPLES_FILE = "examples.safetensors"
 BUILD_ONLY_LLM_KEYS = ("trainable", "lora", "dtype")  # how the LLM is used, not how it is built
 
 
-def llm_stage(ctx: RunContext) -> StageOutput | None:
-    """Builds (and LM-pretrains) the embedded tiny LLM; a local checkpoint needs no stage."""
-    from navllm.models.llm import build_tiny_llm
+def llm_stage(ctx: RunContext, world: StageOutput) -> StageOutput | None:
+    """Builds the embedded tiny LLM and LM-pretrains it on text about the TRAIN split's homes
+    (`world`: the train world stage); a local checkpoint needs no stage."""
+    from navllm.models.llm import CORPUS_FILE, build_tiny_llm
+    from navllm.sim.home import cached_home
 
     llm_cfg = ctx.cfg.llm
     if llm_cfg.get("path") is not None:
@@ -185,10 +187,14 @@ def llm_stage(ctx: RunContext) -> StageOutput | None:
     build_cfg = {k: v for k, v in to_plain(llm_cfg).items() if k not in BUILD_ONLY_LLM_KEYS}
 
     def compute(workdir: Path) -> dict:
-        build_tiny_llm(workdir / LLM_DIR, build_cfg, log=log.info)
-        return {}
+        seeds = sorted({e.scene_seed for e in load_episodes_of(world, "train")})
+        homes = [cached_home(s, ctx.cfg.sim.home) for s in seeds]
+        out = build_tiny_llm(workdir / LLM_DIR, build_cfg, homes=homes, log=log.info)
+        mlflow.log_artifact(str(out / CORPUS_FILE))
+        return {"corpus_homes": len(homes)}
 
-    return run_stage(ctx, "llm", build_cfg, {}, compute)
+    # version 2: the corpus is text about the train homes (no answers), so it reads the world
+    return run_stage(ctx, "llm", build_cfg, {"world": world}, compute, version=2)
 
 
 def llm_config(cfg: DictConfig, llm: StageOutput | None) -> dict:
@@ -234,6 +240,45 @@ def load_obs_encoder_of(cfg: DictConfig, obs_enc: StageOutput | None):
     return build_obs_encoder(cfg.obs_encoder, checkpoint)
 
 
+def align_stage(ctx: RunContext, world: StageOutput, demos: StageOutput, llm: StageOutput | None,
+                obs_enc: StageOutput | None) -> StageOutput:
+    """MiniGPT-4's first stage: the observation projection learns to caption frames of the TRAIN
+    homes (`world`: the train world stage) with the LLM frozen (navllm/training/align.py)."""
+    from navllm.demos import replay
+    from navllm.models.llm import load_llm
+    from navllm.sim.home import cached_home
+    from navllm.training.align import CAPTIONS_FILE, align_projection, frame_captions
+
+    cfg = ctx.cfg
+    align_cfg = cfg.training.align
+
+    def compute(workdir: Path) -> dict:
+        train_ids = {e.episode_id for e in load_episodes_of(world, "train")}
+        subset = [d for d in demo_subset(demos, align_cfg.episodes) if d.episode_id in train_ids]
+        arrays = replay(subset, cfg.sim, num_workers=int(cfg.workers), progress=True)
+        encoder, stride = load_obs_encoder_of(cfg, obs_enc), int(align_cfg.frame_stride)
+        features, captions = [], []
+        for demo, ep in zip(subset, arrays):
+            home = cached_home(demo.episode.scene_seed, cfg.sim.home)
+            frames = slice(0, len(ep["actions"]), stride)  # pose t is where frame t was seen
+            captions += frame_captions(home, demo.poses[frames], ep["semantic"][frames],
+                                       float(align_cfg.min_share))
+            features.append(encoder.encode(np.asarray(ep["rgb"][frames])).float())
+        (workdir / CAPTIONS_FILE).write_text("\n".join(captions[:200]) + "\n")
+        mlflow.log_artifact(str(workdir / CAPTIONS_FILE))
+        model_llm, tokenizer = load_llm(llm_config(cfg, llm), str(ctx.cache_dir), log=log.info)
+        _, metrics = align_projection(model_llm, tokenizer, torch.cat(features), captions, align_cfg, workdir,
+                                      log_metric=log_metric, progress=True)
+        return metrics
+
+    upstream = {"world": world, "demos": demos}
+    upstream.update({s.name: s for s in (llm, obs_enc) if s is not None})
+    config = {"align": align_cfg, "llm": {k: v for k, v in llm_config(cfg, None).items()
+                                           if k not in BUILD_ONLY_LLM_KEYS},
+              "obs_encoder": cfg.obs_encoder}
+    return run_stage(ctx, "align", config, upstream, compute)
+
+
 def examples_stage(ctx: RunContext, world: StageOutput, demos: StageOutput, il: StageOutput,
                    obs_enc: StageOutput | None) -> StageOutput:
     """Per-step features (frozen encoder + frozen history collector) shared by every variant."""
@@ -260,7 +305,7 @@ def examples_stage(ctx: RunContext, world: StageOutput, demos: StageOutput, il: 
 
 
 def build_navllm_of(cfg: DictConfig, llm: StageOutput | None, obs_enc: StageOutput | None,
-                    il: StageOutput | None):
+                    il: StageOutput | None, align: StageOutput | None = None):
     from navllm.models.il_policy import load_policy
     from navllm.models.navllm_model import NavLLM
     from navllm.models.llm import load_llm
@@ -268,18 +313,24 @@ def build_navllm_of(cfg: DictConfig, llm: StageOutput | None, obs_enc: StageOutp
     model_llm, tokenizer = load_llm(llm_config(cfg, llm), str(RunContext.from_config(cfg).cache_dir),
                                     log=log.info)
     history_dim = load_policy(policy_checkpoint(il)).hidden_size if il is not None else None
-    return NavLLM(cfg.model, model_llm, tokenizer, load_obs_encoder_of(cfg, obs_enc),
-                  history_dim=history_dim, prompt_cfg=cfg.get("prompt"))
+    model = NavLLM(cfg.model, model_llm, tokenizer, load_obs_encoder_of(cfg, obs_enc),
+                   history_dim=history_dim, prompt_cfg=cfg.get("prompt"))
+    if align is not None:  # the observation projection starts from the aligned one (MiniGPT-4)
+        from navllm.models.navllm_model import load_trainable
+        from navllm.training.align import ALIGNED_PROJECTION
+
+        load_trainable(model, align.path(ALIGNED_PROJECTION))
+    return model
 
 
 def finetune_stage(ctx: RunContext, examples: StageOutput, llm: StageOutput | None,
-                   obs_enc: StageOutput | None, il: StageOutput) -> StageOutput:
+                   obs_enc: StageOutput | None, il: StageOutput, align: StageOutput | None = None) -> StageOutput:
     from navllm.training.finetune import finetune, load_examples
 
     cfg = ctx.cfg
 
     def compute(workdir: Path) -> dict:
-        model = build_navllm_of(cfg, llm, obs_enc, il)
+        model = build_navllm_of(cfg, llm, obs_enc, il, align)
         trainable = sum(p.numel() for p in model.trainable_parameters())
         mlflow.log_param("trainable_parameters", trainable)
         finetune(model, load_examples(examples.path(EXAMPLES_FILE)), cfg.training.finetune, cfg.model,
@@ -287,7 +338,7 @@ def finetune_stage(ctx: RunContext, examples: StageOutput, llm: StageOutput | No
         return {"trainable_parameters": trainable}
 
     upstream = {"examples": examples, "train_il": il}
-    upstream.update({s.name: s for s in (llm, obs_enc) if s is not None})
+    upstream.update({s.name: s for s in (llm, obs_enc, align) if s is not None})
     config = {"model": cfg.model, "llm": llm_config(cfg, None), "finetune": cfg.training.finetune,
               "prompt": cfg.get("prompt")}
     return run_stage(ctx, "finetune", config, upstream, compute)
@@ -311,6 +362,7 @@ def eval_stage(
     agent_stage: StageOutput | None,
     make_agent: Callable,
     agent_config: dict,
+    also_upstream: tuple[StageOutput, ...] = (),
 ) -> StageOutput:
     """Evaluate on `eval.split`'s episodes; the run is what every report reads."""
     from navllm.eval.evaluate import evaluate, summarize
@@ -318,8 +370,9 @@ def eval_stage(
 
     cfg = ctx.cfg
     upstream = {"world": world}
-    if agent_stage is not None:
-        upstream[agent_stage.name] = agent_stage
+    for stage in (agent_stage, *also_upstream):  # also_upstream: e.g. NavLLM's align (tagged on the run)
+        if stage is not None:
+            upstream[stage.name] = stage
 
     def compute(workdir: Path) -> dict:
         episodes = load_episodes_of(world, cfg.eval.split)[: int(cfg.eval.episodes)]
@@ -399,14 +452,15 @@ def policy_agent(cfg: DictConfig, stage: StageOutput, kind: str) -> tuple[Callab
     return make, agent_config
 
 
-def navllm_agent_factory(cfg: DictConfig, llm, obs_enc, il, finetuned: StageOutput | None) -> Callable:
+def navllm_agent_factory(cfg: DictConfig, llm, obs_enc, il, finetuned: StageOutput | None,
+                         align: StageOutput | None = None) -> Callable:
     def make():
         from navllm.models.il_policy import load_policy
         from navllm.models.navllm_agent import NavLLMAgent
         from navllm.models.navllm_model import load_trainable
         from navllm.training.finetune import FINAL
 
-        model = build_navllm_of(cfg, llm, obs_enc, il)
+        model = build_navllm_of(cfg, llm, obs_enc, il, align)
         if finetuned is not None:
             load_trainable(model, finetuned.path(FINAL))
         collector = load_policy(policy_checkpoint(il)) if model.history == "collector" else None

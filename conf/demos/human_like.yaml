@@ -27,6 +27,8 @@ imperfection:
   hesitation_prob: 0.02           # turn one way and straight back
   look_pair_prob: 0.015           # look_up + look_down (or the reverse)
   detour_prob: 0.05               # per frontier choice: a random frontier instead of the best
+  press_blocked_prob: 0.1         # per step facing an obstacle: press forward into it 1-max_presses times;
+  max_presses: 2                  # these stay training targets (human demos bump; IL learns them too)
 perturbation:                     # DART-style noise injection, then recovery by the demonstrator
   prob: 0.06                      # per step: 1-2 random turns, or a turn + 1-2 forward steps
   bump_prob: 0.3                  # per step where forward is blocked: step forward 1-max_bumps times anyway

@@ -18,6 +18,7 @@ policy:                       # PIRLNav IL policy, shrunk for 64x64 frames and 2
   extra_inputs: [goal_mask, depth]
 training:
   finetune: {episodes: 120, iterations: 800, batch_size: 6, lr: 3.0e-3, warmup: 50, checkpoint_every: 200}
+  align: {episodes: 60, steps: 300, batch_size: 16, warmup: 20, checkpoint_every: 100, log_every: 20}
   il: {updates: 900, batch_episodes: 8}      # val success 0.775 sampled (40 episodes)
   ppo: {updates: 12, num_workers: 2, envs_per_worker: 2, rollout_steps: 64}      # ~3k frames, a few minutes
   rl_ft: {updates: 12, num_workers: 2, envs_per_worker: 2, rollout_steps: 64,

@@ -74,9 +74,17 @@ class Imperfection:
     hesitation_prob: float = 0.0  # turn one way and straight back
     look_pair_prob: float = 0.0  # look_up then look_down (or the reverse)
     detour_prob: float = 0.0  # per frontier choice: pick a random frontier instead of the best
+    # per decision step facing an obstacle: press forward into it 1..max_presses times. Unlike a
+    # perturbation these are the demonstrator's own steps, so they stay training targets (human
+    # demonstrations bump): the collision check then has targets to change, and IL learns them too
+    press_blocked_prob: float = 0.0
+    max_presses: int = 2
 
     def __post_init__(self) -> None:
-        for name in ("extra_look_around_prob", "hesitation_prob", "look_pair_prob", "detour_prob"):
+        if int(self.max_presses) < 1:
+            raise ValueError(f"demos.imperfection.max_presses={self.max_presses} must be >= 1")
+        for name in ("extra_look_around_prob", "hesitation_prob", "look_pair_prob", "detour_prob",
+                     "press_blocked_prob"):
             p = getattr(self, name)
             if not 0.0 <= p <= 1.0:
                 raise ValueError(f"demos.imperfection.{name}={p} is not a probability in [0, 1]")
@@ -339,6 +347,7 @@ class MapExplorerPolicy:
             inner = ndimage.binary_erosion(vp, iterations=margin_cells) if margin_cells else vp
         self.view_points, self.inner_view_points = vp, inner
         self.steps_in_zone = 0
+        self.presses_left = 0  # forward presses into an obstacle still to make (imperfection)
         self.follower = PathFollower(world, math.radians(params.turn_threshold_deg),
                                      params.waypoint_lookahead)
         self.seen = np.zeros(world.frame.shape, dtype=bool)
@@ -384,8 +393,15 @@ class MapExplorerPolicy:
             action = self.queue.popleft()
             if not (action == MOVE_FORWARD and collision_mask[MOVE_FORWARD]):
                 return action
+        if self.presses_left and collision_mask[MOVE_FORWARD]:  # pressing on into the obstacle
+            self.presses_left -= 1
+            return MOVE_FORWARD
+        self.presses_left = 0
         if self.imperfect:
-            self._maybe_queue_imperfection()
+            self._maybe_queue_imperfection(collision_mask)
+            if self.presses_left:
+                self.presses_left -= 1
+                return MOVE_FORWARD
             if self.queue:
                 return self.queue.popleft()
         passable = self.passable(pose)
@@ -423,9 +439,14 @@ class MapExplorerPolicy:
                 * self.world.frame.cell_size
         return self._cost_field
 
-    def _maybe_queue_imperfection(self) -> None:
+    def _maybe_queue_imperfection(self, collision_mask: np.ndarray) -> None:
         imp, rng = self.imp, self.rng
         u = rng.random(4)
+        if collision_mask[MOVE_FORWARD] and u[3] < imp.press_blocked_prob:
+            # 1..max_presses from the same uniform (u[3] / p is uniform on [0, 1) given the draw),
+            # so the stream, and with press_blocked_prob 0 every demo, stays as it was
+            self.presses_left = 1 + int(u[3] / imp.press_blocked_prob * imp.max_presses)
+            return
         if u[0] < imp.look_pair_prob:
             self.queue.extend([LOOK_UP, LOOK_DOWN] if rng.random() < 0.5 else [LOOK_DOWN, LOOK_UP])
         elif u[1] < imp.hesitation_prob:

@@ -4,11 +4,13 @@
 
 `models/llm=hf llm.path=DIR` points at any local checkpoint (the paper profile: LLaMA-13B).
 `models/llm=tiny` (the default) is a small Llama-architecture model and a byte-level BPE tokenizer
-that the project builds itself (`build_tiny_llm`): the tokenizer is trained on the prompt /
-answer corpus with digits split one per token (so constrained decoding can pick digits), the
-model is randomly initialised from `llm.seed` and, when `llm.pretrain.steps > 0`, given a
-short language-model "pretraining" on text-only prompt/answer sentences so that it, like a
-pretrained LLM, already writes answer-shaped text and copies numbers from its context.
+that the project builds itself (`build_tiny_llm`): the tokenizer is trained on the corpus, the
+prompts and the answer phrases with digits split one per token (so constrained decoding can
+pick digits), the model is randomly initialised from `llm.seed` and, when
+`llm.pretrain.steps > 0`, given a short language-model "pretraining" on general text about the
+train split's homes (`home_corpus`: which rooms hold which objects, what stands near what, how
+rooms connect), the analogue of LLaMA's commonsense. It never reads a navigation answer: the
+answer format is learnt in fine-tuning only, as in the paper.
 Both are written with save_pretrained and loaded back through the same from_pretrained path.
 
 `llm.trainable` (applied by `set_trainable`): `projections` freezes the LLM (the paper),
@@ -58,24 +60,76 @@ def _plain(x):
 
 # --------------------------------------------------------------------------- corpus
 
-def corpus_sample(rng: np.random.Generator, prompters: dict) -> tuple[str, str]:
-    """One text-only (prompt, answer) pair: a prompt (a random history source of `prompters`,
-    name -> Prompter) with empty soft blocks and an answer that edits the prompt's suggestion
-    (mix with a random action, zero a random action, renormalise) or, a quarter of the time,
-    names one action (the direct form)."""
-    from navllm.models.answers import format_action, format_distribution
-    p = list(prompters.values())[int(rng.integers(len(prompters)))]
-    probs = rng.dirichlet(np.full(6, 0.5))
-    text = p.render(int(rng.integers(6)), probs, p.sample_index(rng))
-    text = text.replace("<ImageHere>", "").replace("<HistoryHere>", "")
-    target = 0.8 * probs + 0.2 * np.eye(6)[rng.integers(6)]
-    if rng.random() < 0.5:
-        target[rng.integers(6)] = 0.0
-    if target.sum() <= 0:
-        target = probs
-    if rng.random() < 0.25:
-        return text, format_action(int(np.argmax(target)))
-    return text, format_distribution(target)
+# What LLaMA brings to the paper from its web text, in the small: general knowledge of homes.
+# The corpus describes the TRAIN split's homes (which rooms hold which objects, what stands
+# near what, how rooms connect) and holds no navigation answer: no distribution sentence, no
+# action phrase, no mixing weight (tests/test_llm.py checks it with the answer parser).
+NEAR_METRES = 1.6  # two objects of a room whose centres are this close "stand near" each other
+
+
+def _name(kind: str) -> str:
+    return kind.replace("_", " ")
+
+
+def _list(kinds: list[str]) -> str:
+    """"a toilet, a plant and two shelves" (in the order of first appearance)."""
+    counts = {k: kinds.count(k) for k in dict.fromkeys(kinds)}
+    numbers = {2: "two", 3: "three", 4: "four"}
+    items = [f"a {k}" if n == 1 else f"{numbers.get(n, n)} {k[:-1] + 'ves' if k.endswith('f') else k + 's'}"
+             for k, n in counts.items()]
+    return items[0] if len(items) == 1 else ", ".join(items[:-1]) + " and " + items[-1]
+
+
+def home_facts(home) -> list[str]:
+    """Plain sentences about one home, from what its generator placed (no pixels, no map)."""
+    facts = []
+    rooms = {r.index: _name(r.kind) for r in home.rooms}
+    for room in home.rooms:
+        kinds = [_name(o.kind) for o in home.objects if o.room == room.index]
+        if kinds:
+            facts.append(f"The {rooms[room.index]} has {_list(kinds)}.")
+            facts += [f"There is a {k} in the {rooms[room.index]}." for k in sorted(set(kinds))]
+        else:
+            facts.append(f"The {rooms[room.index]} is empty.")
+    for i, a in enumerate(home.objects):
+        for b in home.objects[i + 1:]:
+            if a.room == b.room and a.kind != b.kind and np.hypot(*np.subtract(a.center, b.center)) < NEAR_METRES:
+                facts.append(f"In the {rooms[a.room]}, the {_name(a.kind)} stands near the {_name(b.kind)}.")
+    for x0, y0, x1, y1 in home.doors:  # a doorway joins the two rooms whose interiors it touches
+        cx, cy, reach = 0.5 * (x0 + x1), 0.5 * (y0 + y1), 0.3
+        touching = [r.index for r in home.rooms if r.bounds[0] - reach <= cx <= r.bounds[2] + reach
+                    and r.bounds[1] - reach <= cy <= r.bounds[3] + reach]
+        if len(touching) == 2:
+            a, b = rooms[touching[0]], rooms[touching[1]]
+            facts.append(f"A door connects the {a} and the {b}." if a != b else f"A door connects two {a}s.")
+            if a != b:
+                facts.append(f"From the {a} you can walk into the {b}.")
+    return facts
+
+
+def home_corpus(homes: list, size: int, seed: int) -> list[str]:
+    """`size` short paragraphs, each a few shuffled facts about one of `homes`, seeded."""
+    if not homes:
+        raise ValueError("the tiny LLM's pretraining corpus needs at least one home (the train split's)")
+    rng = np.random.default_rng(seed)
+    facts = [home_facts(h) for h in homes]
+    corpus = []
+    for _ in range(int(size)):
+        f = facts[int(rng.integers(len(facts)))]
+        pick = rng.permutation(len(f))[: int(rng.integers(2, 7))]
+        corpus.append("In this home: " + " ".join(f[i] for i in sorted(pick)) if rng.random() < 0.3
+                      else " ".join(f[i] for i in pick))
+    return corpus
+
+
+def default_corpus_homes() -> list:
+    """The train split's homes of conf/sim/default.yaml: the corpus of a tiny LLM built outside a
+    pipeline (tests, benchmarks); the `llm` stage passes its own train homes instead."""
+    from omegaconf import OmegaConf
+    from navllm.sim.episodes import split_seeds
+    from navllm.sim.home import cached_home
+    sim = OmegaConf.load(Path(__file__).resolve().parents[2] / "conf" / "sim" / "default.yaml")
+    return [cached_home(s, sim.home) for s in split_seeds("train", sim)]
 
 
 def build_tokenizer(texts: list[str], vocab_size: int):
@@ -98,22 +152,31 @@ def tiny_config_key(cfg) -> str:
     keys = ("seed", "vocab_size", "hidden_size", "intermediate_size", "num_layers", "num_heads",
             "max_position_embeddings", "corpus_size", "pretrain")
     sub = {k: _plain(_get(cfg, k)) for k in keys}
+    sub["corpus"] = "homes-v1"  # the corpus kind: builds from the old answer corpus are not reused
     return hashlib.sha256(json.dumps(sub, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def build_tiny_llm(out_dir, cfg, log=print) -> Path:
-    """Build, (optionally) pretrain and save the tiny Llama LLM + tokenizer into out_dir."""
+CORPUS_FILE = "pretrain_corpus.txt"  # the LM corpus, written beside the weights for inspection
+
+
+def build_tiny_llm(out_dir, cfg, homes: list | None = None, log=print) -> Path:
+    """Build, (optionally) LM-pretrain and save the tiny Llama LLM + tokenizer into out_dir.
+
+    The LM corpus is `home_corpus(homes)` (homes: the train split's; None: `default_corpus_homes`).
+    The tokenizer's vocabulary is also trained on the prompt paraphrases and the answer phrases
+    (a real LLM's vocabulary covers these words too); the LM never reads an answer."""
     from transformers import LlamaConfig, LlamaForCausalLM
-    from navllm.models.prompt import HISTORY_BLOCKS, Prompter
+    from navllm.models.answers import SEGMENTS, format_action
+    from navllm.models.prompt import HISTORY_BLOCKS, Prompter, encode_text
     out_dir = Path(out_dir)
     seed = int(_get(cfg, "seed", 0))
-    rng = np.random.default_rng(seed)
-    prompters = {h: Prompter(None, h) for h in HISTORY_BLOCKS}
-    corpus = [corpus_sample(rng, prompters) for _ in range(int(_get(cfg, "corpus_size", 2000)))]
-    texts = [a + b for a, b in corpus]
-    for p in prompters.values():  # every paraphrase, block and goal appears at least once
-        texts += [p.render(g, np.full(6, 1 / 6), i) for i in range(len(p)) for g in range(6)]
-    tokenizer = build_tokenizer(texts, int(_get(cfg, "vocab_size", 512)))
+    homes = default_corpus_homes() if homes is None else homes
+    corpus = home_corpus(homes, int(_get(cfg, "corpus_size", 2000)), seed)
+    vocab_texts = list(corpus)
+    for p in (Prompter(None, h) for h in HISTORY_BLOCKS):  # every paraphrase, block and goal
+        vocab_texts += [p.render(g, np.full(6, 1 / 6), i) for i in range(len(p)) for g in range(6)]
+    vocab_texts += ["".join(SEGMENTS)] + [format_action(a) for a in range(6)]
+    tokenizer = build_tokenizer(vocab_texts, int(_get(cfg, "vocab_size", 512)))
     torch.manual_seed(seed)
     config = LlamaConfig(
         vocab_size=len(tokenizer), hidden_size=int(_get(cfg, "hidden_size", 128)),
@@ -127,16 +190,15 @@ def build_tiny_llm(out_dir, cfg, log=print) -> Path:
     pre = _get(cfg, "pretrain", {}) or {}
     steps = int(_get(pre, "steps", 0))
     if steps > 0:
-        from navllm.models.decoding import AnswerTemplate
-        from navllm.models.prompt import encode_text
-        template = AnswerTemplate(tokenizer)
-        seqs = [[tokenizer.bos_token_id] + encode_text(tokenizer, q) + template.encode_text(a) for q, a in corpus]
+        seqs = [[tokenizer.bos_token_id] + encode_text(tokenizer, text) + [tokenizer.eos_token_id]
+                for text in corpus]
         lm_pretrain(model, seqs, steps, int(_get(pre, "batch_size", 16)), float(_get(pre, "lr", 3e-3)),
                     seed, tokenizer.pad_token_id, log)
     tmp = out_dir.with_name(out_dir.name + ".partial")
     shutil.rmtree(tmp, ignore_errors=True)
     model.save_pretrained(tmp)
     tokenizer.save_pretrained(tmp)
+    (tmp / CORPUS_FILE).write_text("\n".join(corpus) + "\n")
     if out_dir.exists():
         shutil.rmtree(out_dir)
     os.replace(tmp, out_dir)

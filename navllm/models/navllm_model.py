@@ -7,9 +7,11 @@
 History sources (`model.history`):
   collector        the frozen IL policy's GRU features (B, Dh) (or a sequence (B, T, Dh)) and
                    its action distribution (printed in the prompt as ActionProb) -- the paper.
-  consecutive_obs  the last `model.window` (15) observations: each step's mean query feature,
-                   GPS, compass (cos, sin) and previous action (one-hot, 0 = episode start),
-                   (B, W, Dq + 11) -> the same Q-Former projector. No ActionProb.
+  consecutive_obs  the last `model.window` (15) observations, `model.consecutive_tokens_per_frame`
+                   (K, default 4) tokens each: the frame's 32 query features average-pooled
+                   into K groups, each with the step's GPS, compass (cos, sin), previous action
+                   (one-hot, 0 = episode start), its slot k (one-hot) and its age in the window,
+                   (B, W*K, Dq + 11 + K + 1) -> the same Q-Former projector. No ActionProb.
   none             image tokens only (the no_ft variant).
 Output forms (`model.output`): `distribution` (the paper's sentence) or `action` (a phrase).
 
@@ -51,6 +53,7 @@ from navllm.models.answers import choose_actions, format_action, parse_answers, 
 from navllm.models.decoding import (AnswerTemplate, PrefixCache, answer_length, decode_distribution,
                                     generate_answers, score_actions)
 from navllm.models.prompt import HISTORY_BLOCKS, Prompter, splice
+from navllm.models.targets import DIRECT_TARGETS
 from navllm.sim.actions import NUM_ACTIONS
 from navllm.checkpoints import load_weights, save_weights
 
@@ -112,8 +115,10 @@ class NavLLM(nn.Module):
         self.history = _get(cfg, "history", "collector")
         self.output = _get(cfg, "output", "distribution")
         self.decode = _get(cfg, "decode", "constrained")
+        self.direct_target = _get(cfg, "direct_target", "demo")  # what the action form learns (finetune)
         for key, value, allowed in (("model.history", self.history, tuple(HISTORY_BLOCKS)),
-                                    ("model.output", self.output, OUTPUTS), ("model.decode", self.decode, DECODES)):
+                                    ("model.output", self.output, OUTPUTS), ("model.decode", self.decode, DECODES),
+                                    ("model.direct_target", self.direct_target, DIRECT_TARGETS)):
             if value not in allowed:
                 raise ValueError(f"{key}={value!r}; expected one of {allowed}")
         self.llm, self.tokenizer = llm, tokenizer
@@ -122,8 +127,12 @@ class NavLLM(nn.Module):
         if obs_dim is None:
             raise ValueError("NavLLM needs the observation feature width: pass obs_encoder or obs_dim")
         self.obs_dim, self.window = int(obs_dim), int(_get(cfg, "window", 15))
-        d_llm = llm.get_input_embeddings().weight.shape[1]
         n_q = int(_get(cfg, "num_query_tokens", 32))
+        self.frame_tokens = int(_get(cfg, "consecutive_tokens_per_frame", 4))
+        if not 1 <= self.frame_tokens <= n_q:
+            raise ValueError(f"model.consecutive_tokens_per_frame={self.frame_tokens}: must be in 1..{n_q} "
+                             "(tokens pooled from a frame's query features; the paper's reading: 4 or more)")
+        d_llm = llm.get_input_embeddings().weight.shape[1]
         q = _get(cfg, "history_qformer", {})
         qkw = dict(num_queries=n_q, hidden_size=int(_get(q, "hidden_size", 128)),
                    num_layers=int(_get(q, "num_layers", 2)), num_heads=int(_get(q, "num_heads", 4)),
@@ -137,7 +146,7 @@ class NavLLM(nn.Module):
                     raise ValueError("model.history=collector needs history_dim (the IL policy's feature width)")
                 self.hist_proj = HistoryProjector(int(history_dim), d_llm, **qkw)
             elif self.history == "consecutive_obs":
-                self.hist_proj = HistoryProjector(self.obs_dim + STEP_EXTRA, d_llm, **qkw)
+                self.hist_proj = HistoryProjector(self.obs_dim + STEP_EXTRA + self.frame_tokens + 1, d_llm, **qkw)
         self.prompter = Prompter(prompt_cfg, self.history)
         self.template = AnswerTemplate(tokenizer)
         self.prefix_cache = PrefixCache(llm)  # the prompts' leading text, computed once (act, constrained)
@@ -175,17 +184,25 @@ class NavLLM(nn.Module):
             rgb = _t(batch["window_rgb"], dev)
             B, W = rgb.shape[:2]
             feats = self.obs_features(rgb.flatten(0, 1)).float().view(B, W, *self.obs_encoder.query_tokens.shape[1:])
-        B, W = feats.shape[:2]
+        B, W, Q, D = feats.shape
+        K = self.frame_tokens
         compass = _t(batch["window_compass"], dev, torch.float32).view(B, W, 1)
         prev = _t(batch["window_prev_action"], dev, torch.long).view(B, W)
-        steps = torch.cat([feats.mean(dim=2), _t(batch["window_gps"], dev, torch.float32).view(B, W, 2),
-                           torch.cos(compass), torch.sin(compass),
-                           nn.functional.one_hot(prev.clamp(0, NUM_ACTIONS), NUM_ACTIONS + 1).float()], dim=-1)
+        step = torch.cat([_t(batch["window_gps"], dev, torch.float32).view(B, W, 2), torch.cos(compass),
+                          torch.sin(compass), nn.functional.one_hot(prev.clamp(0, NUM_ACTIONS), NUM_ACTIONS + 1).float(),
+                          (W - 1 - torch.arange(W, device=dev, dtype=torch.float32)).div(W).expand(B, W)[..., None]],
+                         dim=-1)                                                          # (B, W, 12): age last
+        # K tokens per frame: its Q query features average-pooled into K contiguous groups
+        pooled = nn.functional.adaptive_avg_pool1d(feats.reshape(B * W, Q, D).transpose(1, 2), K)
+        pooled = pooled.transpose(1, 2).reshape(B, W, K, D)
+        slot = torch.eye(K, device=dev).expand(B, W, K, K)                                # which of the K tokens
+        tokens = torch.cat([pooled, step[:, :, None].expand(B, W, K, step.shape[-1]), slot], dim=-1)
         mask = _t(batch["window_mask"], dev).bool() if "window_mask" in batch else torch.ones(B, W, dtype=torch.bool,
                                                                                                device=dev)
         mask = mask.clone()
         mask[mask.sum(1) == 0, -1] = True  # never an empty window
-        return self.hist_proj(steps, mask.long())
+        mask = mask[:, :, None].expand(B, W, K).reshape(B, W * K)
+        return self.hist_proj(tokens.reshape(B, W * K, -1), mask.long())
 
     def soft_tokens(self, batch) -> dict[str, torch.Tensor]:
         dtype = self.llm.get_input_embeddings().weight.dtype

@@ -62,3 +62,29 @@ def mix_targets(p_sota, actions, collision_mask=None, mix_weight: float = 0.8,
         free = ~blocked[t]
         out[t] = free / free.sum() if free.any() else mix[t]  # see the module docstring
     return out / out.sum(axis=1, keepdims=True)
+
+
+DIRECT_TARGETS = ("demo", "mix_argmax")
+
+
+def direct_targets(p_sota, actions, collision_mask=None, mix_weight: float = 0.8,
+                   collision_check: bool = True, mode: str = "demo") -> np.ndarray:
+    """The action a direct-action variant (`model.output=action`) learns at each of T steps.
+
+    `demo` (the paper's direct_action: P_gt after the collision check): the demonstrated action,
+    unless the collision check is on and it collides; then the most likely non-colliding action
+    of the checked mix (P_gt is zeroed, so: of the collector's suggestion).
+    `mix_argmax`: the argmax of the checked mix, `mix_targets(...)`, as the code did before;
+    its argmax rarely lands on STOP at a demo's stop step (w = 0.8 of the mass is the
+    collector's, which the one-hot's 0.2 must outweigh)."""
+    if mode not in DIRECT_TARGETS:
+        raise ValueError(f"model.direct_target={mode!r}; expected one of {DIRECT_TARGETS} "
+                         "(demo: the demonstrated action after the collision check, the paper)")
+    mix = mix_targets(p_sota, actions, collision_mask, mix_weight, collision_check)
+    if mode == "mix_argmax":
+        return mix.argmax(axis=1)
+    actions = np.asarray(actions, dtype=np.int64)
+    if not collision_check:
+        return actions.copy()
+    blocked = np.asarray(collision_mask, dtype=bool)[np.arange(len(actions)), actions]
+    return np.where(blocked, mix.argmax(axis=1), actions)

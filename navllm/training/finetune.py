@@ -7,8 +7,14 @@ collision mask. The target is
 
     P = renorm(zero_colliding(w * P_SOTA + (1 - w) * P_gt))        (navllm.models.targets)
 
-written as the paper's sentence (or, for direct-action variants, the most likely action's
-phrase). Only the projections train in the paper's regime (`llm.trainable=projections`).
+written as the paper's sentence; the direct-action variants (`model.output=action`) learn an
+action phrase, by default the demonstrated action after the collision check
+(`model.direct_target=demo`, navllm.models.targets.direct_targets; `mix_argmax`: the argmax of
+P). Only the projections train in the paper's regime (`llm.trainable=projections`).
+
+Before training, the share of training targets the collision check changed is logged as
+`collision_check_changed` (the answer the model is taught differs from the unchecked one:
+another printed distribution, or another action); 0 when `collision_check` is off.
 
 Features are computed once per demonstration subset (`collect_examples`) and shared by every
 variant and sweep trial; only the targets depend on the mixing weight and collision check.
@@ -27,7 +33,8 @@ from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
 from navllm.config_values import to_dataclass
-from navllm.models.targets import check_mix_weight, mix_targets
+from navllm.models.answers import format_distribution
+from navllm.models.targets import check_mix_weight, direct_targets, mix_targets
 from navllm import checkpoints
 
 log = logging.getLogger(__name__)
@@ -109,12 +116,15 @@ def load_examples(path: str | Path) -> dict[str, torch.Tensor]:
 
 
 def make_batch(ex: dict[str, torch.Tensor], idx: torch.Tensor, history: str, window: int,
-               mix_weight: float, collision_check: bool) -> dict:
+               mix_weight: float, collision_check: bool, output: str = "distribution",
+               direct_target: str = "demo") -> dict:
     """The NavLLM batch (see navllm.models.navllm_model) for example indices `idx`."""
-    targets = mix_targets(ex["p_sota"][idx].double().numpy(), ex["actions"][idx].numpy(),
-                          ex["collision_mask"][idx].numpy(), mix_weight, collision_check)
+    args = (ex["p_sota"][idx].double().numpy(), ex["actions"][idx].numpy(), ex["collision_mask"][idx].numpy(),
+            mix_weight, collision_check)
     batch = {"goal": ex["goal"][idx], "obs_features": ex["obs_features"][idx].float(),
-             "target_probs": torch.as_tensor(targets)}
+             "target_probs": torch.as_tensor(mix_targets(*args))}
+    if output == "action":
+        batch["target_action"] = torch.as_tensor(direct_targets(*args, mode=direct_target))
     if history == "collector":
         batch["history_features"] = ex["history_features"][idx]
         batch["suggested_probs"] = ex["p_sota"][idx].double()
@@ -126,6 +136,22 @@ def make_batch(ex: dict[str, torch.Tensor], idx: torch.Tensor, history: str, win
                      window_compass=ex["compass"][w_idx], window_prev_action=ex["prev_actions"][w_idx],
                      window_mask=mask)
     return batch
+
+
+def collision_check_changed(ex: dict[str, torch.Tensor], idx: torch.Tensor, mix_weight: float,
+                            collision_check: bool, output: str, direct_target: str) -> float:
+    """Share of the targets at `idx` that the collision check changed (what the model is taught:
+    the printed distribution, or the action); 0 with the check off."""
+    if not collision_check or len(idx) == 0:
+        return 0.0
+    args = (ex["p_sota"][idx].double().numpy(), ex["actions"][idx].numpy(), ex["collision_mask"][idx].numpy(),
+            mix_weight)
+    if output == "action":
+        changed = direct_targets(*args, True, direct_target) != direct_targets(*args, False, direct_target)
+    else:
+        checked, unchecked = mix_targets(*args, True), mix_targets(*args, False)
+        changed = np.array([format_distribution(a) != format_distribution(b) for a, b in zip(checked, unchecked)])
+    return float(np.mean(changed))
 
 
 # --- training ------------------------------------------------------------------------
@@ -158,6 +184,7 @@ def finetune(model, examples: dict[str, torch.Tensor], ft_cfg: Mapping, model_cf
     log_metric = log_metric or (lambda *a: None)
     w = check_mix_weight(model_cfg["mix_weight"])
     collision_check = bool(model_cfg["collision_check"])
+    output, direct_target = model.output, str(model_cfg.get("direct_target", "demo"))
     history, window = model.history, model.window
     params = model.trainable_parameters()
     optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -177,6 +204,9 @@ def finetune(model, examples: dict[str, torch.Tensor], ft_cfg: Mapping, model_cf
     if len(pool) == 0:
         raise ValueError("finetune: no example is a training target (every train_mask is 0); "
                          "check demos.perturbation (train_on_perturbations or lower prob)")
+    changed = collision_check_changed(examples, pool, w, collision_check, output, direct_target)
+    log_metric("collision_check_changed", changed, 0)
+    log.info("finetune: the collision check changed %.4f of %d training targets", changed, len(pool))
     model.train()
     bar = tqdm(range(start, cfg.iterations), desc="finetune", disable=not progress, unit="it",
                initial=start, total=cfg.iterations)
@@ -184,7 +214,7 @@ def finetune(model, examples: dict[str, torch.Tensor], ft_cfg: Mapping, model_cf
     for step in bar:
         g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
         idx = pool[torch.randint(len(pool), (cfg.batch_size,), generator=g)]
-        batch = make_batch(examples, idx, history, window, w, collision_check)
+        batch = make_batch(examples, idx, history, window, w, collision_check, output, direct_target)
         for group in optimizer.param_groups:
             group["lr"] = _lr_at(step, cfg)
         loss = model(batch)
