@@ -112,3 +112,25 @@ def test_masked_steps_do_not_count_in_the_loss():
     garbage = logits.clone()
     garbage[1, 0] = torch.tensor([50.0, -50, -50, -50, -50, -50])
     assert torch.allclose(weighted_bc_loss(logits, actions, w), weighted_bc_loss(garbage, actions, w))
+
+
+def test_pressed_forwards_into_obstacles_stay_training_targets(sim_cfg):
+    """demos.imperfection.press_blocked_prob: the demonstrator's own bumps are targets (not masked
+    like a perturbation), and with the rate at 0 every demo is what it was without the key."""
+    eps = make_episodes("train", sim_cfg)[:6]
+    no_pert = {"prob": 0.0, "bump_prob": 0.0, "overshoot_prob": 0.0}
+
+    def demos(press):
+        c = OmegaConf.merge(cfg(**no_pert), {"imperfection": {"press_blocked_prob": press}})
+        return generate_demos(eps, sim_cfg, c, progress=False)
+
+    pressing, still = demos(0.5), demos(0.0)
+    pressed = sum(int(((d.actions == MOVE_FORWARD) & d.collision_masks[:, MOVE_FORWARD] & d.train_mask).sum())
+                  for d in pressing)
+    assert pressed > 0 and all(d.train_mask.all() for d in pressing)  # no perturbation: every step trains
+    assert summarize(pressing)["collisions_per_demo"] > summarize(still)["collisions_per_demo"]
+    base = OmegaConf.load(CONF / "human_like.yaml")
+    del base.imperfection["press_blocked_prob"]
+    unset = generate_demos(eps, sim_cfg, OmegaConf.merge(base, {"perturbation": no_pert}), progress=False)
+    assert all(np.array_equal(a.actions, b.actions) for a, b in zip(still, unset))
+    assert all(not (d.actions == MOVE_FORWARD)[d.collision_masks[:, MOVE_FORWARD]].any() for d in still)

@@ -1,4 +1,5 @@
 """The tiny LLM backbone: built locally, saved and reloaded through from_pretrained; trainable modes."""
+import numpy as np
 import pytest
 import torch
 from transformers import AutoModelForCausalLM
@@ -90,3 +91,31 @@ def test_pickled_weights_are_refused(tiny_dir, tmp_path):
     cfg = OmegaConf.create({"llm": {"name": "hf", "path": str(pickled)}})
     with pytest.raises(ConfigError, match=r"llm.path=.*no \*.safetensors weights.*pytorch_model.bin"):
         check_checkpoint_path(cfg, "llm", "a checkpoint")
+
+
+def test_pretraining_corpus_is_about_the_train_homes_and_holds_no_answer(tiny_dir):
+    """The LM corpus is general text about homes (LLaMA's commonsense in the small): no line the
+    answer parser reads as an answer, no answer-template text, nothing about the val homes."""
+    from navllm.models.answers import SEGMENTS, _TEMPLATE, format_action, format_distribution, parse_action, \
+        parse_distribution
+    from navllm.models.llm import CORPUS_FILE, default_corpus_homes, home_corpus
+    from navllm.sim.config import load_sim_config
+    from navllm.sim.episodes import split_seeds
+    from navllm.sim.home import generate_home
+
+    lines = (tiny_dir / CORPUS_FILE).read_text().splitlines()
+    assert len(lines) == TINY["corpus_size"]
+    probs = np.array([0.1, 0.4, 0.2, 0.2, 0.05, 0.05])
+    for answer in (format_distribution(probs), format_action(3)):  # the checks below do catch answers
+        assert parse_distribution(answer) is not None or parse_action(answer) is not None
+    for line in lines + home_corpus(default_corpus_homes(), 400, seed=1):
+        assert parse_distribution(line) is None and parse_action(line) is None, line
+        assert _TEMPLATE.search(line) is None and "probability" not in line, line
+        assert not any(seg.strip() in line for seg in SEGMENTS), line
+    # one home's corpus names only its own rooms (the llm stage passes the train split's homes)
+    sim = load_sim_config("tiny")
+    home = generate_home(split_seeds("train", sim)[0], sim["home"])
+    kinds = {r.kind.replace("_", " ") for r in home.rooms}
+    others = {"living room", "bedroom", "bathroom", "kitchen", "dining room", "office"} - kinds
+    text = " ".join(home_corpus([home], 50, seed=0))
+    assert all(k in text for k in kinds) and not any(f"the {k}" in text for k in others)

@@ -114,3 +114,33 @@ def test_ties_go_to_the_suggestion_then_to_the_lowest_action_that_is_not_stop():
     parsed = parse_answers([format_distribution([0.3, 0.3, 0.3, 0.1, 0.0, 0.0])] * 2, "distribution",
                            np.array([[0.2, 0.2, 0.5, 0.1, 0.0, 0.0], [0.3, 0.2, 0.2, 0.3, 0.0, 0.0]]))
     assert parsed.actions.tolist() == [TURN_LEFT, STOP]
+
+
+def test_direct_targets_are_the_demonstrated_action_after_the_collision_check():
+    from navllm.models.targets import direct_targets
+
+    p_sota = np.array([[0.1, 0.6, 0.1, 0.1, 0.05, 0.05]] * 3)   # the collector prefers forward
+    actions = np.array([0, 1, 2])                               # stop, forward (blocked), turn left
+    mask = np.zeros((3, 6), bool)
+    mask[1, 1] = True
+    # the pressed forward becomes the collector's best free action; its tie (stop / turns at
+    # 0.1) goes by answers.choose_action's rule, never to STOP
+    assert direct_targets(p_sota, actions, mask, 0.8, True, "demo").tolist() == [0, 2, 2]
+    assert direct_targets(p_sota, actions, mask, 0.8, False, "demo").tolist() == [0, 1, 2]
+    # the old target: 0.8 of the collector outweighs the demo's stop and turn
+    assert direct_targets(p_sota, actions, mask, 0.8, True, "mix_argmax").tolist()[0::2] == [1, 1]
+    with pytest.raises(ValueError, match="model.direct_target"):
+        direct_targets(p_sota, actions, mask, 0.8, True, "argmax")
+
+
+def test_collision_check_changed_counts_the_targets_it_changed():
+    import torch
+    from navllm.training.finetune import collision_check_changed
+
+    ex = {"p_sota": torch.tensor([[0.1, 0.6, 0.1, 0.1, 0.05, 0.05]] * 4, dtype=torch.float64),
+          "actions": torch.tensor([1, 1, 2, 0]), "collision_mask": torch.zeros(4, 6, dtype=torch.bool)}
+    ex["collision_mask"][0, 1] = True                           # one step faces an obstacle
+    idx = torch.arange(4)
+    for output in ("distribution", "action"):
+        assert collision_check_changed(ex, idx, 0.8, True, output, "demo") == 0.25
+        assert collision_check_changed(ex, idx, 0.8, False, output, "demo") == 0.0

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from navllm.models.answers import choose_actions
 from navllm.sim.actions import NUM_ACTIONS
 
 
@@ -73,7 +74,8 @@ def direct_targets(p_sota, actions, collision_mask=None, mix_weight: float = 0.8
 
     `demo` (the paper's direct_action: P_gt after the collision check): the demonstrated action,
     unless the collision check is on and it collides; then the most likely non-colliding action
-    of the checked mix (P_gt is zeroed, so: of the collector's suggestion).
+    of the checked mix (P_gt is zeroed, so: of the collector's suggestion; ties by
+    `answers.choose_actions`, never to STOP).
     `mix_argmax`: the argmax of the checked mix, `mix_targets(...)`, as the code did before;
     its argmax rarely lands on STOP at a demo's stop step (w = 0.8 of the mass is the
     collector's, which the one-hot's 0.2 must outweigh)."""
@@ -87,4 +89,4 @@ def direct_targets(p_sota, actions, collision_mask=None, mix_weight: float = 0.8
     if not collision_check:
         return actions.copy()
     blocked = np.asarray(collision_mask, dtype=bool)[np.arange(len(actions)), actions]
-    return np.where(blocked, mix.argmax(axis=1), actions)
+    return np.where(blocked, choose_actions(mix, np.asarray(p_sota, dtype=np.float64)), actions)
