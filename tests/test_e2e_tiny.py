@@ -61,6 +61,10 @@ def test_navllm_variant_end_to_end(tiny_store, variant):
     client, runs = eval_runs(tiny_store, variant)
     assert runs and runs[0].data.metrics["parse_failure_rate"] == pytest.approx(metrics["parse_failure_rate"])
     tags = runs[0].data.tags
+    align = client.get_run(tags["navllm.upstream.align"])  # every variant's model starts from it
+    assert align.data.tags["navllm.stage"] == "align"
+    captions = [m.value for m in client.get_metric_history(align.info.run_id, "align/caption_loss")]
+    assert len(captions) >= 2 and all(v == v for v in captions)
     if variant == "no_ft":
         assert "navllm.upstream.finetune" not in tags  # zero-shot: nothing was fine-tuned
     else:
@@ -68,6 +72,10 @@ def test_navllm_variant_end_to_end(tiny_store, variant):
         losses = [m.value for m in client.get_metric_history(finetune.info.run_id, "finetune/loss")]
         assert len(losses) >= 2 and all(v == v for v in losses)  # logged and finite
         assert losses[-1] < losses[0], losses
+        assert finetune.data.tags["navllm.upstream.align"] == align.info.run_id
+        changed = finetune.data.metrics["collision_check_changed"]
+        if variant in ("full", "no_collision_check"):  # the check changes targets; off, it changes none
+            assert (changed > 0) == (variant == "full"), changed
         # A fine-tuned model writes answers the parser reads: the fallback (the collector's
         # suggestion) must not be what acts.
         assert metrics["parse_failure_rate"] < 0.5, metrics
