@@ -72,6 +72,11 @@ def check_mix_weight(cfg: DictConfig) -> None:
     except ValueError as error:
         raise bad_value("model.mix_weight", cfg.model.mix_weight, "not a weight in [0, 1]",
                           str(error).split("; ", 1)[-1]) from None
+    from navllm.models.targets import DIRECT_TARGETS
+
+    if cfg.model.get("direct_target", "demo") not in DIRECT_TARGETS:
+        raise bad_value("model.direct_target", cfg.model.direct_target, f"not one of {DIRECT_TARGETS}",
+                        "set model.direct_target=demo (the demonstrated action, the paper) or mix_argmax")
 
 
 def check_eval(cfg: DictConfig) -> None:
