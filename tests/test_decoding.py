@@ -218,6 +218,17 @@ def test_history_sources_forward_act_and_checkpoint(llm_dir, tmp_path):
         assert not any(p.requires_grad for p in model.llm.parameters())   # llm.trainable=projections
         out = model.act(batch)
         assert out.actions.shape == (B,) and out.probs.shape == (B, 6)
+    # consecutive_obs reads each past frame as model.consecutive_tokens_per_frame (4) tokens, not
+    # one mean: the projector gets W * 4 tokens, a frame's 32 query features pooled in 4 groups
+    seen = {}
+    hook = con.hist_proj.register_forward_hook(lambda module, args, out: seen.update(tokens=args[0], mask=args[1]))
+    with torch.no_grad():
+        con.soft_tokens(b_con)
+    hook.remove()
+    frames = torch.as_tensor(b_con["window_features"])
+    assert seen["tokens"].shape == (B, W * 4, 8 + 11 + 1 + 4) and seen["mask"].shape == (B, W * 4)
+    torch.testing.assert_close(seen["tokens"][:, -4:, :8], frames[:, -1].view(B, 4, 8, 8).mean(2))
+    assert seen["mask"].sum(1).tolist() == [4 * 4] * B  # 4 frames of this episode, 4 tokens each
     # history tokens from a sequence of collector features (B, T, Dh) with a mask
     seq = {**b_col, "history_features": torch.randn(B, 5, 12), "history_mask": torch.ones(B, 5)}
     assert col.soft_tokens(seq)["history"].shape == (B, 32, llm.config.hidden_size)
