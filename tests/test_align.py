@@ -18,14 +18,13 @@ def test_captions_name_the_room_and_what_covers_the_frame():
     sem[4, :3] = CHAIR       # 3 %
     sem[5, 0] = OTHER        # 1 %: below min_share
     assert visible_names(sem, 0.02) == ["a bed", "a chair"]
-    assert caption("bedroom", ["a bed", "a chair"]) == "You are in the bedroom. You see a bed and a chair."
-    assert caption(None, []) == "You are in a doorway. You see no furniture."
+    assert caption("bedroom", ["a bed", "a chair"]) == "There is a bed in the bedroom. There is a chair in the bedroom."
+    assert caption(None, []) == "There is nothing in view in a doorway."
     home = generate_home(0, {"rooms": [2, 2], "room_size": [3.0, 3.5], "wall_height": 2.5, "wall_thickness": 0.1,
                              "door_width": 1.0, "distractors_per_room": [0, 1]})
     room = home.rooms[0]
     centre = np.array([[0.5 * (room.bounds[0] + room.bounds[2]), 0.5 * (room.bounds[1] + room.bounds[3])]])
-    assert frame_captions(home, centre, sem[None], 0.02)[0].startswith(
-        f"You are in the {room.kind.replace('_', ' ')}.")
+    assert frame_captions(home, centre, sem[None], 0.02)[0].endswith(f"in the {room.kind.replace('_', ' ')}.")
 
 
 def test_align_trains_the_projection_only_and_lowers_the_caption_loss(tmp_path):

@@ -6,7 +6,7 @@ frozen; only then does anything learn the task. Here the images are frames of th
 split's homes (replayed demonstrations) and the captions come from what the simulator knows
 about each frame:
 
-    "You are in the bedroom. You see a bed, a chair and other furniture."
+    "There is a bed in the bedroom. There is a chair in the bedroom. There is other furniture in the bedroom."
 
 (the room the agent stands in, from its pose and the home's room bounds; the goal categories
 and other furniture covering at least `min_share` of the frame's semantic image). The loss is
@@ -94,11 +94,12 @@ def visible_names(semantic: np.ndarray, min_share: float) -> list[str]:
 
 
 def caption(room: str | None, names: list[str]) -> str:
-    where = f"You are in the {room}." if room else "You are in a doorway."
+    """In the pretraining corpus's own sentence form ("There is a bed in the bedroom."), so the
+    frozen LLM already knows how the caption goes and the projection has to say what is seen."""
+    where = f"the {room}" if room else "a doorway"
     if not names:
-        return f"{where} You see no furniture."
-    seen = names[0] if len(names) == 1 else ", ".join(names[:-1]) + " and " + names[-1]
-    return f"{where} You see {seen}."
+        return f"There is nothing in view in {where}."
+    return " ".join(f"There is {name} in {where}." for name in names)
 
 
 def frame_captions(home, poses: np.ndarray, semantic: np.ndarray, min_share: float) -> list[str]:
