@@ -4,7 +4,7 @@
     rl       world_train -> train_rl -> eval                      (DD-PPO from scratch)
     rl_ft    world_train -> demos -> train_il -> train_rl_ft -> eval   (PIRLNav's RL fine-tuning)
     semexp   world_train -> train_semexp -> eval           (SemExp's global policy; frontier: eval only)
-    navllm   world_train -> demos -> llm, obs_encoder, train_il -> examples -> finetune -> eval
+    navllm   world_train -> demos -> llm, obs_encoder -> align, train_il -> examples -> finetune -> eval
 
 Every eval reads the world of its own split (`eval.split`: test; val in a sweep's trials), a stage
 of its own, so changing the test split recomputes that world and the evals, nothing trained.
@@ -19,7 +19,7 @@ from omegaconf import DictConfig
 
 from navllm.config_values import to_plain
 from navllm.stages import (
-    demos_stage, eval_metrics, eval_mode, eval_stage, examples_stage, finetune_stage, il_stage, llm_stage,
+    align_stage, demos_stage, eval_metrics, eval_mode, eval_stage, examples_stage, finetune_stage, il_stage, llm_stage,
     navllm_agent_factory, obs_encoder_stage, policy_agent, semexp_agent_factory, setup_run,
     train_rl_ft_stage, train_rl_stage, train_semexp_stage, world_stage,
 )
@@ -67,8 +67,9 @@ def run_navllm(cfg: DictConfig) -> dict:
     ctx = setup_run(cfg)
     world = world_stage(ctx, "train")
     demos = demos_stage(ctx, world)
-    llm = llm_stage(ctx)
+    llm = llm_stage(ctx, world)
     obs_enc = obs_encoder_stage(ctx, world, demos)
+    align = align_stage(ctx, world, demos, llm, obs_enc)  # MiniGPT-4's first stage: no_ft's model
     # the IL collector: the history source, and the source of the fine-tuning examples' P_SOTA.
     # After llm and obs_encoder, so that a parallel job computes those while another trains IL.
     needs_il = cfg.model.history == "collector" or bool(cfg.model.finetune)
@@ -76,18 +77,19 @@ def run_navllm(cfg: DictConfig) -> dict:
     finetuned = None
     if cfg.model.finetune:
         examples = examples_stage(ctx, world, demos, il, obs_enc)
-        finetuned = finetune_stage(ctx, examples, llm, obs_enc, il)
+        finetuned = finetune_stage(ctx, examples, llm, obs_enc, il, align)
     agent_config = {
         "kind": "navllm", "history": cfg.model.history, "output": cfg.model.output,
         "mix_weight": cfg.model.mix_weight, "collision_check": cfg.model.collision_check,
         "finetune": cfg.model.finetune, "llm": cfg.llm.name, "trainable": cfg.llm.trainable,
         "decode": cfg.model.decode, "mode": eval_mode(cfg, "navllm"), "seed": int(cfg.seed),
-        "checkpoint": finetuned.key if finetuned is not None else None,
+        "checkpoint": finetuned.key if finetuned is not None else None, "align": align.key,
         "history_collector": il.key if il is not None else None,
     }
     agent_stage = finetuned or il
-    factory = navllm_agent_factory(cfg, llm, obs_enc, il, finetuned)
-    return eval_metrics(eval_stage(ctx, eval_world(ctx), agent_stage, factory, agent_config))
+    factory = navllm_agent_factory(cfg, llm, obs_enc, il, finetuned, align)
+    return eval_metrics(eval_stage(ctx, eval_world(ctx), agent_stage, factory, agent_config,
+                                   also_upstream=(align,)))
 
 
 def eval_world(ctx) -> "StageOutput":

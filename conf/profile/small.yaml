@@ -19,6 +19,7 @@ policy:                       # PIRLNav IL policy, shrunk for 64x64 frames and 2
   extra_inputs: [goal_mask, depth]
 training:
   finetune: {episodes: 120, iterations: 800, batch_size: 6, lr: 3.0e-3, warmup: 50, checkpoint_every: 200}
+  align: {episodes: 60, steps: 300, batch_size: 16, warmup: 20, checkpoint_every: 100, log_every: 20}
   il: {updates: 900, batch_episodes: 8}      # val success 0.775 sampled (40 episodes)
   # RL budgets (frames = updates x rollout_steps x envs_per_worker x num_workers), sized to
   # about 10 min of 2 cores each; the paper's DD-PPO trained on billions (README)
