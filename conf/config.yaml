@@ -11,7 +11,8 @@ defaults:
   - models/obs_encoder: sim_pretrained  # cfg.obs_encoder: its observation encoder
   - models/prompt: default            # cfg.prompt: its text prompt
   - models/semexp: default            # cfg.semexp: the SemExp baseline's map, goals and planner
-  - training: [il, finetune, ppo, rl_ft, semexp]  # cfg.training.<name>
+  - models/segmenter: default         # cfg.segmenter: what SemExp and the goal_mask input see
+  - training: [il, finetune, ppo, rl_ft, semexp, segmenter]  # cfg.training.<name>
   - eval: default
   - tracking: default
   - report: default

@@ -44,7 +44,8 @@ PROFILES = ("tiny", "small", "paper")
 # The model components' keys and the groups under conf/models/ that fill them: `models/llm=hf`
 # picks conf/models/llm/hf.yaml for cfg.llm.
 MODEL_GROUPS = {"policy": "models/policy", "model": "models/navllm", "llm": "models/llm",
-                "obs_encoder": "models/obs_encoder", "prompt": "models/prompt", "semexp": "models/semexp"}
+                "obs_encoder": "models/obs_encoder", "prompt": "models/prompt", "semexp": "models/semexp",
+                 "segmenter": "models/segmenter"}
 
 
 def available_variants() -> list[str]:
@@ -77,21 +78,25 @@ def schemas() -> list[Schema]:
     """Every typed component. The dataclasses are imported here, not at the top of this
     module, so that composing a config imports them only when it is asked to."""
     from navllm.models.il_policy import PolicyConfig
+    from navllm.models.segmenter import SegmenterConfig
     from navllm.models.semexp import SemExpConfig
     from navllm.training.finetune import FinetuneConfig
     from navllm.training.il import ILTrainConfig
     from navllm.training.ppo import PPOConfig
     from navllm.training.rl_ft import RLFtConfig
     from navllm.training.semexp import SemExpTrainConfig
+    from navllm.training.segmenter import SegmenterTrainConfig
 
     return [
         Schema("policy", "models/policy", PolicyConfig),           # conf/models/policy/pirlnav.yaml
         Schema("semexp", "models/semexp", SemExpConfig),           # conf/models/semexp/default.yaml
+        Schema("segmenter", "models/segmenter", SegmenterConfig),  # conf/models/segmenter/default.yaml
         Schema("training.il", "training", ILTrainConfig),          # conf/training/il.yaml
         Schema("training.finetune", "training", FinetuneConfig),   # conf/training/finetune.yaml
         Schema("training.ppo", "training", PPOConfig),             # conf/training/ppo.yaml
         Schema("training.rl_ft", "training", RLFtConfig),          # conf/training/rl_ft.yaml
         Schema("training.semexp", "training", SemExpTrainConfig),  # conf/training/semexp.yaml
+        Schema("training.segmenter", "training", SegmenterTrainConfig),  # conf/training/segmenter.yaml
     ]
 
 

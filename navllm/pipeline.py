@@ -1,13 +1,15 @@
 """One pipeline per variant kind: which stages (navllm/stages.py) it chains, in which order.
 
-    il       world_train -> demos -> train_il -> eval
-    rl       world_train -> train_rl -> eval                      (DD-PPO from scratch)
-    rl_ft    world_train -> demos -> train_il -> train_rl_ft -> eval   (PIRLNav's RL fine-tuning)
-    semexp   world_train -> train_semexp -> eval           (SemExp's global policy; frontier: eval only)
-    navllm   world_train -> demos -> llm, obs_encoder, train_il -> examples -> finetune -> eval
+    il       world_train -> demos -> segmenter -> train_il -> eval
+    rl       world_train -> demos -> segmenter -> train_rl -> eval     (DD-PPO from scratch)
+    rl_ft    world_train -> demos -> segmenter -> train_il -> train_rl_ft -> eval   (PIRLNav's RL fine-tuning)
+    semexp   world_train -> demos -> segmenter, train_semexp -> eval   (SemExp's global policy; frontier: no train_semexp)
+    navllm   world_train -> demos -> llm, obs_encoder, segmenter, train_il -> examples -> finetune -> eval
 
-Every eval reads the world of its own split (`eval.split`: test; val in a sweep's trials), a stage
-of its own, so changing the test split recomputes that world and the evals, nothing trained.
+The segmenter (scored on world_val's frames) is what goal_mask (IL, RL, RL_Ft, the NavLLM
+collector) and SemExp's map read. Every eval reads the world of its own split (`eval.split`:
+test; val in a sweep's trials), a stage of its own, so changing the test split recomputes that
+world and the evals, nothing trained.
 
 Every pipeline returns the eval metrics (`run.py` logs them; a sweep optimises one).
 """
@@ -20,7 +22,7 @@ from omegaconf import DictConfig
 from navllm.config_values import to_plain
 from navllm.stages import (
     demos_stage, eval_metrics, eval_mode, eval_stage, examples_stage, finetune_stage, il_stage, llm_stage,
-    navllm_agent_factory, obs_encoder_stage, policy_agent, semexp_agent_factory, setup_run,
+    navllm_agent_factory, obs_encoder_stage, policy_agent, segmenter_stage, semexp_agent_factory, setup_run,
     train_rl_ft_stage, train_rl_stage, train_semexp_stage, world_stage,
 )
 
@@ -29,7 +31,7 @@ def run_il(cfg: DictConfig) -> dict:
     ctx = setup_run(cfg)
     world = world_stage(ctx, "train")
     demos = demos_stage(ctx, world)
-    il = il_stage(ctx, world, demos)
+    il = il_stage(ctx, world, demos, segmenter_of(ctx, world, demos))
     make, agent_config = policy_agent(cfg, il, "il")
     return eval_metrics(eval_stage(ctx, eval_world(ctx), il, make, agent_config))
 
@@ -37,7 +39,7 @@ def run_il(cfg: DictConfig) -> dict:
 def run_rl(cfg: DictConfig) -> dict:
     ctx = setup_run(cfg)
     world = world_stage(ctx, "train")
-    rl = train_rl_stage(ctx, world)
+    rl = train_rl_stage(ctx, world, segmenter_of(ctx, world, demos_stage(ctx, world)))
     make, agent_config = policy_agent(cfg, rl, "rl")
     return eval_metrics(eval_stage(ctx, eval_world(ctx), rl, make, agent_config))
 
@@ -46,7 +48,7 @@ def run_rl_ft(cfg: DictConfig) -> dict:
     ctx = setup_run(cfg)
     world = world_stage(ctx, "train")
     demos = demos_stage(ctx, world)
-    il = il_stage(ctx, world, demos)
+    il = il_stage(ctx, world, demos, segmenter_of(ctx, world, demos))
     rl_ft = train_rl_ft_stage(ctx, world, il)
     make, agent_config = policy_agent(cfg, rl_ft, "rl_ft")
     return eval_metrics(eval_stage(ctx, eval_world(ctx), rl_ft, make, agent_config))
@@ -54,13 +56,15 @@ def run_rl_ft(cfg: DictConfig) -> dict:
 
 def run_semexp(cfg: DictConfig) -> dict:
     ctx = setup_run(cfg)
+    segmenter = segmenter_of(ctx, world_stage(ctx, "train"))
     goal_policy = None
     if cfg.semexp.goal_policy == "learned":  # SemExp's global policy, trained with PPO on train homes
-        goal_policy = train_semexp_stage(ctx, world_stage(ctx, "train"))
+        goal_policy = train_semexp_stage(ctx, world_stage(ctx, "train"), segmenter)
     agent_config = {"kind": "semexp", "agent": to_plain(cfg.semexp), "mode": eval_mode(cfg, "semexp"),
-                    "checkpoint": goal_policy.key if goal_policy is not None else None}
-    factory = semexp_agent_factory(cfg, goal_policy)
-    return eval_metrics(eval_stage(ctx, eval_world(ctx), goal_policy, factory, agent_config))
+                    "checkpoint": goal_policy.key if goal_policy is not None else None,
+                    "segmenter": segmenter.key}
+    factory = semexp_agent_factory(cfg, goal_policy, segmenter)
+    return eval_metrics(eval_stage(ctx, eval_world(ctx), goal_policy or segmenter, factory, agent_config))
 
 
 def run_navllm(cfg: DictConfig) -> dict:
@@ -72,7 +76,7 @@ def run_navllm(cfg: DictConfig) -> dict:
     # the IL collector: the history source, and the source of the fine-tuning examples' P_SOTA.
     # After llm and obs_encoder, so that a parallel job computes those while another trains IL.
     needs_il = cfg.model.history == "collector" or bool(cfg.model.finetune)
-    il = il_stage(ctx, world, demos) if needs_il else None
+    il = il_stage(ctx, world, demos, segmenter_of(ctx, world, demos)) if needs_il else None
     finetuned = None
     if cfg.model.finetune:
         examples = examples_stage(ctx, world, demos, il, obs_enc)
@@ -88,6 +92,12 @@ def run_navllm(cfg: DictConfig) -> dict:
     agent_stage = finetuned or il
     factory = navllm_agent_factory(cfg, llm, obs_enc, il, finetuned)
     return eval_metrics(eval_stage(ctx, eval_world(ctx), agent_stage, factory, agent_config))
+
+
+def segmenter_of(ctx, train_world, demos=None) -> "StageOutput":
+    """The segmenter, trained on the train demos' frames and scored on the val split's."""
+    demos = demos if demos is not None else demos_stage(ctx, train_world)
+    return segmenter_stage(ctx, demos, world_stage(ctx, "val"))
 
 
 def eval_world(ctx) -> "StageOutput":

@@ -1,11 +1,15 @@
 """Every cached stage of navllm, in the order data flows through them.
 
-    world ──> demos ──> train_il ──> eval                              (il)
-      │                     └──────> train_rl_ft ──> eval              (rl_ft)
-      ├──> train_rl ──> eval                                           (rl)
-      ├──> eval                                                        (semexp)
-      └──> demos, train_il ──> llm, obs_encoder ──> examples ──> finetune ──> eval
-                                                                       (NavLLM variants)
+    world ──> demos ──> segmenter ──> train_il ──> eval                (il)
+      │                     │             └──────> train_rl_ft ──> eval  (rl_ft)
+      │                     ├──> train_rl ──> eval                       (rl)
+      │                     └──> eval                                    (semexp)
+      └──> demos, segmenter, train_il ──> llm, obs_encoder ──> examples ──> finetune ──> eval
+                                                                         (NavLLM variants)
+
+The segmenter (trained on train demos' frames, scored on val frames) is what every agent and
+every policy that reads `goal_mask` sees of the goal categories: evaluation envs have no
+semantic sensor (`env_factory`).
 
 A stage function takes the run context and the upstream stages it reads, and returns the
 `StageOutput` later stages consume. `run_stage` (navllm/tracking/stage_cache.py) caches it by
@@ -128,11 +132,56 @@ def demos_stage(ctx: RunContext, world: StageOutput) -> StageOutput:
     return run_stage(ctx, "demos", config, {"world": world}, compute)
 
 
+# --- the segmenter (stands in for SemExp's Mask R-CNN; feeds goal_mask and SemExp's map) -----
+
+
+SEGMENTER_SCORES_FILE = "segmenter_val.csv"
+
+
+def segmenter_stage(ctx: RunContext, demos: StageOutput, val_world: StageOutput) -> StageOutput:
+    """Train the segmenter on the first train demos' replayed frames (the sensor's labels) and
+    score it on frames at the val episodes' starts (`val_world`'s val split): per-class IoU,
+    precision and recall as metrics and a table."""
+    from navllm.demos import replay
+    from navllm.training.segmenter import frames_of, render_views, train_segmenter
+
+    cfg = ctx.cfg
+    tcfg = cfg.training.segmenter
+
+    def compute(workdir: Path) -> dict:
+        arrays = replay(demo_subset(demos, tcfg.episodes), cfg.sim, num_workers=int(cfg.workers), progress=True)
+        train = frames_of(arrays)
+        del arrays
+        val = render_views(load_episodes_of(val_world, "val"), to_plain(cfg.sim), int(tcfg.val_views))
+        _, scores = train_segmenter(train, val, cfg.segmenter, tcfg, workdir, log_metric=log_metric)
+        table = pd.DataFrame(scores)
+        table.to_csv(workdir / SEGMENTER_SCORES_FILE, index=False)
+        mlflow.log_artifact(str(workdir / SEGMENTER_SCORES_FILE))
+        metrics = {"train_frames": len(train["rgb"]), "val_frames": len(val["rgb"])}
+        for row in scores:
+            for k in ("iou", "precision", "recall"):
+                if np.isfinite(row[k]):
+                    metrics[f"val_{k}_{row['class']}"] = row[k]
+        goals = table.iloc[1:-1]  # the six goal categories
+        metrics["val_goal_mean_iou"] = float(goals["iou"].mean())  # NaN-skipping
+        return metrics
+
+    config = {"segmenter": cfg.segmenter, "training": tcfg, "sim": cfg.sim}
+    return run_stage(ctx, "segmenter", config, {"demos": demos, "world": val_world}, compute)
+
+
+def segmenter_checkpoint(stage: StageOutput) -> Path:
+    from navllm.models.segmenter import SEGMENTER_FILE
+
+    return stage.path(SEGMENTER_FILE)
+
+
 # --- IL (PIRLNav behaviour cloning; also the NavLLM history collector) ---------------
 
 
-def il_stage(ctx: RunContext, world: StageOutput, demos: StageOutput) -> StageOutput:
+def il_stage(ctx: RunContext, world: StageOutput, demos: StageOutput, segmenter: StageOutput) -> StageOutput:
     from navllm.demos import load_demos, replay
+    from navllm.models.segmenter import load_segmenter
     from navllm.training.il import train_il
 
     cfg = ctx.cfg
@@ -140,28 +189,31 @@ def il_stage(ctx: RunContext, world: StageOutput, demos: StageOutput) -> StageOu
     def compute(workdir: Path) -> dict:
         demo_list = load_demos(demos.path(DEMOS_FILE))
         arrays = replay(demo_list, cfg.sim, num_workers=int(cfg.workers), progress=True)
-        train_il(arrays, cfg, workdir, log_metric=log_metric, progress=True)
+        train_il(arrays, cfg, workdir, log_metric=log_metric, progress=True,
+                 segmenter=load_segmenter(segmenter_checkpoint(segmenter)))
         return {}
 
     config = {"policy": cfg.policy, "il": cfg.training.il, "seed": cfg.seed}
-    return run_stage(ctx, "train_il", config, {"world": world, "demos": demos}, compute)
+    upstream = {"world": world, "demos": demos, "segmenter": segmenter}
+    return run_stage(ctx, "train_il", config, upstream, compute)
 
 
 # --- RL: DD-PPO from scratch, and PIRLNav's RL fine-tuning of the IL checkpoint ---------
 
 
-def train_rl_stage(ctx: RunContext, world: StageOutput) -> StageOutput:
+def train_rl_stage(ctx: RunContext, world: StageOutput, segmenter: StageOutput) -> StageOutput:
     from navllm.training.ddppo import train_rl
 
     cfg = ctx.cfg
 
     def compute(workdir: Path) -> dict:
         episodes = load_episodes_of(world, "train")
-        train_rl(cfg, episodes, workdir, log_metric=log_metric, progress=True)
+        train_rl(cfg, episodes, workdir, log_metric=log_metric, progress=True,
+                 segmenter=segmenter_checkpoint(segmenter))
         return {}
 
     config = {"policy": cfg.policy, "ppo": cfg.training.ppo, "seed": cfg.seed}
-    return run_stage(ctx, "train_rl", config, {"world": world}, compute)
+    return run_stage(ctx, "train_rl", config, {"world": world, "segmenter": segmenter}, compute)
 
 
 
@@ -182,7 +234,8 @@ def train_rl_ft_stage(ctx: RunContext, world: StageOutput, il: StageOutput) -> S
 # --- SemExp's global policy (PPO over the semantic map) ---------------------------------------
 
 
-def train_semexp_stage(ctx: RunContext, world: StageOutput) -> StageOutput:
+def train_semexp_stage(ctx: RunContext, world: StageOutput, segmenter: StageOutput) -> StageOutput:
+    from navllm.models.segmenter import load_segmenter
     from navllm.training.semexp import train_semexp
 
     cfg = ctx.cfg
@@ -190,11 +243,12 @@ def train_semexp_stage(ctx: RunContext, world: StageOutput) -> StageOutput:
     def compute(workdir: Path) -> dict:
         episodes = load_episodes_of(world, "train")
         train_semexp(cfg.semexp, cfg.training.semexp, cfg.sim, episodes, int(cfg.seed), workdir,
-                     log_metric=log_metric, progress=True)
+                     log_metric=log_metric, progress=True,
+                     segmenter=load_segmenter(segmenter_checkpoint(segmenter)))
         return {}
 
     config = {"semexp": cfg.semexp, "train": cfg.training.semexp, "seed": cfg.seed}
-    return run_stage(ctx, "train_semexp", config, {"world": world}, compute)
+    return run_stage(ctx, "train_semexp", config, {"world": world, "segmenter": segmenter}, compute)
 
 
 # --- NavLLM (the paper's method and its variants) -------------------------------------
@@ -329,12 +383,13 @@ def finetune_stage(ctx: RunContext, examples: StageOutput, llm: StageOutput | No
 
 
 def env_factory(cfg: DictConfig, split: str) -> Callable:
-    """Builds the evaluation env in a worker; `eval.max_steps` caps episodes (default 500)."""
+    """Builds the evaluation env in a worker; `eval.max_steps` caps episodes (default 500). It
+    has no semantic sensor: ground truth may train or score a method, never feed it."""
     from navllm.sim.env import ObjectNavEnv
 
     sim_cfg = OmegaConf.to_container(cfg.sim, resolve=True)
     sim_cfg["max_steps"] = int(cfg.eval.max_steps)
-    return functools.partial(ObjectNavEnv, sim_cfg=sim_cfg, split=split)
+    return functools.partial(ObjectNavEnv, sim_cfg=sim_cfg, split=split, semantic_sensor=False)
 
 
 # Each method's own paper's evaluation mode (`eval.mode: default`): habitat-baselines (PIRLNav)
@@ -474,11 +529,13 @@ def navllm_agent_factory(cfg: DictConfig, llm, obs_enc, il, finetuned: StageOutp
     return make
 
 
-def semexp_agent_factory(cfg: DictConfig, goal_policy: StageOutput | None) -> Callable:
+def semexp_agent_factory(cfg: DictConfig, goal_policy: StageOutput | None, segmenter: StageOutput) -> Callable:
     """SemExp with its learned global policy (the train_semexp stage) or, with
-    `semexp.goal_policy=frontier` (goal_policy None), the frontier rule."""
+    `semexp.goal_policy=frontier` (goal_policy None), the frontier rule; its map's semantic
+    channels are the segmenter stage's labels."""
     agent_cfg = OmegaConf.to_container(cfg.semexp, resolve=True)
     sim_cfg = OmegaConf.to_container(cfg.sim, resolve=True)
+    checkpoint = segmenter_checkpoint(segmenter)
     net_file = None
     if goal_policy is not None:
         from navllm.models.semexp_goal import GOAL_NET_FILE
@@ -486,6 +543,7 @@ def semexp_agent_factory(cfg: DictConfig, goal_policy: StageOutput | None) -> Ca
         net_file = goal_policy.path(GOAL_NET_FILE)
 
     def make():
+        from navllm.models.segmenter import load_segmenter
         from navllm.models.semexp import SemExpAgent, SemExpConfig
         from navllm.config_values import to_dataclass
         from navllm.models.semexp_goal import LearnedGoalPolicy, load_goal_net
@@ -495,6 +553,6 @@ def semexp_agent_factory(cfg: DictConfig, goal_policy: StageOutput | None) -> Ca
         if net_file is not None:
             policy = LearnedGoalPolicy(load_goal_net(net_file, typed.goal_net), typed.goal_net,
                                        frontier_reached_m=typed.frontier_reached_m)
-        return SemExpAgent(typed, sim_cfg, goal_policy=policy)
+        return SemExpAgent(typed, sim_cfg, load_segmenter(checkpoint), goal_policy=policy)
 
     return make

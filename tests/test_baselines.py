@@ -104,6 +104,17 @@ def test_semexp_end_to_end(store):
         "tags.`navllm.stage` = 'eval' and tags.`navllm.variant` = 'semexp'")) == 1
 
 
+def untrained_segmenter(cfg, directory):
+    """A freshly initialised segmenter checkpoint (the tiny policy's goal_mask reads one)."""
+    from navllm.models.segmenter import Segmenter, save_segmenter
+
+    path = directory / "segmenter.safetensors"
+    if not path.exists():
+        torch.manual_seed(0)
+        save_segmenter(path, Segmenter(OmegaConf.to_container(cfg.segmenter, resolve=True)))
+    return path
+
+
 def test_rl_training_resumes_from_its_checkpoint(tmp_path):
     from navllm.sim.episodes import make_episodes
 
@@ -114,12 +125,13 @@ def test_rl_training_resumes_from_its_checkpoint(tmp_path):
     cfg = load_config([*base, "training.ppo.updates=2"])
     episodes = make_episodes("train", cfg.sim, 0)[:4]
     steps = []
-    first = train_rl(cfg, episodes, tmp_path, log_metric=lambda k, v, s: steps.append(s))
+    segmenter = untrained_segmenter(cfg, tmp_path.parent)
+    first = train_rl(cfg, episodes, tmp_path, log_metric=lambda k, v, s: steps.append(s), segmenter=segmenter)
     assert read_metadata(first)["update"] == "2"
     assert latest_checkpoint(tmp_path).name == "checkpoint_00000002.safetensors"
     cfg = load_config([*base, "training.ppo.updates=3"])  # e.g. the stage was killed after update 2
     steps.clear()
-    out = train_rl(cfg, episodes, tmp_path, log_metric=lambda k, v, s: steps.append(s))
+    out = train_rl(cfg, episodes, tmp_path, log_metric=lambda k, v, s: steps.append(s), segmenter=segmenter)
     assert set(steps) == {2} and read_metadata(out)["update"] == "3"
 
 
@@ -156,7 +168,8 @@ def _assert_resume_is_exact(train, overrides, tmp_path, updates=4, stop=2):
 def _train_rl(cfg, workdir, log_metric):
     from navllm.sim.episodes import make_episodes
 
-    return train_rl(cfg, make_episodes("train", cfg.sim, 0)[:4], workdir, log_metric=log_metric)
+    return train_rl(cfg, make_episodes("train", cfg.sim, 0)[:4], workdir, log_metric=log_metric,
+                    segmenter=untrained_segmenter(cfg, workdir.parent))
 
 
 def _train_rl_ft(cfg, workdir, log_metric):
@@ -167,7 +180,11 @@ def _train_rl_ft(cfg, workdir, log_metric):
     il = workdir.parent / "il_policy.safetensors"
     if not il.exists():  # a freshly initialised policy stands in for the IL checkpoint
         torch.manual_seed(0)
-        save_policy(il, ILPolicy(OmegaConf.to_container(cfg.policy, resolve=True)))
+        from navllm.models.segmenter import load_segmenter
+
+        segmenter = load_segmenter(untrained_segmenter(cfg, workdir.parent))
+        torch.manual_seed(0)
+        save_policy(il, ILPolicy(OmegaConf.to_container(cfg.policy, resolve=True), segmenter))
     return train_rl_ft(cfg, il, make_episodes("train", cfg.sim, 0)[:4], workdir, log_metric=log_metric)
 
 

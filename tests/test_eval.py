@@ -18,6 +18,7 @@ from navllm.config import load_config
 from navllm.eval.agent import RandomAgent
 from navllm.eval.evaluate import evaluate
 from navllm.models.il_policy import ILAgent, ILPolicy
+from navllm.models.segmenter import Segmenter
 from navllm.sim.episodes import Episode, episode_seed, make_episodes
 
 logging.disable_progress_bar()
@@ -45,7 +46,7 @@ def policy(cfg):
     policy_cfg = OmegaConf.to_container(cfg.policy, resolve=True)
     policy_cfg["image_size"] = list(cfg.sim.image_size)
     torch.manual_seed(0)
-    policy = ILPolicy(policy_cfg).eval()
+    policy = ILPolicy(policy_cfg, Segmenter(OmegaConf.to_container(cfg.segmenter, resolve=True))).eval()
     with torch.no_grad():
         policy.actor.bias[0] = -2.0
     return policy
@@ -78,14 +79,13 @@ def make_navllm_window(cfg, policy, tmp_path_factory):
 def make_semexp(cfg, policy, tmp_path_factory):
     from navllm.models.semexp import SemExpAgent
 
-    import torch
-
     from navllm.models.semexp_goal import GoalNet, GoalNetConfig, LearnedGoalPolicy
 
-    torch.manual_seed(0)  # an untrained global policy: what matters here is that it is per-episode pure
+    torch.manual_seed(0)  # an untrained global policy and segmenter: what matters here is that it is per-episode pure
     net_cfg = GoalNetConfig(**cfg.semexp.goal_net)
     return SemExpAgent(OmegaConf.to_container(cfg.semexp, resolve=True),
                        OmegaConf.to_container(cfg.sim, resolve=True),
+                       Segmenter(OmegaConf.to_container(cfg.segmenter, resolve=True)),
                        goal_policy=LearnedGoalPolicy(GoalNet(net_cfg), net_cfg))
 
 
@@ -108,6 +108,34 @@ def test_records_do_not_depend_on_num_envs_or_the_other_episodes(cfg, episodes, 
     if make_agent is make_il:
         steps = [r["steps"] for r in runs[1]]
         assert max(steps) == max_steps and len(set(steps)) > 3, steps
+
+
+@pytest.mark.parametrize("make_agent", [make_il, make_navllm, make_navllm_window, make_semexp],
+                         ids=["il_rl_rl_ft", "navllm", "navllm_window", "semexp"])
+def test_no_method_can_read_the_semantic_sensor_at_evaluation(cfg, episodes, policy, make_agent, monkeypatch,
+                                                              tmp_path_factory):
+    """Every agent kind (IL, RL and RL_Ft are ILAgents) plays on the eval env factory's envs,
+    whose observations have no `semantic` key and whose simulator raises if asked for it."""
+    from navllm.sim.world import World
+    from navllm.stages import env_factory
+
+    render = World.render
+
+    def no_semantics(self, pose, semantic=True):
+        if semantic:
+            raise AssertionError("an evaluation env asked the simulator for the semantic image")
+        return render(self, pose, semantic=False)
+
+    monkeypatch.setattr(World, "render", no_semantics)  # num_envs=1: the env steps in this process
+    cfg = OmegaConf.merge(cfg, {"eval": {"max_steps": 6}})
+    env = env_factory(cfg, "val")(episodes=episodes[:1])
+    assert "semantic" not in env.observation_space.spaces
+    obs, _ = env.reset()
+    assert "semantic" not in obs and "semantic" not in env.step(1)[0]
+    env.close()
+    agent = make_agent(cfg, policy, tmp_path_factory)
+    records = evaluate(agent, episodes[:2], env_factory(cfg, "val"), num_envs=1, progress=False)
+    assert [r["steps"] for r in records] and all(0 < r["steps"] <= 6 for r in records)
 
 
 def test_fixed_forward_batch_makes_a_row_independent_of_its_company(policy):

@@ -154,26 +154,65 @@ def test_il_agent_protocol():
         agent.act(o, np.array([0, 3]))
 
 
-def test_extra_inputs_read_the_goal_pixels_and_depth():
+class FixedLabels(torch.nn.Module):
+    """A stand-in segmenter that labels every frame with `labels` (to check the grid arithmetic)."""
+
+    def __init__(self, labels):
+        super().__init__()
+        self.labels = labels
+        self.cfg = type("Cfg", (), {"obs_keys": ("rgb",)})()
+
+    def predict(self, obs):
+        return self.labels[: len(obs["rgb"])]
+
+
+def test_extra_inputs_read_the_segmenters_goal_pixels_and_depth():
+    from navllm.models.il_policy import goal_grid
+
     cfg = {**TINY, "extra_inputs": ["goal_mask", "depth"], "extra_grid": 4}
-    torch.manual_seed(0)
-    policy = ILPolicy(cfg).eval()
-    assert policy.obs_keys == ("rgb", "gps", "compass", "objectgoal", "semantic", "depth")
+    with pytest.raises(ValueError, match="segmenter"):  # goal_mask never falls back to the sensor
+        ILPolicy(cfg)
     B = 2
+    labels = torch.full((B, 16, 16, 1), -1, dtype=torch.int8)
+    labels[:, :4, :4] = 2       # the goal in the top-left cell ...
+    labels[1, :4, :4] = 3       # ... but for env 1 it is another category there
+    torch.manual_seed(0)
+    policy = ILPolicy(cfg, FixedLabels(labels)).eval()
+    assert policy.obs_keys == ("rgb", "gps", "compass", "objectgoal", "depth")  # no semantic
     obs = _obs(0, B)
     obs["objectgoal"] = torch.tensor([[2], [2]])
-    obs["semantic"] = torch.full((B, 16, 16, 1), -1, dtype=torch.int8)
-    obs["semantic"][:, :4, :4] = 2       # the goal in the top-left cell ...
-    obs["semantic"][1, :4, :4] = 3       # ... but for env 1 it is another category there
     obs["depth"] = torch.full((B, 16, 16, 1), 0.5)
     feats = policy._extra_features(obs, obs["objectgoal"][:, 0], B)
     assert feats.shape == (B, 2 * 16)
     assert feats[0, 0] == 1.0 and feats[0, 1:16].sum() == 0 and feats[1, :16].sum() == 0
     assert torch.allclose(feats[:, 16:], torch.full((B, 16), 0.5))
+    # precomputed labels (what IL training passes) give the same features as the segmenter's
+    grid = goal_grid(labels, obs["objectgoal"][:, 0], 4)
+    assert torch.equal(feats[:, :16], grid.flatten(1))
+    assert torch.equal(policy._extra_features({**obs, "segmentation": labels}, obs["objectgoal"][:, 0], B), feats)
     with torch.no_grad():
         out = policy(obs, torch.zeros(B, dtype=torch.long))
     assert not torch.allclose(out.logits[0], out.logits[1])  # only the goal pixels differ
-    with pytest.raises(KeyError, match="semantic"):
-        policy({k: v for k, v in obs.items() if k != "semantic"}, torch.zeros(B, dtype=torch.long))
+    with pytest.raises(KeyError, match="depth"):
+        policy({k: v for k, v in obs.items() if k != "depth"}, torch.zeros(B, dtype=torch.long))
     with pytest.raises(ValueError, match="extra_inputs"):
         ILPolicy({**TINY, "extra_inputs": ["lidar"]})
+
+
+def test_a_policy_checkpoint_holds_its_frozen_segmenter(tmp_path):
+    from navllm.models.segmenter import Segmenter
+
+    cfg = {**TINY, "extra_inputs": ["goal_mask"], "extra_grid": 4}
+    torch.manual_seed(0)
+    policy = ILPolicy(cfg, Segmenter({"channels": [4, 8], "groups": 2})).eval()
+    assert not any(p.requires_grad for p in policy.segmenter.parameters())
+    policy.train()
+    assert not policy.segmenter.training  # frozen, even when the policy trains
+    path = save_policy(tmp_path / "p.safetensors", policy.eval())
+    loaded = load_policy(path)
+    assert loaded.segmenter.cfg.channels == [4, 8]
+    obs = _obs(0, 3)
+    obs["depth"] = torch.rand(3, 16, 16, 1)
+    with torch.no_grad():
+        assert torch.equal(policy(obs, torch.zeros(3, dtype=torch.long)).logits,
+                           loaded(obs, torch.zeros(3, dtype=torch.long)).logits)

@@ -94,6 +94,18 @@ def test_planner_goes_around_a_mapped_obstacle():
 # --- the agent in the simulator, in hand-built homes ------------------------------------------
 
 
+class SensorLabels:
+    """Perfect perception for these planning tests: the env's semantic image as the segmenter's
+    labels (evaluation never has it: navllm.stages.env_factory builds envs without the sensor)."""
+
+    cfg = type("Cfg", (), {"obs_keys": ("semantic",)})()
+
+    def predict(self, obs):
+        import torch
+
+        return torch.as_tensor(np.asarray(obs["semantic"]))
+
+
 def play(monkeypatch, home, start, heading, goal_category, max_steps=300, image_size=(32, 32)):
     """Run SemExpAgent in ObjectNavEnv on a hand-built home; returns (actions, last info)."""
     import navllm.sim.env as env_mod
@@ -106,7 +118,7 @@ def play(monkeypatch, home, start, heading, goal_category, max_steps=300, image_
     env = ObjectNavEnv(sim_cfg=sim, split="val")
     ep = Episode("hand_0", "val", -1, start, heading, goal_category, 0.0)
     obs, info = env.reset(options={"episode": ep})
-    agent = SemExpAgent({"goal_policy": "frontier"}, sim)  # the planner, with the frontier rule
+    agent = SemExpAgent({"goal_policy": "frontier"}, sim, SensorLabels())  # the planner, with the frontier rule
     agent.reset(1)
     agent.start_episode(0, ep)
     actions, distances = [], []
@@ -169,7 +181,7 @@ def test_config_errors_name_the_key():
 
 def test_learned_goal_policy_needs_its_network():
     with pytest.raises(ValueError, match="train_semexp"):
-        SemExpAgent({"goal_policy": "learned"}, SIM)
+        SemExpAgent({"goal_policy": "learned"}, SIM, SensorLabels())
 
 
 def test_learned_goal_policy_picks_a_block_with_candidates_never_its_own():

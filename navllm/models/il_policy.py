@@ -17,10 +17,15 @@ zeroed and the previous-action index forced to 0 before that step.
 
 `extra_inputs` (PIRLNav and the `paper` profile: none) add coarse views of other sensors:
 `goal_mask`, the fraction of each cell of a `extra_grid` x `extra_grid` layout of the frame
-that the semantic sensor labels as the goal category, and `depth`, each cell's mean depth.
-They stand in for what PIRLNav's ResNet learns from 77k demonstrations and that a few hundred
-cannot teach (which pixels are the goal, how far the wall is), as Habitat-Web's IL agent reads
-a pretrained segmenter's output. `ILPolicy.obs_keys` names the observation keys it reads.
+that the segmenter (navllm/models/segmenter.py, trained on train homes with the semantic
+sensor's labels) labels as the goal category, and `depth`, each cell's mean depth. They stand
+in for what PIRLNav's ResNet learns from 77k demonstrations and that a few hundred cannot teach
+(which pixels are the goal, how far the wall is), as Habitat-Web's IL agent reads a pretrained
+segmenter's output. The semantic sensor itself is never read: a policy with `goal_mask` holds
+its frozen segmenter (`ILPolicy(cfg, segmenter)`, saved in its checkpoint), and `goal_grid` is
+the one path from a frame to the goal grid, in training and evaluation alike (IL training may
+pass the segmenter's labels, computed once per frame by `segment`, as `obs["segmentation"]`).
+`ILPolicy.obs_keys` names the observation keys it reads.
 
 Checkpoints are safetensors (`save_policy` / `load_policy`), the config rides in the metadata.
 """
@@ -41,11 +46,14 @@ import torch.nn.functional as F
 from navllm.checkpoints import load_weights, read_metadata, save_weights
 from navllm.config_values import to_dataclass
 from navllm.models.resnet import ResNetEncoder
+from navllm.models.segmenter import Segmenter, segment
 from navllm.sim.episodes import episode_seed
 
 FORMAT_VERSION = "1"
 BASE_OBS_KEYS = ("rgb", "gps", "compass", "objectgoal")
-EXTRA_INPUTS = {"goal_mask": "semantic", "depth": "depth"}  # extra input -> the sensor it reads
+EXTRA_INPUTS = {"goal_mask": "rgb", "depth": "depth"}  # extra input -> the sensor it reads (goal_mask:
+# the segmenter's, which also reads depth when its config says so: ILPolicy.obs_keys)
+SEGMENTATION_KEY = "segmentation"  # optional obs key: the segmenter's labels, precomputed (`segment`)
 
 
 # --- configuration (the schema of conf/models/policy/pirlnav.yaml, cfg.policy) -------------
@@ -99,8 +107,8 @@ class PolicyConfig:
 
     @property
     def obs_keys(self) -> tuple[str, ...]:
-        """The observation keys the policy reads."""
-        return BASE_OBS_KEYS + tuple(EXTRA_INPUTS[x] for x in self.extra_inputs)
+        """The observation keys the policy reads (without its segmenter's: see ILPolicy.obs_keys)."""
+        return tuple(dict.fromkeys(BASE_OBS_KEYS + tuple(EXTRA_INPUTS[x] for x in self.extra_inputs)))
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -116,11 +124,28 @@ class PolicyOutput(NamedTuple):
     features: torch.Tensor  # (T, B, hidden_size) or (B, hidden_size): per-step GRU outputs
 
 
+# --- the goal grid: segmenter labels -> goal_mask (the one path, training and evaluation) --------
+
+
+def goal_grid(labels: torch.Tensor, goal: torch.Tensor, grid: int) -> torch.Tensor:
+    """(n, grid, grid): per cell, the fraction of pixels labelled as each row's goal category;
+    `labels` (n, H, W[, 1]) from `segment`, `goal` (n,) category ids."""
+    n = goal.shape[0]
+    labels = labels.reshape(n, *labels.shape[1:3]).to(goal.device).long()
+    return F.adaptive_avg_pool2d((labels == goal[:, None, None]).float()[:, None], grid)[:, 0]
+
+
 class ILPolicy(nn.Module):
-    def __init__(self, cfg: PolicyConfig | Mapping[str, Any]):
+    def __init__(self, cfg: PolicyConfig | Mapping[str, Any], segmenter: Segmenter | None = None):
         super().__init__()
         cfg = to_dataclass(PolicyConfig, cfg)
         self.cfg = cfg
+        if "goal_mask" in cfg.extra_inputs and segmenter is None:
+            raise ValueError("policy.extra_inputs has goal_mask, which reads a trained segmenter's labels "
+                             "(never the semantic sensor): pass segmenter=load_segmenter(path), the "
+                             "segmenter stage's checkpoint (navllm.models.segmenter)")
+        # frozen: a part of the policy's perception, not of what BC or PPO trains
+        self.segmenter = segmenter.eval().requires_grad_(False) if "goal_mask" in cfg.extra_inputs else None
         v, a = cfg.visual, cfg.augment
         side = min(cfg.image_size) // max(1, v.downsample)
         augment = None
@@ -161,7 +186,14 @@ class ILPolicy(nn.Module):
 
     @property
     def obs_keys(self) -> tuple[str, ...]:
-        return self.cfg.obs_keys
+        keys = self.cfg.obs_keys + (self.segmenter.cfg.obs_keys if self.segmenter is not None else ())
+        return tuple(dict.fromkeys(keys))
+
+    def train(self, mode: bool = True) -> "ILPolicy":
+        super().train(mode)
+        if self.segmenter is not None:
+            self.segmenter.eval()  # frozen: always the network that was scored
+        return self
 
     @property
     def num_recurrent_layers(self) -> int:
@@ -215,16 +247,21 @@ class ILPolicy(nn.Module):
         return torch.cat(parts, dim=1).view(T, B, -1)
 
     def _extra_features(self, obs: Mapping[str, torch.Tensor], goal: torch.Tensor, n: int) -> torch.Tensor:
-        """(n, len(extra_inputs) * grid^2): per-cell goal-pixel fraction and mean depth."""
+        """(n, len(extra_inputs) * grid^2): per-cell goal-pixel fraction (of the segmenter's
+        labels) and mean depth."""
         device, grid, maps = self.actor.weight.device, self.cfg.extra_grid, []
         H, W = obs["rgb"].shape[-3:-1]
         for name in self.cfg.extra_inputs:
             if name == "goal_mask":
-                semantic = obs["semantic"].to(device).reshape(n, H, W).long()
-                maps.append((semantic == goal[:, None, None]).float())
+                labels = obs.get(SEGMENTATION_KEY)
+                if labels is None:
+                    flat = {k: obs[k].reshape(n, *obs[k].shape[-3:]) for k in self.segmenter.cfg.obs_keys}
+                    labels = segment(self.segmenter, flat)
+                maps.append(goal_grid(labels.reshape(n, H, W), goal, grid))
             else:  # depth, in [0, 1] of the sensor's range
-                maps.append(obs["depth"].to(device, torch.float32).reshape(n, H, W))
-        return F.adaptive_avg_pool2d(torch.stack(maps, dim=1), grid).flatten(1)
+                depth = obs["depth"].to(device, torch.float32).reshape(n, 1, H, W)
+                maps.append(F.adaptive_avg_pool2d(depth, grid)[:, 0])
+        return torch.stack(maps, dim=1).flatten(1)
 
     def _run_rnn(self, x: torch.Tensor, hidden: torch.Tensor, episode_start: torch.Tensor):
         """GRU over (T, B, D) with per-env resets: split at every step where some env starts."""
@@ -293,6 +330,8 @@ def save_policy(path: str | Path, policy: ILPolicy, cfg_dict: Mapping[str, Any] 
     cfg = to_dataclass(PolicyConfig, cfg_dict if cfg_dict is not None else policy.cfg)
     metadata = {"format": "navllm.il_policy", "format_version": FORMAT_VERSION,
                 "policy_config": json.dumps(cfg.to_dict(), sort_keys=True)}
+    if policy.segmenter is not None:  # its weights are in the state dict, under segmenter.*
+        metadata["segmenter_config"] = json.dumps(policy.segmenter.cfg.to_dict(), sort_keys=True)
     metadata.update(extra_metadata or {})
     return save_weights(path, policy.state_dict(), metadata)
 
@@ -305,7 +344,8 @@ def load_policy(path: str | Path, device: torch.device | str = "cpu") -> ILPolic
     meta = read_metadata(path)
     if "policy_config" not in meta:
         raise ValueError(f"{path} has no 'policy_config' metadata: not written by navllm save_policy")
-    policy = ILPolicy(json.loads(meta["policy_config"]))
+    segmenter = Segmenter(json.loads(meta["segmenter_config"])) if "segmenter_config" in meta else None
+    policy = ILPolicy(json.loads(meta["policy_config"]), segmenter)
     tensors = load_weights(path)
     prefix = "model." if any(k.startswith("model.") for k in tensors) else ""
     state = {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}

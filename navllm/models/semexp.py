@@ -20,9 +20,10 @@
       radius) of a goal-category cell, measured around the other obstacles on the map (so never
       through a wall); before that, the planner heads for the cells where this holds.
 
-The semantic channel comes from the simulator's ground-truth semantic image: it stands in for
-SemExp's Mask R-CNN (which would need a detector trained on these procedural objects), so this
-baseline's perception is perfect and its failures are exploration and planning failures.
+The semantic channel comes from the segmenter's labels (navllm/models/segmenter.py, a tiny U-Net
+trained on train-home frames with the semantic sensor's labels): it stands in for SemExp's Mask
+R-CNN. The agent never reads the semantic sensor; its recognition errors (missed or phantom goal
+pixels) are part of its failures, as Mask R-CNN's are in the paper.
 """
 from __future__ import annotations
 
@@ -35,6 +36,7 @@ from scipy import ndimage
 
 from navllm.config_values import to_dataclass, to_plain
 from navllm.models.semexp_goal import GoalNetConfig
+from navllm.models.segmenter import segment
 from navllm.sim.actions import MOVE_FORWARD, NUM_ACTIONS, STOP, TURN_LEFT, TURN_RIGHT
 from navllm.sim.categories import NUM_CATEGORIES
 from navllm.sim.grid import descend, distance_field, wrap_angle
@@ -422,15 +424,19 @@ class _EnvState:
 
 
 class SemExpAgent:
-    """Keeps one map per env; needs `depth`, `semantic`, `gps`, `compass`, `objectgoal`.
+    """Keeps one map per env; needs `depth`, `gps`, `compass`, `objectgoal` and what its
+    `segmenter` reads (rgb, depth): the map's semantic channels are the segmenter's labels
+    (`navllm.models.segmenter.segment`; a `Segmenter`, or any object with `cfg.obs_keys` and
+    `predict(obs) -> labels (N, H, W, 1)` in the sensor's ids).
 
     `goal_policy` is an object with `choose(map, pose, avoid, category) -> cells`: the learned
     policy (navllm.models.semexp_goal.LearnedGoalPolicy, which `goal_policy: learned` needs) or,
     by default with `goal_policy: frontier`, the frontier rule."""
 
     def __init__(self, cfg: SemExpConfig | Mapping[str, Any] | None, sim_cfg: Mapping[str, Any],
-                 goal_policy=None):
+                 segmenter, goal_policy=None):
         self.cfg = to_dataclass(SemExpConfig, cfg)
+        self.segmenter = segmenter
         self.cam = Camera.from_sim(sim_cfg)
         self.planner = LocalPlanner(self.cfg)
         if goal_policy is None:
@@ -455,23 +461,25 @@ class SemExpAgent:
         return _EnvState(map=SemanticMap(self.cfg, self.cam), spin_left=spins)
 
     def act(self, obs: Mapping[str, np.ndarray], envs) -> np.ndarray:
-        for key in ("depth", "semantic", "gps", "compass", "objectgoal"):
+        for key in ("depth", "gps", "compass", "objectgoal", *self.segmenter.cfg.obs_keys):
             if key not in obs:
                 raise KeyError(f"SemExpAgent needs obs[{key!r}]; the observation dict has {sorted(obs)}")
+        labels = np.asarray(segment(self.segmenter, obs).cpu())  # one batched forward for all envs
         actions = np.zeros(len(envs), np.int64)
         for j, env in enumerate(envs):
-            actions[j] = self.step_env(self.states[env], {k: np.asarray(v[j]) for k, v in obs.items()})
+            actions[j] = self.step_env(self.states[env], {k: np.asarray(v[j]) for k, v in obs.items()}, labels[j])
         self.last_action_probs = np.eye(NUM_ACTIONS)[actions]
         return actions
 
-    def step_env(self, s: _EnvState, o: Mapping[str, np.ndarray]) -> int:
+    def step_env(self, s: _EnvState, o: Mapping[str, np.ndarray], labels: np.ndarray) -> int:
+        """One step of one env: `o` its observation, `labels` (H, W, 1) the segmenter's labels."""
         cfg = self.cfg
         pose = (float(o["gps"][0]), float(o["gps"][1]), float(o["compass"][0]))
         m = s.map
         if s.last_action == MOVE_FORWARD and s.last_pose is not None and \
                 math.hypot(pose[0] - s.last_pose[0], pose[1] - s.last_pose[1]) < 0.5 * self.cam.forward_step:
             m.mark_collision(s.last_pose)
-        m.update(o["depth"], o["semantic"], pose, s.tilt)
+        m.update(o["depth"], labels, pose, s.tilt)
         category = int(o["objectgoal"].reshape(-1)[0])
         s.category = category
         action = self._decide(s, pose, category)

@@ -31,23 +31,31 @@ from navllm.sim.navgrid import NavGrid
 from navllm.sim.world import shared_world
 
 
-def observation_space(sim_cfg) -> spaces.Dict:
+def observation_space(sim_cfg, semantic_sensor: bool = True) -> spaces.Dict:
+    """The observation space; without `semantic_sensor` (evaluation) it has no `semantic` key."""
     h, w = (int(v) for v in sim_cfg["image_size"])
-    return spaces.Dict({
+    sensors = {
         "rgb": spaces.Box(0, 255, (h, w, 3), np.uint8),
         "depth": spaces.Box(0.0, 1.0, (h, w, 1), np.float32),
         "semantic": spaces.Box(-1, OTHER, (h, w, 1), np.int8),
         "gps": spaces.Box(-np.inf, np.inf, (2,), np.float32),
         "compass": spaces.Box(-np.pi, np.pi, (1,), np.float32),
         "objectgoal": spaces.Box(0, NUM_CATEGORIES - 1, (1,), np.int64),
-    })
+    }
+    if not semantic_sensor:
+        del sensors["semantic"]
+    return spaces.Dict(sensors)
 
 
 class ObjectNavEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
     def __init__(self, split: str = "val", profile: str = "small", seed: int = 0, sim_cfg=None,
-                 episodes: list[Episode] | None = None, overrides=(), render_mode: str | None = None):
+                 episodes: list[Episode] | None = None, overrides=(), render_mode: str | None = None,
+                 semantic_sensor: bool = True):
+        """`semantic_sensor=False` (what evaluation builds, navllm.stages.env_factory) drops the
+        ground-truth semantic image from the observations and never renders it: it may train
+        models (the segmenter), never feed an agent being evaluated."""
         if sim_cfg is None:
             sim_cfg = load_sim_config(profile, overrides)
         elif overrides:
@@ -59,7 +67,8 @@ class ObjectNavEnv(gym.Env):
         self._episodes = list(episodes) if episodes is not None else None
         if self._episodes is not None and not self._episodes:
             raise ValueError("episodes=[] is empty: pass at least one Episode, or None to sample the split")
-        self.observation_space = observation_space(self.sim_cfg)
+        self.semantic_sensor = bool(semantic_sensor)
+        self.observation_space = observation_space(self.sim_cfg, self.semantic_sensor)
         self.action_space = spaces.Discrete(NUM_ACTIONS)
         self.max_steps = int(self.sim_cfg.max_steps)
         self.success_distance = float(self.sim_cfg.success_distance)
@@ -138,13 +147,15 @@ class ObjectNavEnv(gym.Env):
 
     # ------------------------------------------------------------------ helpers
     def _observe(self) -> dict:
-        rgb, depth, semantic = self._world.render(self.pose)
+        rgb, depth, semantic = self._world.render(self.pose, semantic=self.semantic_sensor)
         self._last_rgb = rgb
         dx, dy = self.pose.x - self._start.x, self.pose.y - self._start.y
         gps = np.array([dx * self._cos0 + dy * self._sin0, -dx * self._sin0 + dy * self._cos0], np.float32)
         compass = np.array([wrap_angle(self.pose.heading - self._start.heading)], np.float32)
-        return {"rgb": rgb, "depth": depth, "semantic": semantic, "gps": gps, "compass": compass,
-                "objectgoal": self._goal.copy()}
+        obs = {"rgb": rgb, "depth": depth, "gps": gps, "compass": compass, "objectgoal": self._goal.copy()}
+        if self.semantic_sensor:
+            obs["semantic"] = semantic
+        return obs
 
     def _info(self, collided: bool, mask: np.ndarray) -> dict:
         m = self.measures

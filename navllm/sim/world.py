@@ -107,17 +107,20 @@ class World:
                                  shadow=0, lightDirection=[0.4, 0.3, 1.0], renderer=pb.ER_TINY_RENDERER,
                                  physicsClientId=self.client)
 
-    def render(self, pose: Pose) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def render(self, pose: Pose, semantic: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """(rgb uint8 (H, W, 3), depth float32 (H, W, 1) in [0, 1] over depth_min..depth_max,
-        semantic int8 (H, W, 1)) from the agent camera at `pose`."""
+        semantic int8 (H, W, 1), or None when `semantic` is False) from the agent camera at `pose`."""
         if self.home is None:
             raise RuntimeError("World.render called before World.load(home)")
         _, _, rgba, zbuf, seg = self.raw_image(pose)
         rgb = np.ascontiguousarray(rgba[..., :3])
         z = FAR * NEAR / (FAR - (FAR - NEAR) * zbuf)  # OpenGL depth buffer -> metres along the optical axis
         depth = (np.clip(z, self.depth_min, self.depth_max) - self.depth_min) / (self.depth_max - self.depth_min)
-        semantic = self._lut[np.minimum(seg + 1, len(self._lut) - 1)]
-        return rgb, depth.astype(np.float32)[..., None], semantic[..., None]
+        depth = depth.astype(np.float32)[..., None]
+        if not semantic:
+            return rgb, depth, None
+        labels = self._lut[np.minimum(seg + 1, len(self._lut) - 1)]
+        return rgb, depth, labels[..., None]
 
     def close(self) -> None:
         if self.client is not None and self._pid == os.getpid():

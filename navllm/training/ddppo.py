@@ -261,12 +261,15 @@ def build_rl(job: PPOJob, rank: int):
     """DD-PPO from scratch: a freshly initialised ILPolicy (same seed on every rank, and rank
     0's weights are broadcast anyway), one Adam param group."""
     from navllm.models.il_policy import ILPolicy
+    from navllm.models.segmenter import load_segmenter
 
     cfg = to_dataclass(PPOConfig, job.ppo)
     torch.manual_seed(cfg.seed)
-    policy = ILPolicy(job.build_args["policy"])
+    segmenter = job.build_args.get("segmenter")  # the frozen segmenter goal_mask reads, if any
+    policy = ILPolicy(job.build_args["policy"], load_segmenter(segmenter) if segmenter else None)
     policy.eval()
-    optimizer = torch.optim.Adam([{"params": list(policy.parameters()), "name": "all"}], lr=cfg.lr, eps=cfg.eps)
+    trainable = [p for p in policy.parameters() if p.requires_grad]  # not the frozen segmenter
+    optimizer = torch.optim.Adam([{"params": trainable, "name": "all"}], lr=cfg.lr, eps=cfg.eps)
     return policy, optimizer, linear_decay_lr(cfg)
 
 
@@ -274,16 +277,17 @@ def build_rl(job: PPOJob, rank: int):
 
 
 def train_rl(cfg, episodes: list, workdir: Path, log_metric: Callable | None = None,
-             progress: bool = False) -> Path:
+             progress: bool = False, segmenter: Path | None = None) -> Path:
     """DD-PPO from scratch on the training episodes; returns the final policy checkpoint
-    (`workdir/rl_policy.safetensors`, ILPolicy format). Resumes from `workdir`."""
+    (`workdir/rl_policy.safetensors`, ILPolicy format). Resumes from `workdir`. `segmenter`: the
+    segmenter stage's checkpoint, required when policy.extra_inputs has goal_mask."""
     from omegaconf import OmegaConf
 
     ppo = to_dataclass(PPOConfig, cfg.training.ppo)
     policy_cfg = OmegaConf.to_container(cfg.policy, resolve=True)
     job = PPOJob(ppo=ppo.to_dict(), sim_cfg=OmegaConf.to_container(cfg.sim, resolve=True),
                  episodes=list(episodes), workdir=str(workdir), final_checkpoint=RL_CHECKPOINT,
-                 build=build_rl, build_args={"policy": policy_cfg},
+                 build=build_rl, build_args={"policy": policy_cfg, "segmenter": str(segmenter) if segmenter else None},
                  threads_per_worker=max(1, int(cfg.threads) // ppo.num_workers), progress=progress)
     launch(ppo_worker, ppo.num_workers, job, log_metric)
     return Path(workdir) / RL_CHECKPOINT

@@ -36,7 +36,8 @@ from tqdm.auto import tqdm
 
 from navllm import checkpoints
 from navllm.config_values import to_dataclass, to_plain
-from navllm.models.il_policy import ILPolicy, PolicyConfig, save_policy
+from navllm.models.il_policy import SEGMENTATION_KEY, ILPolicy, PolicyConfig, save_policy, segment
+from navllm.models.segmenter import Segmenter
 
 
 @dataclass
@@ -107,14 +108,19 @@ def inflection_weights(actions: np.ndarray, coef: float) -> np.ndarray:
 # --- data -------------------------------------------------------------------------------
 
 
-def _prepare_episodes(episodes: Sequence[Mapping[str, np.ndarray]], pcfg: PolicyConfig) -> list[dict]:
-    """Check the replayed arrays and keep only what training reads (no copies of the frames)."""
+def _prepare_episodes(episodes: Sequence[Mapping[str, np.ndarray]], pcfg: PolicyConfig,
+                      segmenter: Segmenter | None = None) -> list[dict]:
+    """Check the replayed arrays and keep only what training reads (no copies of the frames).
+    With a segmenter (policy.extra_inputs has goal_mask) each frame's labels are computed once
+    here, by the path evaluation takes every step (`il_policy.segment`); the semantic sensor's
+    image is never kept."""
     if len(episodes) == 0:
         raise ValueError("train_il got no episodes; replay some demonstrations first")
+    obs_keys = pcfg.obs_keys + (segmenter.cfg.obs_keys if segmenter is not None else ())
     out = []
     for i, ep in enumerate(episodes):
         name = f"episode {i} ({ep.get('episode_id', '?')})"
-        missing = [k for k in (*pcfg.obs_keys, "actions") if k not in ep]
+        missing = [k for k in (*obs_keys, "actions") if k not in ep]
         if missing:
             raise KeyError(f"{name} lacks {missing}; expected the arrays of navllm.demos.replay")
         actions = np.asarray(ep["actions"]).astype(np.int64).reshape(-1)
@@ -141,9 +147,9 @@ def _prepare_episodes(episodes: Sequence[Mapping[str, np.ndarray]], pcfg: Policy
             "prev_actions": prev.reshape(T),
             "actions": actions,
         }
-        if "semantic" in pcfg.obs_keys:
-            arrays["semantic"] = np.asarray(ep["semantic"]).astype(np.int8).reshape(T, *rgb.shape[1:3], 1)
-        if "depth" in pcfg.obs_keys:  # float16 halves the memory; the policy pools it to a coarse grid
+        if segmenter is not None:
+            arrays[SEGMENTATION_KEY] = segment(segmenter, ep).cpu().numpy()
+        if "depth" in obs_keys:  # float16 halves the memory; the policy pools it to a coarse grid
             arrays["depth"] = np.asarray(ep["depth"]).astype(np.float16).reshape(T, *rgb.shape[1:3], 1)
         if "train_mask" in ep:  # per-step BC weight from the demos (0 on perturbation steps)
             arrays["train_mask"] = np.asarray(ep["train_mask"], dtype=np.float32).reshape(T)
@@ -301,9 +307,12 @@ def _device(name: str) -> torch.device:
 
 
 def train_il(episodes: Sequence[Mapping[str, np.ndarray]], cfg: Mapping[str, Any], workdir: str | Path,
-             log_metric: Callable[[str, float, int], None] | None = None, progress: bool = True) -> Path:
+             log_metric: Callable[[str, float, int], None] | None = None, progress: bool = True,
+             segmenter: Segmenter | None = None) -> Path:
     """Behaviour-clone an ILPolicy on replayed demos; returns the final safetensors checkpoint
     (`workdir/il_policy.safetensors`, loadable by `navllm.models.il_policy.load_policy`).
+    `segmenter` (the segmenter stage's, frozen) is required when policy.extra_inputs has
+    goal_mask: the policy reads its labels, and its checkpoint holds it.
 
     `cfg` is the root config (DictConfig or dict) with `policy`, `training.il`; resumes from the
     latest `checkpoint_*.safetensors` in `workdir`. `log_metric(name, value, step)` receives
@@ -316,7 +325,14 @@ def train_il(episodes: Sequence[Mapping[str, np.ndarray]], cfg: Mapping[str, Any
     log = log_metric or (lambda name, value, step: None)
     device = _device(tcfg.device)
 
-    data = _prepare_episodes(episodes, pcfg)
+    if "goal_mask" not in pcfg.extra_inputs:
+        segmenter = None
+    elif segmenter is None:
+        raise ValueError("train_il: policy.extra_inputs has goal_mask but no segmenter was given; pass "
+                         "segmenter=load_segmenter(...) (the segmenter stage's checkpoint)")
+    else:
+        segmenter = segmenter.to(device).eval()
+    data = _prepare_episodes(episodes, pcfg, segmenter)
     coef = float(tcfg.inflection_coef) if tcfg.inflection_coef is not None else inflection_coef(
         [ep["actions"] for ep in data])
     weights = [inflection_weights(ep["actions"], coef) * ep.get("train_mask", np.float32(1.0))
@@ -332,7 +348,7 @@ def train_il(episodes: Sequence[Mapping[str, np.ndarray]], cfg: Mapping[str, Any
     if device.type == "cpu":
         torch.set_flush_denormal(True)  # subnormal grads late in training slow CPU kernels a lot
     torch.manual_seed(tcfg.seed)
-    policy = ILPolicy(pcfg).to(device).train()
+    policy = ILPolicy(pcfg, segmenter).to(device).train()
     optimizer = torch.optim.AdamW(policy.parameters(), lr=tcfg.lr, eps=tcfg.eps, weight_decay=tcfg.weight_decay)
     streams = EpisodeStreams([len(ep["actions"]) for ep in data], tcfg.batch_episodes, tcfg.seed)
     hidden = policy.initial_hidden(tcfg.batch_episodes, device)
@@ -354,7 +370,8 @@ def train_il(episodes: Sequence[Mapping[str, np.ndarray]], cfg: Mapping[str, Any
         for group in optimizer.param_groups:
             group["lr"] = lr
 
-        batch = gather_rollout(data, weights, streams.next_rollout(tcfg.rollout_length), device, pcfg.obs_keys)
+        keys = policy.obs_keys + ((SEGMENTATION_KEY,) if segmenter is not None else ())
+        batch = gather_rollout(data, weights, streams.next_rollout(tcfg.rollout_length), device, keys)
         out = policy(batch["obs"], batch["prev_actions"], hidden, batch["episode_start"])
         loss = weighted_bc_loss(out.logits, batch["actions"], batch["weights"])
         if not torch.isfinite(loss):

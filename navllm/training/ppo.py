@@ -45,7 +45,8 @@ from navllm import checkpoints
 from navllm.models.il_policy import save_policy
 from navllm.training.rewards import ObjectNavReward, RewardConfig
 
-POLICY_KEYS = ("rgb", "depth", "semantic", "gps", "compass", "objectgoal")  # what ILPolicy may read
+POLICY_KEYS = ("rgb", "depth", "gps", "compass", "objectgoal")  # what ILPolicy may read (goal_mask: its
+# segmenter's labels of rgb/depth, navllm.models.il_policy.goal_grid; never the semantic sensor)
 
 
 # --- hyper-parameters (the schema of conf/training/ppo.yaml, cfg.training.ppo) -----------------

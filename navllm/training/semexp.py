@@ -102,8 +102,9 @@ def gae(rewards: np.ndarray, values: np.ndarray, dones: np.ndarray, gamma: float
 
 
 def train_semexp(semexp_cfg, train_cfg, sim_cfg, episodes: list, seed: int, workdir: Path,
-                 log_metric: Callable | None = None, progress: bool = False) -> Path:
-    """Train the global policy on `episodes` (the train split); write GOAL_NET_FILE into workdir."""
+                 log_metric: Callable | None = None, progress: bool = False, segmenter=None) -> Path:
+    """Train the global policy on `episodes` (the train split); write GOAL_NET_FILE into workdir.
+    The map's semantic channels are `segmenter`'s labels (navllm.models.segmenter), as at evaluation."""
     from navllm.sim.env import ObjectNavEnv
 
     agent_cfg = to_dataclass(SemExpConfig, semexp_cfg)
@@ -120,7 +121,7 @@ def train_semexp(semexp_cfg, train_cfg, sim_cfg, episodes: list, seed: int, work
         start = state.step
     env = ObjectNavEnv(sim_cfg=to_plain(sim_cfg), split="train", episodes=episodes)
     policy = LearnedGoalPolicy(net, net_cfg, sample=True, frontier_reached_m=agent_cfg.frontier_reached_m)
-    agent = SemExpAgent(agent_cfg, to_plain(sim_cfg), goal_policy=policy)
+    agent = SemExpAgent(agent_cfg, to_plain(sim_cfg), segmenter, goal_policy=policy)
 
     bar = tqdm(range(start, cfg.updates), desc="train_semexp", disable=not progress, unit="update",
                initial=start, total=cfg.updates)

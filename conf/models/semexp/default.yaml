@@ -3,6 +3,8 @@
 # Long-term goals: SemExp's global policy, learned with PPO over the map (navllm/models/semexp_goal.py,
 # the train_semexp stage, conf/training/semexp.yaml); `goal_policy: frontier` is a rule instead.
 # The local planner is deterministic.
+# Perception: the segmenter's labels (conf/models/segmenter, trained on train homes) stand in for
+# SemExp's Mask R-CNN (one map channel per goal category) at evaluation; the sensor is never read there.
 defaults:
   - semexp_schema
   - _self_
