@@ -16,4 +16,4 @@ val_views: 12             # headings per val episode start (12 x 30 deg: a full 
 checkpoint_every: 500     # steps between resumable checkpoints
 log_every: 50
 seed: ${seed}
-device: cpu               # cpu | cuda | cuda:N
+device: cpu               # cpu | auto | cuda | cuda:N

@@ -55,7 +55,7 @@ class SegmenterTrainConfig:
     checkpoint_every: int = 500      # steps between resumable checkpoints
     log_every: int = 50
     seed: int = 0
-    device: str = "cpu"              # cpu | cuda | cuda:N
+    device: str = "cpu"              # cpu | auto | cuda | cuda:N
 
     RESUMABLE_CHANGES = ("checkpoint_every", "log_every", "device")
 
@@ -160,7 +160,7 @@ def train_segmenter(train: Mapping[str, np.ndarray], val: Mapping[str, np.ndarra
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     log = log_metric or (lambda name, value, step: None)
-    device = torch.device(cfg.device)
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu") if cfg.device == "auto" else torch.device(cfg.device)
     n = len(train["rgb"])
     targets = sensor_to_class(train["semantic"])[..., 0]  # (N, H, W) class indices
     weights = class_weights(train["semantic"]) if cfg.class_weighting else torch.ones(NUM_CLASSES)
