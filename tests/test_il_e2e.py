@@ -37,6 +37,7 @@ def test_tiny_il_pipeline_beats_random(tiny_store):
     from navllm.eval.evaluate import evaluate, summarize
     from navllm.models.il_policy import ILAgent, load_policy
     from navllm.stages import demos_stage, env_factory, il_stage, policy_checkpoint, setup_run, world_stage
+    from navllm.pipeline import segmenter_of
     from navllm.run import run
     from navllm.sim.episodes import make_episodes
 
@@ -52,7 +53,9 @@ def test_tiny_il_pipeline_beats_random(tiny_store):
 
     ctx = setup_run(cfg)
     world = world_stage(ctx, "train")
-    policy = load_policy(policy_checkpoint(il_stage(ctx, world, demos_stage(ctx, world))))  # reused
+    demos = demos_stage(ctx, world)
+    il_stage_out = il_stage(ctx, world, demos, segmenter_of(ctx, world, demos))  # reused
+    policy = load_policy(policy_checkpoint(il_stage_out))
     episodes = make_episodes("val", cfg.sim, seed=int(cfg.sim.episodes_seed), count=COMPARE_EPISODES)
     success = {}
     for name, agent in (("il", ILAgent(policy, deterministic=False, seed=int(cfg.seed))),
