@@ -5,7 +5,7 @@
          `map_cell_size` (5 cm), [iy, ix] indexed like navllm.sim.navgrid:
            obstacle   points between obstacle_min_height and obstacle_max_height
            explored   free rays from the agent to the first obstacle of every image column
-           semantic   one channel per goal category (0..5), from the `semantic` image
+           semantic   one channel per goal category (0..5), from the segmenter's labels
            collision  cells in front of the agent after a forward step that did not move it
     long-term goal (every `goal_interval` = 25 steps, or when reached / unreachable):
       - the goal category's cells, as soon as it is on the map;
