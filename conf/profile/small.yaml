@@ -17,7 +17,9 @@ policy:                       # PIRLNav IL policy, shrunk for 64x64 frames and 2
   # coarse goal-pixel and depth grids beside the frame: a few hundred demos cannot teach a
   # from-scratch ResNet which pixels are the goal (see il_policy.py); paper keeps PIRLNav's RGB only
   extra_inputs: [goal_mask, depth]
+segmenter: {channels: [8, 16, 32]}   # [16, 32, 64] costs ~3x per step at 64x64
 training:
+  segmenter: {steps: 1000, batch_size: 16}  # a few minutes on 2 cores
   finetune: {episodes: 120, iterations: 800, batch_size: 6, lr: 3.0e-3, warmup: 50, checkpoint_every: 200}
   il: {updates: 900, batch_episodes: 8}      # val success 0.775 sampled (40 episodes)
   ppo: {updates: 12, num_workers: 2, envs_per_worker: 2, rollout_steps: 64}      # ~3k frames, a few minutes
