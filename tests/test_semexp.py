@@ -233,10 +233,16 @@ def test_semexp_ppo_advantages_and_exact_resume(tmp_path):
     episodes = make_episodes("train", cfg.sim)[:3]
     train = {**OmegaConf.to_container(cfg.training.semexp), "updates": 2, "episodes_per_update": 1,
              "max_steps": 30, "checkpoint_every": 1}
-    whole = train_semexp(cfg.semexp, train, cfg.sim, episodes, 0, tmp_path / "whole")
+    import torch
+
+    from navllm.models.segmenter import Segmenter
+
+    torch.manual_seed(0)
+    segmenter = Segmenter(OmegaConf.to_container(cfg.segmenter, resolve=True))  # untrained: resume is what matters
+    whole = train_semexp(cfg.semexp, train, cfg.sim, episodes, 0, tmp_path / "whole", segmenter=segmenter)
     # interrupted after update 1: its work dir holds the checkpoint the whole run wrote then
     shutil.copytree(tmp_path / "whole" / CHECKPOINT_DIR, tmp_path / "resumed" / CHECKPOINT_DIR)
-    resumed = train_semexp(cfg.semexp, train, cfg.sim, episodes, 0, tmp_path / "resumed")
+    resumed = train_semexp(cfg.semexp, train, cfg.sim, episodes, 0, tmp_path / "resumed", segmenter=segmenter)
     a, b = load_weights(whole), load_weights(resumed)
     assert whole.name == GOAL_NET_FILE and a.keys() == b.keys()
     assert all(torch_equal(a[k], b[k]) for k in a)
