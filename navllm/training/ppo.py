@@ -103,6 +103,11 @@ class PPOConfig:
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
+    @property
+    def frames(self) -> int:
+        """Env frames (steps) the whole run takes: updates x rollout_steps x envs of all workers."""
+        return self.updates * self.rollout_steps * self.envs_per_worker * self.num_workers
+
 
 # --- GAE ------------------------------------------------------------------------------------
 
@@ -240,9 +245,16 @@ def clipped_surrogate(policy: nn.Module, storage: RolloutStorage, cfg: PPOConfig
     with torch.no_grad():
         obs = {k: v[:-1] for k, v in storage.obs.items()}
         out = policy(obs, storage.prev_actions[:-1], storage.hidden[0], storage.episode_start[:-1])
-        logp = Categorical(logits=out.logits.float()).log_prob(storage.actions)
+        logp = Categorical(logits=out.logits.float().cpu()).log_prob(storage.actions)
         ratio = torch.exp(logp - storage.logprobs)
         return float(torch.min(ratio * adv, ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * adv).mean())
+
+
+def _to_device(tree: Any, device: torch.device) -> Any:
+    """A minibatch (nested dicts of tensors) on `device`; no copy when already there."""
+    if isinstance(tree, Mapping):
+        return {k: _to_device(v, device) for k, v in tree.items()}
+    return tree.to(device)
 
 
 def _normalized(adv: torch.Tensor, cfg: PPOConfig) -> torch.Tensor:
@@ -265,9 +277,11 @@ def ppo_update(policy: nn.Module, optimizer: torch.optim.Optimizer, storage: Rol
     frozen = [p for g in optimizer.param_groups if g.get("name") in frozen_groups for p in g["params"]]
     totals: dict[str, float] = {}
     n = 0
+    device = next(policy.parameters()).device
     try:
         for _ in range(cfg.epochs):
             for mb in storage.minibatches(cfg.num_minibatches, generator):
+                mb = _to_device(mb, device)  # the storage stays on the CPU, the update on the policy's device
                 loss, stats = ppo_loss(policy, mb, cfg, mb["advantages"])
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
@@ -341,7 +355,7 @@ class RolloutCollector:
 
     def __init__(self, envs: Sequence, samplers: Sequence[EpisodeSampler], reward: RewardConfig):
         self.envs, self.samplers = list(envs), list(samplers)
-        self.reward = ObjectNavReward(reward, len(self.envs))
+        self.reward = ObjectNavReward(reward, len(self.envs), max_steps=getattr(self.envs[0], "max_steps", 500))
         self.obs: list[dict] = [None] * len(self.envs)  # type: ignore[list-item]
         self.episodes: list = [None] * len(self.envs)
         self.actions: list[list[int]] = [[] for _ in self.envs]  # per env, since its last reset
@@ -366,7 +380,7 @@ class RolloutCollector:
 
     def _step_env(self, i: int, action: int) -> tuple[float, bool]:
         obs, _, terminated, truncated, info = self.envs[i].step(action)
-        reward = np.float32(self.reward(i, info))
+        reward = np.float32(self.reward(i, info, stopped=bool(terminated)))
         self.returns[i] += reward
         self.lengths[i] += 1
         self.obs[i] = obs
@@ -433,20 +447,22 @@ def collect_rollout(policy: nn.Module, collector: RolloutCollector, storage: Rol
             for t in range(storage.T):
                 obs, prev, hidden, start = storage.inputs(t)
                 out = policy(obs, prev, hidden, start)
-                dist = Categorical(logits=out.logits.float())
+                # sampled on the CPU from the CPU generator whatever the policy's device: the
+                # rollout (and the storage) stay on the CPU, the actions seeded the same way
+                dist = Categorical(logits=out.logits.float().cpu())
                 action = torch.multinomial(dist.probs, 1, generator=generator).view(-1)
                 storage.actions[t] = action
                 storage.logprobs[t] = dist.log_prob(action)
-                storage.values[t] = out.value.float()
+                storage.values[t] = out.value.float().cpu()
                 rewards, dones = collector.step(action.numpy())
                 storage.rewards[t] = torch.as_tensor(rewards)
                 storage.dones[t] = torch.as_tensor(dones)
                 done_t = torch.as_tensor(dones)
-                storage.set_inputs(t + 1, collector.observations(), action + 1, done_t, out.hidden)
+                storage.set_inputs(t + 1, collector.observations(), action + 1, done_t, out.hidden.cpu())
             obs, prev, hidden, start = storage.inputs(storage.T)
             if isinstance(norm, nn.Module):
                 norm.eval()
-            storage.values[storage.T] = policy(obs, prev, hidden, start).value.float()
+            storage.values[storage.T] = policy(obs, prev, hidden, start).value.float().cpu()
     finally:
         policy.eval()
 
@@ -582,7 +598,9 @@ class PPOTrainer:
             stats["value_mean"] = float(storage.values[:-1].mean())
             for name, lr in lrs.items():
                 stats[f"lr_{name}"] = float(lr)
-            stats["fps"] = frames * (self.dist.world_size if self.dist else 1) / max(time.time() - t0, 1e-6)
+            world_size = self.dist.world_size if self.dist else 1
+            stats["fps"] = frames * world_size / max(time.time() - t0, 1e-6)
+            stats["frames"] = float((update + 1) * storage.T * storage.N * world_size)  # the curve's x
             if self.rank == 0 and self.log_metric is not None and (
                     update % cfg.log_every == 0 or update + 1 == cfg.updates):
                 for k, v in stats.items():

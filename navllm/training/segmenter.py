@@ -35,6 +35,7 @@ import torch.nn.functional as F
 
 from navllm import checkpoints
 from navllm.config_values import to_dataclass
+from navllm.devices import resolve_device
 from navllm.models.segmenter import (
     CLASS_NAMES, NUM_CLASSES, SEGMENTER_FILE, Segmenter, SegmenterConfig, save_segmenter, sensor_to_class,
 )
@@ -55,9 +56,8 @@ class SegmenterTrainConfig:
     checkpoint_every: int = 500      # steps between resumable checkpoints
     log_every: int = 50
     seed: int = 0
-    device: str = "cpu"              # cpu | auto | cuda | cuda:N
 
-    RESUMABLE_CHANGES = ("checkpoint_every", "log_every", "device")
+    RESUMABLE_CHANGES = ("checkpoint_every", "log_every")
 
     def __post_init__(self) -> None:
         for key in ("episodes", "steps", "batch_size", "val_views", "checkpoint_every", "log_every"):
@@ -149,7 +149,7 @@ def _check_resumable(path: Path, expected: Mapping[str, str]) -> None:
 def train_segmenter(train: Mapping[str, np.ndarray], val: Mapping[str, np.ndarray],
                     model_cfg: SegmenterConfig | Mapping[str, Any], train_cfg: SegmenterTrainConfig | Mapping[str, Any],
                     workdir: str | Path, log_metric: Callable[[str, float, int], None] | None = None,
-                    progress: bool = True) -> tuple[Path, list[dict]]:
+                    progress: bool = True, device: torch.device | str = "cpu") -> tuple[Path, list[dict]]:
     """Train on `train` frames (rgb, depth, semantic arrays), score on `val` frames; returns the
     final checkpoint (`workdir/segmenter.safetensors`, `load_segmenter` reads it) and the val
     scores (`segmentation_scores` rows). Resumes from the latest checkpoint in `workdir`."""
@@ -160,7 +160,7 @@ def train_segmenter(train: Mapping[str, np.ndarray], val: Mapping[str, np.ndarra
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     log = log_metric or (lambda name, value, step: None)
-    device = torch.device("cuda" if torch.cuda.is_available() else "cpu") if cfg.device == "auto" else torch.device(cfg.device)
+    device = resolve_device(device)  # the run's `device` key (navllm.devices)
     n = len(train["rgb"])
     targets = sensor_to_class(train["semantic"])[..., 0]  # (N, H, W) class indices
     weights = class_weights(train["semantic"]) if cfg.class_weighting else torch.ones(NUM_CLASSES)
