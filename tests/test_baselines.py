@@ -211,5 +211,8 @@ def test_rl_ft_resume_is_bit_exact(tmp_path):
     overrides = ["+variant=rl_ft", "profile=tiny", "sim.max_steps=10", "training.rl_ft.num_workers=1",
                  "training.rl_ft.envs_per_worker=2", "training.rl_ft.rollout_steps=8",
                  "training.rl_ft.checkpoint_every=2", "training.rl_ft.actor_frozen_updates=1",
-                 "training.rl_ft.actor_warmup_updates=2", *SMALL_POLICY]
+                 "training.rl_ft.actor_warmup_updates=2",
+                 # the 2-update run stands in for a run killed after update 2 only if the learning
+                 # rates do not depend on the total: PIRLNav's linear decay to 0 does
+                 "training.rl_ft.linear_lr_decay=false", *SMALL_POLICY]
     _assert_resume_is_exact(_train_rl_ft, overrides, tmp_path)
