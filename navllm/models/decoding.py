@@ -33,6 +33,7 @@ prompt) summed over tokens, from one prefill and one forward over all 6 candidat
 from __future__ import annotations
 
 import re
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -126,6 +127,52 @@ def _crop(cache, length: int) -> None:
         cache.crop(-extra)
 
 
+@dataclass
+class FixedBatch:
+    """Rows `index` of a spliced batch, laid out at a shape that depends on nothing but `rows` and
+    the rows' own lengths (see fixed_batches)."""
+    index: np.ndarray              # (n,) rows of the spliced batch, n <= rows
+    inputs_embeds: torch.Tensor    # (rows, P + R, D): rows n.. repeat row 0 (padding rows)
+    attention_mask: torch.Tensor   # (rows, P + R)
+    text_prefixes: list            # rows lists of token ids
+    prefix_end: int                # P: every row's text prefix ends at this column
+
+
+def fixed_batches(inputs_embeds, attention_mask, text_prefixes, rows: int, step: int = 16) -> list[FixedBatch]:
+    """A left-padded spliced batch regrouped so that each row computes the same numbers whatever
+    the other rows are (evaluation: an episode's answers must not depend on num_envs or on the
+    episodes beside it).
+
+    A forward over another shape can round differently in the last bits (a GEMM over more rows,
+    attention over more padding columns), enough to flip a greedy digit now and then. So each
+    row is laid out by its own lengths only: its text prefix (the text before the first soft
+    token, which the PrefixCache holds) right-aligned in P columns and the rest of its prompt
+    right-aligned in R columns after them, P and R its own lengths rounded up to `step`; rows
+    with the same (P, R) go together, `rows` at a time, the missing rows filled with copies of
+    the first. Padding columns are masked out, and position ids count real tokens only."""
+    L = inputs_embeds.shape[1]
+    n_real = attention_mask.sum(1).tolist()
+    groups: dict[tuple, list] = {}
+    for b, (n, prefix) in enumerate(zip(n_real, text_prefixes)):
+        p, r = len(prefix), n - len(prefix)
+        key = (-(-max(p, 1) // step) * step, -(-r // step) * step)
+        groups.setdefault(key, []).append(b)
+    out = []
+    for (P, R), members in sorted(groups.items()):
+        for lo in range(0, len(members), rows):
+            index = members[lo:lo + rows]
+            embeds = inputs_embeds.new_zeros(rows, P + R, inputs_embeds.shape[2])
+            mask = attention_mask.new_zeros(rows, P + R)
+            for j, b in enumerate(index + [index[0]] * (rows - len(index))):
+                p, n = len(text_prefixes[b]), n_real[b]
+                real = inputs_embeds[b, L - n:]
+                embeds[j, P - p:P], mask[j, P - p:P] = real[:p], 1
+                embeds[j, P + R - (n - p):], mask[j, P + R - (n - p):] = real[p:], 1
+            prefixes = [text_prefixes[b] for b in index] + [text_prefixes[index[0]]] * (rows - len(index))
+            out.append(FixedBatch(np.array(index), embeds, mask, prefixes, P))
+    return out
+
+
 class PrefixCache:
     """Keys and values of prompt prefixes, computed once per distinct prefix, then reused.
 
@@ -158,11 +205,16 @@ class PrefixCache:
         return kv
 
     @torch.no_grad()
-    def batch(self, text_prefixes: list, attention_mask: torch.Tensor):
+    def batch(self, text_prefixes: list, attention_mask: torch.Tensor, prefix_end: int | None = None):
         """(cache, K): a cache holding columns [0, K) of a left-padded batch, where K is the first
-        column that is not prefix text in every row (each row: leading padding, then its prefix)."""
-        offsets = (attention_mask.shape[1] - attention_mask.sum(1)).tolist()   # left padding per row
-        K = min(off + len(ids) for off, ids in zip(offsets, text_prefixes))
+        column that is not prefix text in every row (each row: leading padding, then its prefix);
+        with `prefix_end` (a FixedBatch's), K = prefix_end and every row's prefix ends there."""
+        if prefix_end is None:
+            offsets = (attention_mask.shape[1] - attention_mask.sum(1)).tolist()   # left padding per row
+            K = min(off + len(ids) for off, ids in zip(offsets, text_prefixes))
+        else:
+            K = int(prefix_end)
+            offsets = [K - len(ids) for ids in text_prefixes]
         if K <= 0 or K >= attention_mask.shape[1]:
             return _cache(self.model), 0
         rows = [self._kv(tuple(ids)) if K > off else None for off, ids in zip(offsets, text_prefixes)]
@@ -181,14 +233,18 @@ class PrefixCache:
 
 @torch.no_grad()
 def decode_distribution(model, inputs_embeds, attention_mask, template: AnswerTemplate, proposal=None,
-                        prefix_cache: PrefixCache | None = None, text_prefixes=None) -> dict:
+                        prefix_cache: PrefixCache | None = None, text_prefixes=None, prefix_end: int | None = None,
+                        fixed_shape: bool = False) -> dict:
     """Greedy digits in the forced template, exactly, by guess-and-verify (left-padded batch).
 
     proposal: (B, 6) hundredths to guess first (e.g. the history collector's suggestion,
     which the model mostly copies), default all zeros. Returns a dict with `cents` (B, 6),
     `probs` (B, 6) (cents renormalised), `valid` (B,) (cents not all zero), `digits` (B, 18),
     `ids` (B lists of answer ids incl. eos) and `forwards` (LLM calls made). With prefix_cache and
-    text_prefixes (Spliced.text_prefixes) the prompts' leading text comes from the cache."""
+    text_prefixes (Spliced.text_prefixes) the prompts' leading text comes from the cache.
+    fixed_shape (with a FixedBatch's rows, prefix_end): every forward feeds every row and the
+    whole guessed answer, so that no forward's shape depends on how the other rows fare (a row's
+    digits then do not depend on its company; the cost: longer verify forwards)."""
     embed = model.get_input_embeddings()
     B, L, device = inputs_embeds.shape[0], inputs_embeds.shape[1], inputs_embeds.device
     digit_ids = torch.tensor(template.digit_ids, device=device)
@@ -204,7 +260,8 @@ def decode_distribution(model, inputs_embeds, attention_mask, template: AnswerTe
     mask = torch.cat([attention_mask, attention_mask.new_ones(B, end)], dim=1)
     rows = torch.arange(B, device=device)      # the rows still decoding (finished rows leave the batch)
     final = digits.clone()
-    cache, K = prefix_cache.batch(text_prefixes, attention_mask) if prefix_cache is not None else (_cache(model), 0)
+    cache, K = prefix_cache.batch(text_prefixes, attention_mask, prefix_end) if prefix_cache is not None else \
+        (_cache(model), 0)
     cached, fed, forwards = None, 0, 0
     k_idx = torch.arange(template.n_digits, device=device)
     while True:
@@ -217,6 +274,8 @@ def decode_distribution(model, inputs_embeds, attention_mask, template: AnswerTe
             differs = (cached[:, :fed] != ids[:, :fed]).any(0).nonzero()
             if len(differs):
                 start = min(start, int(differs[0]))
+        if fixed_shape:
+            start = 0
         chunk = embed(ids[:, start:end])
         pos = n_real[:, None] + start + torch.arange(end - start, device=device)[None]
         seen = dpos - 1 >= start                                          # digits predicted by this chunk
@@ -244,7 +303,7 @@ def decode_distribution(model, inputs_embeds, attention_mask, template: AnswerTe
         final[rows[done]] = digits[done]
         if bool(done.all()):
             break
-        if bool(done.any()):                                              # drop finished rows
+        if bool(done.any()) and not fixed_shape:                          # drop finished rows
             live = (~done).nonzero()[:, 0]
             cache.batch_select_indices(live)
             rows, digits, accepted, n_real, mask, cached = (t[live] for t in (rows, digits, accepted, n_real, mask,
@@ -257,12 +316,15 @@ def decode_distribution(model, inputs_embeds, attention_mask, template: AnswerTe
 
 @torch.no_grad()
 def score_actions(model, inputs_embeds, attention_mask, template: AnswerTemplate,
-                  prefix_cache: PrefixCache | None = None, text_prefixes=None) -> torch.Tensor:
+                  prefix_cache: PrefixCache | None = None, text_prefixes=None,
+                  prefix_end: int | None = None) -> torch.Tensor:
     """(B, 6) log p(phrase_k + eos | prompt) for the six action phrases (left-padded batch);
-    prefix_cache / text_prefixes as in decode_distribution."""
+    prefix_cache / text_prefixes / prefix_end as in decode_distribution (its shapes never depend
+    on the rows' answers: a FixedBatch's rows are exact as they are)."""
     embed = model.get_input_embeddings()
     B, device = inputs_embeds.shape[0], inputs_embeds.device
-    cache, K = prefix_cache.batch(text_prefixes, attention_mask) if prefix_cache is not None else (_cache(model), 0)
+    cache, K = prefix_cache.batch(text_prefixes, attention_mask, prefix_end) if prefix_cache is not None else \
+        (_cache(model), 0)
     pos = _positions(attention_mask)
     out = model(inputs_embeds=inputs_embeds[:, K:], attention_mask=attention_mask, position_ids=pos[:, K:],
                 cache=cache, use_cache=True, logits_to_keep=1)

@@ -48,8 +48,8 @@ import torch
 from torch import nn
 
 from navllm.models.answers import choose_actions, format_action, parse_answers, round_hundredths
-from navllm.models.decoding import (AnswerTemplate, PrefixCache, answer_length, decode_distribution,
-                                    generate_answers, score_actions)
+from navllm.models.decoding import (AnswerTemplate, FixedBatch, PrefixCache, answer_length, decode_distribution,
+                                    fixed_batches, generate_answers, score_actions)
 from navllm.models.prompt import HISTORY_BLOCKS, Prompter, splice
 from navllm.sim.actions import NUM_ACTIONS
 from navllm.checkpoints import load_weights, save_weights
@@ -228,7 +228,10 @@ class NavLLM(nn.Module):
                         position_ids=sp.position_ids, labels=sp.labels).loss
 
     @torch.no_grad()
-    def act(self, batch, decode: str | None = None) -> NavLLMOutput:
+    def act(self, batch, decode: str | None = None, rows: int | None = None) -> NavLLMOutput:
+        """rows (constrained decoding): the LLM runs on fixed_batches of `rows` rows, so that a
+        row's answer does not depend on the other rows (the evaluation agent's setting; the
+        caller pads the batch itself for the encoders' sake, see NavLLMAgent)."""
         decode = decode or self.decode
         if decode not in DECODES:
             raise ValueError(f"model.decode={decode!r}; expected one of {DECODES}")
@@ -242,15 +245,29 @@ class NavLLM(nn.Module):
             texts = generate_answers(self.llm, tok, sp.inputs_embeds, sp.attention_mask, n)
             parsed = parse_answers(texts, self.output, fallback)
             return NavLLMOutput(parsed.actions, parsed.probs, parsed.failed, texts, parsed.failures)
+        B = len(sp.text_prefixes)
+        if rows is None:  # one batch as spliced
+            parts = [FixedBatch(np.arange(B), sp.inputs_embeds, sp.attention_mask, sp.text_prefixes, None)]
+        else:
+            parts = fixed_batches(sp.inputs_embeds, sp.attention_mask, sp.text_prefixes, rows)
         if self.output == "distribution":
             proposal = None if fallback is None else np.stack([round_hundredths(p) for p in fallback])
-            res = decode_distribution(self.llm, sp.inputs_embeds, sp.attention_mask, self.template, proposal,
-                                      self.prefix_cache, sp.text_prefixes)
-            texts = [tok.decode(ids, skip_special_tokens=True) for ids in res["ids"]]
+            texts = [""] * B
+            for part in parts:
+                pad = part.inputs_embeds.shape[0] - len(part.index)
+                rows_of = np.concatenate([part.index, np.repeat(part.index[:1], pad)])  # as FixedBatch pads
+                res = decode_distribution(self.llm, part.inputs_embeds, part.attention_mask, self.template,
+                                          None if proposal is None else proposal[rows_of], self.prefix_cache,
+                                          part.text_prefixes, part.prefix_end, fixed_shape=rows is not None)
+                for j, b in enumerate(part.index):
+                    texts[b] = tok.decode(res["ids"][j], skip_special_tokens=True)
             parsed = parse_answers(texts, "distribution", fallback)  # same numbers, same fallback rule
             return NavLLMOutput(parsed.actions, parsed.probs, parsed.failed, texts, parsed.failures)
-        scores = score_actions(self.llm, sp.inputs_embeds, sp.attention_mask, self.template, self.prefix_cache,
-                               sp.text_prefixes)
+        scores = torch.zeros(B, NUM_ACTIONS)
+        for part in parts:
+            scores[torch.as_tensor(part.index)] = score_actions(
+                self.llm, part.inputs_embeds, part.attention_mask, self.template, self.prefix_cache,
+                part.text_prefixes, part.prefix_end)[:len(part.index)].float().cpu()
         probs = scores.softmax(-1).double().cpu().numpy()
         actions = choose_actions(scores.double().cpu().numpy(), fallback)  # the same tie rule
         texts = [format_action(int(a)) for a in actions]
