@@ -125,6 +125,40 @@ def test_fixed_forward_batch_makes_a_row_independent_of_its_company(policy):
     assert np.array_equal(features[tuple(range(10))][2], features[(9, 7, 2)][2])
 
 
+def test_navllm_batched_and_sampled_actions_do_not_depend_on_the_company(cfg, policy, tmp_path_factory):
+    """NavLLMAgent batches envs (fixed shapes): an env's probabilities and, with sample=True, its
+    draws (from its episode's generator) are the same alone, among 3, or among 10 (three chunks);
+    the draws follow the decoded distribution, and another seed draws otherwise."""
+    from navllm.models.navllm_agent import NavLLMAgent
+
+    model = make_navllm(cfg, policy, tmp_path_factory).model
+    g = np.random.default_rng(1)
+    obs = {"rgb": g.integers(0, 256, (10, 32, 32, 3), dtype=np.uint8),
+           "gps": g.standard_normal((10, 2)).astype(np.float32),
+           "compass": g.standard_normal((10, 1)).astype(np.float32), "objectgoal": g.integers(0, 6, (10, 1)),
+           "semantic": g.integers(-1, 7, (10, 32, 32, 1)).astype(np.int8),
+           "depth": g.random((10, 32, 32, 1)).astype(np.float32)}
+    runs = {}
+    for seed, envs in ((5, np.arange(10)), (5, np.array([7])), (5, np.array([9, 7, 2])), (6, np.arange(10))):
+        agent = NavLLMAgent(model, policy, sample=True, seed=seed)
+        agent.reset(10)
+        for env in envs:
+            agent.start_episode(env, Episode(f"e{env}", "val", 0, (0.0, 0.0), 0.0, 0, 1.0))
+        steps = []
+        for _ in range(3):
+            actions = agent.act({k: v[envs] for k, v in obs.items()}, envs)
+            assert (agent.last_action_probs[np.arange(len(envs)), actions] > 0).all()
+            steps.append({int(e): (int(a), p.tolist()) for e, a, p in zip(envs, actions, agent.last_action_probs)})
+        runs[(seed, tuple(envs))] = steps
+    everyone = runs[(5, tuple(range(10)))]
+    for (seed, envs), steps in runs.items():
+        if seed == 5:
+            for env in envs:
+                assert [s[env] for s in steps] == [s[env] for s in everyone], (envs, env)
+    assert [s[e][0] for s in everyone for e in range(10)] != [s[e][0] for s in runs[(6, tuple(range(10)))]
+                                                              for e in range(10)]
+
+
 def test_episode_seed_is_stable_and_separates_episodes():
     # a literal: Python's hash() of a string would change from one process to the next
     assert episode_seed(0, "val_00000") == episode_seed(0, "val_00000") == 8434260739389989991

@@ -315,6 +315,35 @@ def test_vector_env_steps_and_resets_a_subset(tiny):
         venv.close()
 
 
+def test_vector_env_steps_one_worker_while_the_caller_resets_another(tiny):
+    """What evaluation's pipeline uses: caller_steps=False (two workers, the caller holds no env),
+    step_async on one worker's envs, a reset of the other worker's meanwhile, step_wait; the
+    observations are those of a single env playing the same actions."""
+    from navllm.sim.vector import make_vector_env
+
+    eps = make_episodes("val", tiny)
+    venv = make_vector_env(4, num_processes=3, caller_steps=False, sim_cfg=tiny,
+                           episodes_per_env=[eps[0:1], eps[1:2], eps[2:4], eps[4:5]], autoreset_mode="disabled")
+    try:
+        assert [g.tolist() for g in venv.worker_envs] == [[0, 1], [2, 3]]
+        venv.reset()
+        first = venv.step_async(np.array([TURN_LEFT, TURN_LEFT, 0, 0]), active=np.array([True, True, False, False]))
+        with pytest.raises(RuntimeError, match="still stepping"):
+            venv.step_async(np.array([TURN_LEFT] * 4))
+        _, infos = venv.reset(options={"reset_mask": np.array([False, False, True, False])})  # worker 2 only
+        assert infos["episode_id"][2] == eps[3].episode_id
+        obs, _, _, _, infos = venv.step_wait(first)
+        assert list(infos["_steps"]) == [True, True, False, False] and list(infos["steps"][:2]) == [1, 1]
+        single = ObjectNavEnv(sim_cfg=tiny, episodes=[eps[1]])
+        single.reset()
+        np.testing.assert_array_equal(obs["rgb"][1], single.step(TURN_LEFT)[0]["rgb"])
+        single.close()
+        with pytest.raises(RuntimeError, match="no step_async call"):
+            venv.step_wait(first)
+    finally:
+        venv.close()
+
+
 def test_bench_sim_prints_the_three_rates(capsys):
     import json
 

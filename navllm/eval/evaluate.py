@@ -2,15 +2,19 @@
 
 The episodes are split into `num_envs` contiguous queues (episodes come grouped by home, so an
 env mostly stays in one home), one per env of a vector env (navllm.sim.vector: several envs per
-process, the caller stepping a share itself, observations in shared memory). Each env plays its
-queue once, in order, with autoreset disabled: when its episode ends the env is reset to the
-next one and the agent is told (`agent.start_episode`); once its queue is empty it is no longer
-stepped, and the agent acts for the envs still playing only.
+process, observations in shared memory). Two worker processes step the envs, half each, and
+the caller holds none: it computes the actions of one worker's envs while the other worker
+steps its own (`step_async` / `step_wait`), so on 2 cores the simulation hides behind the
+model's compute. Each env plays its queue once, in order, with autoreset disabled: when its
+episode ends the env is reset to the next one and the agent is told (`agent.start_episode`);
+once its queue is empty it is no longer stepped, and the agent acts for the envs still playing
+only.
 
 An agent's actions in an episode depend only on the agent and the episode (the protocol in
 navllm.eval.agent), and an env's observations only on its episode and actions, so an episode's
-record does not depend on num_envs, on which other episodes are evaluated, or on the order in
-which they end.
+record does not depend on num_envs, on which other episodes are evaluated, on the order in
+which they end, or on which envs the agent is asked about together (the same records as a loop
+that steps all envs at once).
 """
 from __future__ import annotations
 
@@ -63,7 +67,13 @@ def evaluate(
                      "collision_points": [], "actions": [], "parse_failures": 0}
         started[i] += 1
 
-    venv = make_vector_env(num_envs, episodes_per_env=queues, autoreset_mode="disabled", env_factory=env_factory)
+    # Two workers step the envs (one each half); the caller holds none, so that it computes the
+    # agent's actions for one worker's envs while the other worker steps its own (on 2 cores the
+    # simulation then hides behind the model's compute). An env's actions depend on its own
+    # observations only, so the records are those of a loop that steps all envs together.
+    workers = min(num_envs, 2)
+    venv = make_vector_env(num_envs, episodes_per_env=queues, autoreset_mode="disabled", env_factory=env_factory,
+                           num_processes=workers + 1, caller_steps=False)
     try:
         agent.reset(num_envs)
         obs, infos = venv.reset()
@@ -71,35 +81,57 @@ def evaluate(
             begin(i, _info_of(infos, i))
         active = np.ones(num_envs, dtype=bool)  # envs still playing an episode
         bar = tqdm(total=len(episodes), desc="eval episodes", disable=not progress, unit="ep")
-        while active.any():
-            envs = np.flatnonzero(active)
+        pending: dict[int, tuple] = {}  # worker -> (its envs acting, their actions, parse failures, step mask)
+
+        def act_and_step(w: int, group: np.ndarray) -> None:
+            envs = group[active[group]]
+            if len(envs) == 0:
+                return
             env_actions = agent.act({k: v[envs] for k, v in obs.items()}, envs)
             failures = getattr(agent, "last_parse_failures", None)
             actions = np.zeros(num_envs, dtype=np.int64)  # inactive envs are not stepped
             actions[envs] = env_actions
-            obs, _, terminated, truncated, infos = venv.step(actions, active=active)
-            ended = terminated | truncated
-            for j, i in enumerate(envs):
-                trace = traces[i]
-                trace["actions"].append(int(env_actions[j]))
-                trace["path"].append(infos["position"][i].tolist())
-                if infos["collided"][i]:
-                    trace["collision_points"].append(infos["position"][i].tolist())
-                if failures is not None:
-                    trace["parse_failures"] += int(np.asarray(failures)[j])
-                if ended[i]:
-                    records[trace["index"]] = _record(trace, _info_of(infos, i))
-                    finished += 1
-                    bar.update(1)
-                    if on_block is not None and finished % block_size == 0:
-                        done = [r for r in records if r is not None]
-                        on_block(finished, float(np.mean([r["success"] for r in done])))
-            more = ended & (started < first[1:] - first[:-1])
-            active &= ~ended | more
-            if more.any():
-                obs, infos = venv.reset(options={"reset_mask": more})
-                for i in np.flatnonzero(more):
-                    begin(i, _info_of(infos, i))
+            mask = np.zeros(num_envs, dtype=bool)
+            mask[envs] = True
+            pending[w] = (envs, env_actions, None if failures is None else np.asarray(failures), venv.step_async(
+                actions, active=mask))
+
+        groups = venv.worker_envs
+        for w, group in enumerate(groups):
+            act_and_step(w, group)
+        while pending:
+            for w, group in enumerate(groups):
+                if w not in pending:
+                    continue
+                envs, env_actions, failures, mask = pending.pop(w)
+                new_obs, _, terminated, truncated, infos = venv.step_wait(mask)
+                for k in obs:
+                    obs[k][envs] = new_obs[k][envs]
+                ended = terminated | truncated
+                for j, i in enumerate(envs):
+                    trace = traces[i]
+                    trace["actions"].append(int(env_actions[j]))
+                    trace["path"].append(infos["position"][i].tolist())
+                    if infos["collided"][i]:
+                        trace["collision_points"].append(infos["position"][i].tolist())
+                    if failures is not None:
+                        trace["parse_failures"] += int(failures[j])
+                    if ended[i]:
+                        records[trace["index"]] = _record(trace, _info_of(infos, i))
+                        finished += 1
+                        bar.update(1)
+                        if on_block is not None and finished % block_size == 0:
+                            done = [r for r in records if r is not None]
+                            on_block(finished, float(np.mean([r["success"] for r in done])))
+                more = ended & (started < first[1:] - first[:-1])
+                active &= ~ended | more
+                if more.any():  # only this worker's envs: the other may be stepping
+                    reset_obs, infos = venv.reset(options={"reset_mask": more})
+                    for k in obs:
+                        obs[k][more] = reset_obs[k][more]
+                    for i in np.flatnonzero(more):
+                        begin(i, _info_of(infos, i))
+                act_and_step(w, group)
         bar.close()
     finally:
         venv.close()

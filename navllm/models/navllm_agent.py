@@ -41,7 +41,7 @@ def _pad_rows(x, rows: int):
 
 
 class NavLLMAgent:
-    FORWARD_BATCH = 8  # eval.num_envs' default: no padding rows there
+    FORWARD_BATCH = 4  # evaluate acts for one worker's envs at a time: eval.num_envs=8 -> 4, no padding rows
 
     def __init__(self, model: NavLLM, history_collector: ILPolicy | None = None, sample: bool = False,
                  seed: int = 0):

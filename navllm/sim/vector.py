@@ -26,9 +26,13 @@ resets (the caller does). Each env cycles through its own episode list in order.
 
 Subsets: `reset(options={"reset_mask": mask})` resets only the envs where mask is True
 (gymnasium's convention), and `step(actions, active=mask)` steps only those (the others keep
-their observation and are absent from the infos). Evaluation (navllm/eval/evaluate.py) runs
-with autoreset "disabled": each env plays its own queue of episodes once, reset by the caller
-when one ends, and an env whose queue is empty is no longer stepped.
+their observation and are absent from the infos); only the workers holding such envs are
+asked. `step(...)` is `step_wait(step_async(...))`: between the two the caller may compute, or
+reset and step_async the envs of other workers. Evaluation (navllm/eval/evaluate.py) runs with
+autoreset "disabled" and `caller_steps=False` (the caller holds no env, two workers hold half
+each): it computes one worker's actions while the other worker steps. Each env plays its own
+queue of episodes once, reset by the caller when one ends, and an env whose queue is empty is
+no longer stepped.
 
 Workers start with `spawn` (no pybullet or torch state inherited from the parent).
 
@@ -207,10 +211,11 @@ def stop_workers(conns, procs, timeout_s: float = 5.0) -> None:
 
 class ObjectNavVectorEnv(gym.vector.VectorEnv):
     """`len(env_kwargs)` ObjectNavEnvs in `num_processes` processes: the caller's and
-    `num_processes - 1` workers' (see the module docstring)."""
+    `num_processes - 1` workers' (see the module docstring); with `caller_steps=False` the
+    caller holds no env and the envs are split among the `num_processes - 1` workers."""
 
     def __init__(self, env_kwargs: list[dict], num_processes: int, autoreset_mode: str = "same_step",
-                 spin_s: float = 0.002, context: str = "spawn", env_factory=None):
+                 spin_s: float = 0.002, context: str = "spawn", env_factory=None, caller_steps: bool = True):
         probe = _make_env(env_kwargs[0], env_factory)  # builds no pybullet world until its first reset
         self.num_envs = len(env_kwargs)
         self.single_observation_space, self.single_action_space = probe.observation_space, probe.action_space
@@ -224,12 +229,18 @@ class ObjectNavVectorEnv(gym.vector.VectorEnv):
         self._buffers = {k: ctx.RawArray(ctypes.c_uint8, self.num_envs * int(np.prod(s.shape)) * s.dtype.itemsize)
                          for k, s in self.single_observation_space.items()}
         self._obs = _obs_views(self._buffers, self.single_observation_space, self.num_envs)
-        bounds = np.linspace(0, self.num_envs, num_processes + 1).round().astype(int)
+        shares = num_processes if caller_steps else num_processes - 1
+        bounds = np.linspace(0, self.num_envs, shares + 1).round().astype(int)
         self._slices = [slice(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]
-        # the caller steps the first share itself: it would only wait for the workers otherwise
+        if not caller_steps:
+            self._slices.insert(0, slice(0, 0))
+        # _slices[0]: the caller's own share (empty with caller_steps=False), _slices[w]: worker w's.
+        # By default the caller steps the first share itself: it would only wait for the workers
+        # otherwise; a caller that computes while the workers step (evaluate) holds none.
         self._own = EnvShare(env_kwargs[self._slices[0]], 0, self._buffers, self.num_envs, autoreset_mode,
-                             env_factory)
+                             env_factory) if caller_steps else None
         self._conns, self._procs = [], []
+        self._pending: list[tuple] = []  # step_async calls not yet waited for: (active, workers, own result)
         for part in self._slices[1:]:
             parent, child = ctx.Pipe()
             proc = ctx.Process(target=_worker, daemon=True, name=f"navllm-env-{part.start}-{part.stop - 1}",
@@ -240,39 +251,55 @@ class ObjectNavVectorEnv(gym.vector.VectorEnv):
             self._conns.append(parent)
             self._procs.append(proc)
 
-    def _gather(self) -> list:
-        """Each worker's reply, in worker order; a failed worker's traceback is raised here."""
-        replies = []
-        for w, conn in enumerate(self._conns, start=1):
+    @property
+    def worker_envs(self) -> list[np.ndarray]:
+        """The envs of each worker, in worker order (the caller's own share excluded)."""
+        return [np.arange(part.start, part.stop) for part in self._slices[1:]]
+
+    def _gather(self, workers: list[int]) -> dict:
+        """{w: reply} of these workers (1-based); a failed worker's traceback is raised here."""
+        replies = {}
+        for w in workers:
             try:
-                status, payload = _recv(conn, self.spin_s)
+                status, payload = _recv(self._conns[w - 1], self.spin_s)
             except (EOFError, ConnectionError):  # its end of the pipe closed
                 raise RuntimeError(f"environment worker {w} (envs {self._slices[w].start}.."
                                    f"{self._slices[w].stop - 1}) died without a word") from None
             if status == "error":
                 raise RuntimeError(f"environment worker {w} (envs {self._slices[w].start}.."
                                    f"{self._slices[w].stop - 1}) failed:\n{payload}")
-            replies.append(payload)
+            replies[w] = payload
         return replies
 
-    def _run(self, cmd: str, worker_args: list, own_call):
-        """Send `cmd` to every worker, run `own_call()` on the caller's share meanwhile, and return
-        [own result, *worker replies]. The replies are collected even when the own share raises,
-        so that no stale reply is left in a pipe for the next call."""
-        for conn, arg in zip(self._conns, worker_args):
-            conn.send((cmd, arg))
+    def _workers_of(self, mask: np.ndarray) -> list[int]:
+        """The workers (1-based) holding an env where mask is True."""
+        return [w for w in range(1, len(self._slices)) if mask[self._slices[w]].any()]
+
+    def _send(self, cmd: str, worker_args: dict) -> None:
+        busy = {w for _, workers, _ in self._pending for w in workers} & set(worker_args)
+        if busy:
+            raise RuntimeError(f"{cmd}: workers {sorted(busy)} are still stepping; step_wait() for them first")
+        for w, arg in worker_args.items():
+            self._conns[w - 1].send((cmd, arg))
+
+    def _run(self, cmd: str, worker_args: dict, own_call):
+        """Send `cmd` to the workers in `worker_args` ({w: arg}), run `own_call()` on the caller's
+        share meanwhile (when it has one), and return (own result, {w: reply}). The replies are
+        collected even when the own share raises, so that no stale reply is left in a pipe."""
+        self._send(cmd, worker_args)
         try:
-            own = own_call()
+            own = own_call() if self._own is not None else None
         finally:
-            replies = self._gather()
-        return [own, *replies]
+            replies = self._gather(list(worker_args))
+        return own, replies
 
     def _observations(self) -> dict[str, np.ndarray]:
         return {k: v.copy() for k, v in self._obs.items()}  # the buffers are overwritten by the next step
 
     def reset(self, *, seed: int | list[int | None] | None = None, options: dict | None = None):
         """All envs, or (gymnasium's convention) only those where `options["reset_mask"]` is True:
-        the others keep their observation, and the infos hold the reset envs only (`_key` masks)."""
+        the others keep their observation, and the infos hold the reset envs only (`_key` masks).
+        Only the workers holding a reset env are asked (the others may be stepping meanwhile)."""
         if seed is None or isinstance(seed, int):
             seeds = [None if seed is None else seed + i for i in range(self.num_envs)]
         else:
@@ -285,56 +312,90 @@ class ObjectNavVectorEnv(gym.vector.VectorEnv):
         if mask.shape != (self.num_envs,) or mask.dtype != np.bool_:
             raise ValueError(f"options['reset_mask'] must be a bool array of shape ({self.num_envs},), "
                              f"got {mask.dtype} {mask.shape}")
-        shares = self._run("reset", [(seeds[part], options, mask[part].tolist()) for part in self._slices[1:]],
-                           lambda: self._own.reset(seeds[self._slices[0]], options, mask[self._slices[0]].tolist()))
+        own = self._slices[0]
+        own_result, replies = self._run(
+            "reset", {w: (seeds[self._slices[w]], options, mask[self._slices[w]].tolist()) for w in self._workers_of(mask)},
+            lambda: self._own.reset(seeds[own], options, mask[own].tolist()))
         infos = {}
-        for part, env_infos in zip(self._slices, shares):
+        for w, env_infos in [(0, own_result or []), *replies.items()]:
             for j, info in env_infos:
-                infos = self._add_info(infos, info, part.start + j)
+                infos = self._add_info(infos, info, self._slices[w].start + j)
         return self._observations(), infos
 
     def step(self, actions, active=None):
         """Step every env, or only those where `active` (bool, one per env) is True: the others are
         left as they are (observation unchanged, reward 0, flags False, absent from the infos:
         their `_key` masks are False), e.g. envs with no episode left to play."""
+        active = self.step_async(actions, active)
+        return self.step_wait(active)
+
+    def step_async(self, actions, active=None) -> np.ndarray:
+        """Start stepping the envs where `active` (as `step`): the workers holding them are sent
+        their actions and the caller steps its own share; returns the mask to give step_wait.
+        While they step, the caller may compute, reset or step_async envs of other workers."""
         actions = np.asarray(actions)
         if actions.shape != (self.num_envs,):
             raise ValueError(f"step() needs one action per env: shape ({self.num_envs},), got {actions.shape}")
         active = np.ones(self.num_envs, bool) if active is None else np.asarray(active, bool)
         if active.shape != (self.num_envs,):
             raise ValueError(f"step(active=...) needs one flag per env: shape ({self.num_envs},), got {active.shape}")
-        shares = self._run("step", [(actions[part].tolist(), active[part].tolist()) for part in self._slices[1:]],
-                           lambda: self._own.step(actions[self._slices[0]].tolist(), active[self._slices[0]].tolist()))
+        workers = self._workers_of(active)
+        self._send("step", {w: (actions[self._slices[w]].tolist(), active[self._slices[w]].tolist()) for w in workers})
+        own = self._slices[0]
+        own_result = None
+        if self._own is not None:
+            try:
+                own_result = self._own.step(actions[own].tolist(), active[own].tolist())
+            except BaseException:
+                self._gather(workers)  # no stale reply left in a pipe
+                raise
+        self._pending.append((active.copy(), workers, own_result))
+        return active.copy()
+
+    def step_wait(self, active=None):
+        """(obs, rewards, terminated, truncated, infos) of the step_async call made with `active`
+        (default: the oldest pending one); only the rows of its envs are new."""
+        match = [i for i, (mask, _, _) in enumerate(self._pending) if active is None or np.array_equal(mask, active)]
+        if not match:
+            raise RuntimeError("step_wait(): no step_async call with these envs is pending")
+        mask, workers, own_result = self._pending.pop(match[0])
+        shares = ([(0, own_result)] if own_result is not None else []) + list(self._gather(workers).items())
         rewards = np.zeros(self.num_envs)
         terminated = np.zeros(self.num_envs, bool)
         truncated = np.zeros(self.num_envs, bool)
         columns, finals = [], []
-        for part, (r, term, trunc, cols, share_finals) in zip(self._slices, shares):
+        for w, (r, term, trunc, cols, share_finals) in shares:
+            part = self._slices[w]
             rewards[part], terminated[part], truncated[part] = r, term, trunc
-            columns.append(cols)
+            columns.append((w, cols))
             finals += [(part.start + j, final) for j, final in share_finals]
-        infos = self._merge_columns(columns, active)
+        infos = self._merge_columns(columns, mask)
         for i, final in finals:
             infos = self._add_info(infos, final, i)
         return self._observations(), rewards, terminated, truncated, infos
 
     def _merge_columns(self, columns: list, present: np.ndarray) -> dict:
-        """The shares' info columns joined, with gymnasium's `_key` masks (True where the env was
-        stepped); when some share's infos were not alike, the infos are fetched one by one and
-        added as gymnasium does."""
-        if all(c is not None for c in columns) and all(c.keys() == columns[0].keys() for c in columns):
+        """The stepped shares' info columns ([(w, columns)]) as full-length arrays, with
+        gymnasium's `_key` masks (True where the env was stepped); when some share's infos were
+        not alike, they are fetched one by one and added as gymnasium does."""
+        if columns and all(c is not None for _, c in columns) and all(c.keys() == columns[0][1].keys()
+                                                                        for _, c in columns):
             infos = {}
-            for key in columns[0]:
-                infos[key] = np.concatenate([c[key] for c in columns])
-                infos[f"_{key}"] = present.copy()
+            for key in columns[0][1]:
+                first = columns[0][1][key]
+                full = np.empty(self.num_envs, dtype=object) if first.dtype == object else \
+                    np.zeros((self.num_envs, *first.shape[1:]), dtype=first.dtype)
+                for w, c in columns:
+                    full[self._slices[w]] = c[key]
+                infos[key], infos[f"_{key}"] = full, present.copy()
             return infos
-        shares = self._run("infos", [None] * len(self._conns), lambda: (self._own.last_infos, self._own.stepped))
-        infos, i = {}, 0
-        for share_infos, stepped in shares:
-            for info, was_stepped in zip(share_infos, stepped):
+        own, replies = self._run("infos", {w: None for w, _ in columns if w > 0},
+                                 lambda: (self._own.last_infos, self._own.stepped))
+        infos = {}
+        for w, (share_infos, stepped) in ([(0, own)] if any(w == 0 for w, _ in columns) else []) + list(replies.items()):
+            for j, (info, was_stepped) in enumerate(zip(share_infos, stepped)):
                 if was_stepped:
-                    infos = self._add_info(infos, info, i)
-                i += 1
+                    infos = self._add_info(infos, info, self._slices[w].start + j)
         return infos
 
     def _batch_infos(self, env_infos: list[dict]) -> dict:
@@ -350,7 +411,8 @@ class ObjectNavVectorEnv(gym.vector.VectorEnv):
 
     def close_extras(self, **kwargs):
         stop_workers(self._conns, self._procs)
-        self._own.close()
+        if self._own is not None:
+            self._own.close()
 
 
 def split_episodes(episodes: list[Episode], n: int) -> list[list[Episode]]:
@@ -364,17 +426,21 @@ def split_episodes(episodes: list[Episode], n: int) -> list[list[Episode]]:
 
 def make_vector_env(num_envs: int, episodes_per_env: list[list[Episode]] | None = None,
                     num_processes: int | None = None, autoreset_mode: str = "same_step", context: str = "spawn",
-                    spin_s: float = 0.002, env_factory=None, **env_kwargs) -> ObjectNavVectorEnv:
+                    spin_s: float = 0.002, env_factory=None, caller_steps: bool = True,
+                    **env_kwargs) -> ObjectNavVectorEnv:
     """`num_envs` ObjectNavEnv(**env_kwargs) stepped in `num_processes` processes, the caller's
     and `num_processes - 1` workers' (default: one per core, at most one per env; 1 steps all in
     the caller); `episodes_per_env[i]` (optional) becomes env i's `episodes`; `spin_s`: how long
     an idle worker polls before it blocks. `env_factory` (default ObjectNavEnv; picklable, as the
-    workers are spawned) builds each env as env_factory(**env_kwargs, episodes=...)."""
+    workers are spawned) builds each env as env_factory(**env_kwargs, episodes=...). With
+    `caller_steps=False` the caller holds no env: the envs go to `num_processes - 1` workers
+    (evaluate: the caller computes for one worker's envs while the other steps)."""
     if num_envs < 1:
         raise ValueError(f"num_envs={num_envs}: need at least 1")
     num_processes = min(num_envs, os.cpu_count() or 1) if num_processes is None else int(num_processes)
-    if not 1 <= num_processes <= num_envs:
-        raise ValueError(f"num_processes={num_processes}: need 1 <= num_processes <= num_envs={num_envs}")
+    if not 1 <= num_processes <= num_envs + (0 if caller_steps else 1) or (not caller_steps and num_processes < 2):
+        raise ValueError(f"num_processes={num_processes}: need 1 <= num_processes <= num_envs={num_envs} (with "
+                         f"caller_steps=False: 2 <= num_processes <= num_envs + 1, the caller holding no env)")
     if spin_s < 0:
         raise ValueError(f"spin_s={spin_s}: must be >= 0 seconds (0 blocks at once)")
     if autoreset_mode not in AUTORESET_MODES:
@@ -391,4 +457,4 @@ def make_vector_env(num_envs: int, episodes_per_env: list[list[Episode]] | None 
         for kw, eps in zip(kwargs, episodes_per_env):
             kw["episodes"] = list(eps)
     return ObjectNavVectorEnv(kwargs, num_processes, autoreset_mode=autoreset_mode, spin_s=spin_s, context=context,
-                              env_factory=env_factory)
+                              env_factory=env_factory, caller_steps=caller_steps)
