@@ -8,6 +8,10 @@ The distribution answer has a fixed template in which only the digits vary:
 ".", the eos) and is also what encodes training targets (`encode_*`), so training and
 decoding agree on the token sequence by construction (for any tokenizer).
 
+Evaluation decodes `fixed_batches` with `fixed_shape=True`: every forward's shape depends only
+on the batch size and each row's own prompt lengths, so a row's digits are the same bits
+whatever rows it is decoded with (the NavLLM agent's results then do not depend on num_envs).
+
 `decode_distribution` never generates the fixed text: it guesses the 18 digits (the history
 collector's suggestion when given -- the model mostly copies it -- else zeros), feeds the
 prompt and the whole guessed answer in one forward, and reads the greedy digit (argmax over
