@@ -2,10 +2,11 @@
 
 The episodes are split into `num_envs` contiguous queues (episodes come grouped by home, so an
 env mostly stays in one home), one per env of a vector env (navllm.sim.vector: several envs per
-process, observations in shared memory). Two worker processes step the envs, half each, and
-the caller holds none: it computes the actions of one worker's envs while the other worker
+process, observations in shared memory). For an agent whose compute outweighs the simulation
+(`agent.pipelined`, NavLLMAgent) two worker processes step the envs, half each, and the caller
+holds none: it computes the actions of one worker's envs while the other worker
 steps its own (`step_async` / `step_wait`), so on 2 cores the simulation hides behind the
-model's compute. Each env plays its queue once, in order, with autoreset disabled: when its
+model's compute; other agents step all envs together, the caller stepping a share itself. Each env plays its queue once, in order, with autoreset disabled: when its
 episode ends the env is reset to the next one and the agent is told (`agent.start_episode`);
 once its queue is empty it is no longer stepped, and the agent acts for the envs still playing
 only.
@@ -71,9 +72,14 @@ def evaluate(
     # agent's actions for one worker's envs while the other worker steps its own (on 2 cores the
     # simulation then hides behind the model's compute). An env's actions depend on its own
     # observations only, so the records are those of a loop that steps all envs together.
-    workers = min(num_envs, 2)
-    venv = make_vector_env(num_envs, episodes_per_env=queues, autoreset_mode="disabled", env_factory=env_factory,
-                           num_processes=workers + 1, caller_steps=False)
+    # Only for an agent whose compute outweighs the simulation (`pipelined = True`, NavLLMAgent):
+    # for a light one (IL: ~0.7x on 2 cores) the caller steps a share itself, all envs together.
+    pipelined = bool(getattr(agent, "pipelined", False)) and num_envs >= 2
+    if pipelined:
+        venv = make_vector_env(num_envs, episodes_per_env=queues, autoreset_mode="disabled", env_factory=env_factory,
+                               num_processes=3, caller_steps=False)
+    else:
+        venv = make_vector_env(num_envs, episodes_per_env=queues, autoreset_mode="disabled", env_factory=env_factory)
     try:
         agent.reset(num_envs)
         obs, infos = venv.reset()
@@ -96,7 +102,7 @@ def evaluate(
             pending[w] = (envs, env_actions, None if failures is None else np.asarray(failures), venv.step_async(
                 actions, active=mask))
 
-        groups = venv.worker_envs
+        groups = venv.worker_envs if pipelined else [np.arange(num_envs)]
         for w, group in enumerate(groups):
             act_and_step(w, group)
         while pending:

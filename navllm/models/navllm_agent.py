@@ -42,6 +42,7 @@ def _pad_rows(x, rows: int):
 
 class NavLLMAgent:
     FORWARD_BATCH = 4  # evaluate acts for one worker's envs at a time: eval.num_envs=8 -> 4, no padding rows
+    pipelined = True   # evaluate: compute one worker's envs while the other steps (navllm.eval.evaluate)
 
     def __init__(self, model: NavLLM, history_collector: ILPolicy | None = None, sample: bool = False,
                  seed: int = 0):
