@@ -7,9 +7,9 @@ process, observations in shared memory). For an agent whose compute outweighs th
 holds none: it computes the actions of one worker's envs while the other worker
 steps its own (`step_async` / `step_wait`), so on 2 cores the simulation hides behind the
 model's compute; other agents step all envs together, the caller stepping a share itself.
-Each env plays its queue once, in order, with autoreset disabled: when its episode ends the env is reset to the next one and the agent is told (`agent.start_episode`);
-once its queue is empty it is no longer stepped, and the agent acts for the envs still playing
-only.
+Each env plays its queue once, in order, with autoreset disabled: when its episode ends the
+env is reset to the next one and the agent is told (`agent.start_episode`); once its queue is
+empty it is no longer stepped, and the agent acts for the envs still playing only.
 
 An agent's actions in an episode depend only on the agent and the episode (the protocol in
 navllm.eval.agent), and an env's observations only on its episode and actions, so an episode's

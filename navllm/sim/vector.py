@@ -314,7 +314,8 @@ class ObjectNavVectorEnv(gym.vector.VectorEnv):
                              f"got {mask.dtype} {mask.shape}")
         own = self._slices[0]
         own_result, replies = self._run(
-            "reset", {w: (seeds[self._slices[w]], options, mask[self._slices[w]].tolist()) for w in self._workers_of(mask)},
+            "reset", {w: (seeds[self._slices[w]], options, mask[self._slices[w]].tolist())
+                      for w in self._workers_of(mask)},
             lambda: self._own.reset(seeds[own], options, mask[own].tolist()))
         infos = {}
         for w, env_infos in [(0, own_result or []), *replies.items()]:
