@@ -5,7 +5,9 @@ from mlflow.tracking import MlflowClient
 
 from navllm import ablate
 
-FAST = ["eval.episodes=2", "sim.max_steps=40", "ablate.report=false"]
+FAST = ["eval.episodes=2", "sim.max_steps=40", "ablate.report=false", "semexp.goal_policy=frontier",
+        "sim.splits.train.scenes=2", "sim.splits.train.episodes=4", "training.segmenter.episodes=2",
+        "training.segmenter.steps=4", "training.segmenter.val_views=1", "training.ppo.updates=1"]
 
 
 def _overrides(tmp, jobs_order, jobs=2):
@@ -22,7 +24,7 @@ def _eval_runs(tmp):
 
 def test_parallel_jobs_share_stages_and_a_failing_job_does_not_stop_the_rest(tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)  # the jobs' Hydra output dirs land here
-    # semexp and rl both need the test world stage: two processes at once, one computes it. rl fails
+    # semexp and rl both need the train world stage: two processes at once, one computes it. rl fails
     # while it runs (its train_rl cache directory is taken by a file), after the checks passed
     (tmp_path / "cache").mkdir()
     (tmp_path / "cache" / "train_rl").write_text("in the way")
@@ -32,8 +34,8 @@ def test_parallel_jobs_share_stages_and_a_failing_job_does_not_stop_the_rest(tmp
     assert "rl: FAILED" in out and "semexp: done" in out
     assert "train_rl" in (tmp_path / "logs" / "rl.log").read_text()
     logs = [(tmp_path / "logs" / f"{job}.log").read_text() for job in ("semexp", "rl")]
-    assert sum(log.count("stage world_test   computing") for log in logs) == 1
-    assert sum(log.count("stage world_test   reused") for log in logs) == 1
+    assert sum(log.count("stage world_train  computing") for log in logs) == 1
+    assert sum(log.count("stage world_train  reused") for log in logs) == 1
     assert [r.data.tags["navllm.variant"] for r in _eval_runs(tmp_path)] == ["semexp"]
 
     # an unknown job fails the ablation before any job starts, in one line

@@ -69,10 +69,15 @@ def test_human_like_succeeds_on_tiny_train(train_demos):
         assert d.poses.shape == (d.num_steps + 1, 4) and d.collision_masks.shape == (d.num_steps, 6)
         if d.success:
             assert d.actions[-1] == STOP and (d.actions[:-1] != STOP).all()
-        # The demonstrator's own steps (the BC targets) never move forward where the recorded
-        # mask says it collides; only its perturbations (train_mask False) may bump.
+        # The demonstrator's own steps (the BC targets) bump only as a human does: a forward press
+        # into an obstacle (demos.imperfection.press_blocked_prob), at most a few percent of them;
+        # its perturbations (train_mask False) may bump too.
         blocked = d.collision_masks[np.arange(d.num_steps), d.actions.astype(int)]
-        assert not (blocked & d.train_mask).any()
+        assert (d.actions[blocked & d.train_mask] == MOVE_FORWARD).all()
+    targets = np.concatenate([d.train_mask for d in train_demos])
+    pressed = np.concatenate([d.collision_masks[np.arange(d.num_steps), d.actions.astype(int)] & d.train_mask
+                              for d in train_demos])
+    assert 0 < pressed.sum() < 0.05 * targets.sum()
 
 
 @pytest.mark.parametrize("source", ["human_like", "frontier", "shortest_path"])

@@ -30,7 +30,9 @@ def sim_cfg():
 @pytest.fixture(scope="module")
 def perturbed(sim_cfg):
     eps = make_episodes("train", sim_cfg)[:16]
-    return generate_demos(eps, sim_cfg, cfg(prob=0.1, bump_prob=0.5), progress=False)
+    # without the demonstrator's own presses (tested below), so that every bump is a perturbation's
+    c = OmegaConf.merge(cfg(prob=0.1, bump_prob=0.5), {"imperfection": {"press_blocked_prob": 0.0}})
+    return generate_demos(eps, sim_cfg, c, progress=False)
 
 
 def test_perturbed_demos_collide_recover_and_succeed(perturbed):

@@ -138,5 +138,6 @@ def test_ablation_through_submitit_local_reuses_the_tiny_store_and_builds_the_re
     report = (tmp_path / "reports" / "tiny" / "report.md").read_text()
     for row in ("IL (`il`)", "Ours (`full`)", "LLM_no_ft (`no_ft`)"):  # each job's row has its numbers
         line = next(line for line in report.splitlines() if line.startswith(f"| {row} |"))
-        assert re.match(r"\| [^|]+ \| [^|]+ \| [^|]+ \| \d\.\d{3} \[", line), line
+        # | method | mode | paper success | paper SoftSPL | our success [CI] | ...
+        assert re.match(r"\| [^|]+ \| [^|]+ \| [^|]+ \| [^|]+ \| \d\.\d{3} \[", line), line
     assert "not run: `python -m navllm.run +variant=rl " in report  # not in this ablation

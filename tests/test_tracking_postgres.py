@@ -3,7 +3,8 @@ store, one through MLflow's own SQL store (tracking.uri=postgresql+psycopg2://..
 through an MLflow tracking server in front of the same database (tracking.uri=http://...).
 Every run and every metric must arrive exactly once. Real PostgreSQL (tests/conftest.py's
 throw-away cluster on 127.0.0.1), real `mlflow server`, real tiny SemExp jobs with the frontier
-rule (the cheapest that run every part of a stage: a world and an eval)."""
+rule on a few homes (the cheapest that run every part of a stage: the worlds, a few demonstrations,
+a few segmenter steps, an eval)."""
 import json
 import os
 import subprocess
@@ -15,7 +16,10 @@ from mlflow.tracking import MlflowClient
 
 from conftest import create_database, fast_dir, running_mlflow_server
 
-JOB = ["+variant=semexp", "semexp.goal_policy=frontier", "profile=tiny", "eval.episodes=2", "eval.max_steps=20"]
+JOB = ["+variant=semexp", "semexp.goal_policy=frontier", "profile=tiny", "eval.episodes=2", "eval.max_steps=20",
+       "sim.splits.train.scenes=2", "sim.splits.train.episodes=2", "training.segmenter.episodes=1",
+       "training.segmenter.steps=2", "training.segmenter.val_views=1"]
+STAGES = sorted(["world_train", "demos", "segmenter", "world_val", "segmenter_scores", "world_test", "eval"])
 
 
 def _env() -> dict:
@@ -46,7 +50,7 @@ def test_two_jobs_write_at_once_to_postgres_directly_and_through_a_server(postgr
             exp = client.get_experiment_by_name("navllm-tiny")
             runs = client.search_runs([exp.experiment_id], max_results=100)
             by_seed = sorted((r.data.tags["navllm.seed"], r.data.tags["navllm.stage"]) for r in runs)
-            assert by_seed == [("0", "eval"), ("0", "world_test"), ("1", "eval"), ("1", "world_test")], by_seed
+            assert by_seed == [(seed, stage) for seed in ("0", "1") for stage in STAGES], by_seed
             assert all(r.info.status == "FINISHED" for r in runs)
             for run in runs:
                 for key in run.data.metrics:
