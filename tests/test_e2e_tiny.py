@@ -94,9 +94,11 @@ def test_changing_the_test_split_recomputes_its_world_and_the_eval_only(tiny_sto
     client = MlflowClient(f"sqlite:///{tiny_store}/mlflow.db")
     trained = ("world_train", "demos", "train_il", "llm", "obs_encoder", "examples", "finetune")
     before = {s: len(stage_runs(client, s)) for s in (*trained, "world_test", "eval")}
-    overrides = [*store_overrides(tiny_store), *SHORT_EVAL, "sim.splits.test.scenes=3", "sim.splits.test.episodes=6"]
+    # 3 episodes: an eval identity of its own, so that this run never becomes a report row below
+    overrides = [*store_overrides(tiny_store), "eval.max_steps=40", "eval.episodes=3",
+                 "sim.splits.test.scenes=3", "sim.splits.test.episodes=6"]
     metrics = run(load_config(["+variant=full", *overrides]))
-    assert metrics["episodes"] == 4
+    assert metrics["episodes"] == 3
     after = {s: len(stage_runs(client, s)) for s in before}
     assert {s: after[s] for s in trained} == {s: before[s] for s in trained}, (before, after)
     assert after["world_test"] == before["world_test"] + 1 and after["eval"] == before["eval"] + 1
@@ -106,7 +108,7 @@ def test_changing_the_test_split_recomputes_its_world_and_the_eval_only(tiny_sto
     world = client.get_run(tags["navllm.upstream.world"])
     assert world.data.tags["navllm.stage"] == "world_test" and world.data.metrics["homes"] == 3
     assert tags["navllm.eval.world"] == world.data.tags["navllm.cache_key"]
-    assert (tags["navllm.eval.episodes"], tags["navllm.eval.mode"]) == ("4", "argmax")
+    assert (tags["navllm.eval.episodes"], tags["navllm.eval.mode"]) == ("3", "argmax")
 
 
 UPSTREAM_COMPUTED = re.compile(r"stage (world_\w+|demos|train_il|llm|obs_encoder|examples|finetune) +computing")
@@ -121,7 +123,9 @@ def test_ablation_through_submitit_local_reuses_the_tiny_store_and_builds_the_re
 
     monkeypatch.chdir(tmp_path)  # the report and the jobs' Hydra output dirs land here
     jobs = ["il", "full", "no_ft"]
+    # the report's rows: the runs of this ablation's own (short) eval identity
     overrides = [*store_overrides(tiny_store), *SHORT_EVAL, "hydra/launcher=submitit_local",
+                 "report.identity.episodes=4", "report.identity.max_steps=40",
                  f"ablate.log_dir={tmp_path}/logs", "ablate.jobs=2", f"ablate.jobs_order=[{','.join(jobs)}]"]
     il_evals = len(eval_runs(tiny_store, "il")[1])
     assert ablate.main(overrides) == 0

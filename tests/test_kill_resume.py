@@ -16,7 +16,12 @@ import pytest
 
 REPO = Path(__file__).resolve().parent.parent
 
-# A NavLLM full run small enough to be killed seven times: every stage has checkpoints to
+# The segmenter (every policy's goal_mask reads it) on a few frames, scored on a few val views
+FEW_VAL_AND_SEGMENTER = [
+    "sim.splits.val.episodes=2", "training.segmenter.episodes=2", "training.segmenter.steps=4",
+    "training.segmenter.checkpoint_every=2", "training.segmenter.val_views=1",
+]
+# A NavLLM full run small enough to be killed nine times: every stage has checkpoints to
 # resume from every 2 steps.
 FAST = [
     "+variant=full", "profile=tiny", "sim.splits.train.scenes=4", "sim.splits.train.episodes=16",
@@ -24,18 +29,21 @@ FAST = [
     "training.il.checkpoint_every=2", "llm.pretrain.steps=40", "obs_encoder.pretrain.steps=6",
     "obs_encoder.pretrain.checkpoint_every=2", "obs_encoder.pretrain.episodes=4",
     "training.finetune.episodes=4", "training.finetune.iterations=6",
-    "training.finetune.checkpoint_every=2", "training.finetune.warmup=2",
+    "training.finetune.checkpoint_every=2", "training.finetune.warmup=2", *FEW_VAL_AND_SEGMENTER,
+    "training.align.episodes=2", "training.align.steps=4", "training.align.checkpoint_every=2",
+    "training.align.warmup=1",
 ]
 # run_navllm's stage order; trainers are killed once their first checkpoint is written
-STAGES = ["demos", "llm", "obs_encoder", "train_il", "examples", "finetune", "eval"]
-TRAINERS = {"obs_encoder", "train_il", "finetune", "train_rl"}
+STAGES = ["demos", "llm", "obs_encoder", "align", "segmenter", "train_il", "examples", "finetune", "eval"]
+TRAINERS = {"obs_encoder", "align", "segmenter", "train_il", "finetune", "train_rl"}
 
 
 # RL from scratch: PPO checkpoints its rollout (the envs mid-episode) every 2 updates
 FAST_RL = [
-    "+variant=rl", "profile=tiny", "sim.splits.test.episodes=3", "sim.max_steps=12",
+    "+variant=rl", "profile=tiny", "sim.splits.test.episodes=3", "eval.max_steps=12",
     "training.ppo.updates=4", "training.ppo.checkpoint_every=2", "training.ppo.num_workers=1",
-    "training.ppo.envs_per_worker=2", "training.ppo.rollout_steps=8",
+    "training.ppo.envs_per_worker=2", "training.ppo.rollout_steps=8", *FEW_VAL_AND_SEGMENTER,
+    "sim.splits.train.scenes=4", "sim.splits.train.episodes=16",
 ]
 
 
