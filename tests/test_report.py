@@ -576,3 +576,44 @@ def test_cli_builds_from_store(store, tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert (out / "report.md").exists() and (out / "report.tex").exists()
     assert (out / "report.md").read_text().splitlines()[2] == "## Findings: the paper's claims"
+
+
+# --- where the time goes ----------------------------------------------------------------------
+
+
+def test_stage_times_sum_each_stages_computed_runs(tmp_path):
+    from navllm.report.timing import markdown_stage_times, stage_times
+
+    client = MlflowClient(tracking_uri=f"sqlite:///{tmp_path}/mlflow.db")
+    exp = client.create_experiment("navllm-tiny")
+    t0 = 1_700_000_000_000
+    minute = 60_000
+
+    def run(stage, variant, start_min, minutes, status="FINISHED", **tags):
+        run_id = client.create_run(exp, start_time=t0 + start_min * minute, tags={
+            "navllm.stage": stage, "navllm.variant": variant, "navllm.profile": "tiny", **tags}).info.run_id
+        client.set_terminated(run_id, status, end_time=t0 + (start_min + minutes) * minute)
+
+    run("train_il", "il", 0, 30)
+    run("eval", "il", 30, 2)
+    run("eval", "full", 31, 4)
+    run("eval", "full", 40, 1, **{"mlflow.parentRunId": "sweep"})
+    run("finetune", "full", 32, 10, status="FAILED")  # an interrupted stage is no cost of a result
+    run("report", "none", 45, 0.5)
+    run("eval", "il", 50, 3, **{"navllm.profile": "small"})  # another profile's run
+
+    times = stage_times(client, exp, profile="tiny")
+    table = times.table.set_index("stage")
+    assert list(table.index) == ["train_il", "eval", "eval (sweep trial)"]
+    assert table.loc["eval", "runs"] == 2 and table.loc["eval", "minutes"] == pytest.approx(6.0)
+    assert table.loc["eval", "longest_variant"] == "full"
+    assert table["share"].sum() == pytest.approx(1.0)
+    assert times.span_min == pytest.approx(41.0) and times.runs == 4
+    md = markdown_stage_times(times)
+    assert "| train_il | 1 | 30.0 | 81% | 30.0 (il) |" in md
+
+
+def test_report_says_where_the_time_goes(store):
+    md = store["report"].markdown.read_text()
+    section = md.split("## Where the time goes", 1)[1]
+    assert "| world_test | 1 |" in section and "| eval |" in section

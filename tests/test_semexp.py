@@ -68,6 +68,25 @@ def test_map_marks_wall_obstacle_free_space_and_semantics():
     assert not m.semantic[SOFA].any()
 
 
+def test_goal_cells_need_goal_min_frames_frames_of_evidence():
+    """A cell joins the goal channel once that many frames labelled it (each frame counts once
+    per cell, however many of its pixels land there); 1 is the first glimpse."""
+    cam = Camera.from_sim(SIM)
+    semantic = np.full((32, 32, 1), -1, np.int8)
+    semantic[10:20, 14:18] = CHAIR
+    pose, depth = (1.0, 0.0, math.pi / 2), wall_depth(cam, 2.0)
+    first = SemanticMap(SemExpConfig(initial_spin=False), cam)
+    first.update(depth, semantic, pose)
+    m = SemanticMap(SemExpConfig(initial_spin=False, goal_min_frames=3), cam)
+    for frame in range(3):
+        assert not m.semantic[CHAIR].any(), f"goal cells after {frame} of 3 frames"
+        m.update(depth, semantic, pose)
+    assert np.array_equal(m.semantic[CHAIR], first.semantic[CHAIR])  # the same cells, once seen 3 times
+    assert m.semantic_frames[CHAIR].max() == 3
+    with pytest.raises(ValueError, match="semexp.goal_min_frames=0"):
+        SemExpConfig(goal_min_frames=0)
+
+
 def test_steer_turns_when_off_by_more_than_15_degrees():
     pose = (0.0, 0.0, 0.0)
     assert steer(pose, np.array([1.0, 0.2]), 15.0) == MOVE_FORWARD  # 11 deg

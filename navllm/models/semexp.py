@@ -5,7 +5,8 @@
          `map_cell_size` (5 cm), [iy, ix] indexed like navllm.sim.navgrid:
            obstacle   points between obstacle_min_height and obstacle_max_height
            explored   free rays from the agent to the first obstacle of every image column
-           semantic   one channel per goal category (0..5), from the segmenter's labels
+           semantic   one channel per goal category (0..5), from the segmenter's labels: a
+                      cell joins it once `goal_min_frames` frames have labelled it so
            collision  cells in front of the agent after a forward step that did not move it
     long-term goal (every `goal_interval` = 25 steps, or when reached / unreachable):
       - the goal category's cells, as soon as it is on the map;
@@ -73,6 +74,10 @@ class SemExpConfig:
     # close a doorway at full inflation (SemExp does the same).
     inflations: list[Inflation] = field(default_factory=lambda: [Inflation(1.0, True), Inflation(0.6, True)])
     stop_distance: float = 0.8          # m to the nearest goal cell to call stop (< view_point_radius)
+    # Evidence before a cell counts as the goal: the number of frames whose segmenter labels put
+    # the category on it (1: the first glimpse). Mask R-CNN's score threshold in SemExp keeps
+    # phantom detections off its map; this is the same filter for the segmenter's noise.
+    goal_min_frames: int = 1
     turn_threshold_deg: float = 15.0    # turn if the waypoint is off by more, else forward
     lookahead_m: float = 0.5            # waypoint distance along the planned path
     min_frontier_cells: int = 4         # smaller frontier clusters are noise
@@ -88,6 +93,9 @@ class SemExpConfig:
             raise ValueError(f"semexp.frontier={self.frontier!r}: expected one of {FRONTIER_MODES}")
         if self.goal_interval < 1:
             raise ValueError(f"semexp.goal_interval={self.goal_interval}: must be a positive integer")
+        if not 1 <= self.goal_min_frames <= 255:
+            raise ValueError(f"semexp.goal_min_frames={self.goal_min_frames}: must be a whole number "
+                             f"of frames from 1 to 255; set semexp.goal_min_frames=1 to trust every frame")
         for key in ("map_cell_size", "map_size_m"):
             if not getattr(self, key) > 0:
                 raise ValueError(f"semexp.{key}={getattr(self, key)}: must be > 0")
@@ -168,7 +176,8 @@ class SemanticMap:
         self.explored = np.zeros(shape, bool)
         self.collision = np.zeros(shape, bool)
         self.visited = np.zeros(shape, bool)
-        self.semantic = np.zeros((NUM_CATEGORIES, *shape), bool)
+        self.semantic = np.zeros((NUM_CATEGORIES, *shape), bool)  # the goal cells: enough evidence
+        self.semantic_frames = np.zeros((NUM_CATEGORIES, *shape), np.uint8)  # frames that labelled it so
         self.touched = np.array([self.n, self.n, -1, -1])  # bbox (iy0, ix0, iy1, ix1) of known cells
 
     def to_cells(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -197,6 +206,21 @@ class SemanticMap:
             t[0], t[1] = min(t[0], iy.min()), min(t[1], ix.min())
             t[2], t[3] = max(t[2], iy.max()), max(t[3], ix.max())
 
+    def _mark_evidence(self, category: int, xy: np.ndarray) -> None:
+        """One frame labelled the cells under `xy` as `category`: count it once per cell; cells
+        with `goal_min_frames` such frames join the semantic channel."""
+        if self.cfg.goal_min_frames == 1:  # the first glimpse counts: no need to count
+            self._mark(self.semantic[category], xy)
+            return
+        iy, ix, inside = self.to_cells(xy)
+        flat = np.unique(iy[inside] * self.n + ix[inside])
+        iy, ix = flat // self.n, flat % self.n
+        frames = self.semantic_frames[category]
+        frames[iy, ix] = np.minimum(frames[iy, ix], 254) + 1
+        enough = frames[iy, ix] >= self.cfg.goal_min_frames
+        if enough.any():
+            self._mark(self.semantic[category], self.cell_center(iy[enough], ix[enough]))
+
     @staticmethod
     def _to_world(pts: np.ndarray, pose) -> np.ndarray:
         x, y, th = pose
@@ -215,7 +239,7 @@ class SemanticMap:
         sem = np.asarray(semantic).reshape(cam.height, cam.width)
         for c in np.unique(sem[valid]):
             if 0 <= c < NUM_CATEGORIES:
-                self._mark(self.semantic[c], world[valid & (sem == c)])
+                self._mark_evidence(int(c), world[valid & (sem == c)])
         # free space: along each image column, from the agent to its nearest obstacle point
         rng = np.hypot(pts[..., 0], pts[..., 1])
         col_obstacle = np.where(obstacle, rng, np.inf).min(axis=0)  # (W,)

@@ -26,8 +26,9 @@ from navllm.report import tables
 from navllm.report.paper import MODE_TABLE, OURS, TABLE1, TABLE2
 from navllm.report.stats import HierarchicalBootstrap
 from navllm.report.store import (SELECTION_RULE, Selection, default_mix_weight, expected_identity,
-                                 select_runs)
+                                 open_experiment, select_runs)
 from navllm.report.tables import MethodResult
+from navllm.report.timing import StageTimes, markdown_stage_times, stage_times
 from navllm.tracking.mlflow_store import code_version, get_or_create_experiment
 
 log = logging.getLogger(__name__)
@@ -124,7 +125,7 @@ def boot_line(boot: HierarchicalBootstrap) -> str:
 
 def render_markdown(sel: Selection, results: dict[str, MethodResult], figures: dict[str, Any],
                     profile: str, boot: HierarchicalBootstrap, weight_source: str, run_id: str | None,
-                    found: list) -> str:
+                    found: list, times: StageTimes | None = None) -> str:
     ran = sum(r.ran for r in results.values())
     weight = "unknown" if sel.default_mix_weight is None else f"{sel.default_mix_weight:g}"
     parts = [
@@ -161,6 +162,7 @@ def render_markdown(sel: Selection, results: dict[str, MethodResult], figures: d
               "Every cell traces to the eval run below (open it with `mlflow ui "
               f"--backend-store-uri {sel.tracking_uri}`).", tables.markdown_appendix(results),
               tables.markdown_seed_table(results)]
+    parts += ["## Where the time goes", markdown_stage_times(times)]
     return "\n\n".join(parts) + "\n"
 
 
@@ -265,6 +267,8 @@ def build_report(cfg: DictConfig) -> Report:
                              "test runs at whatever weight they used.")
         results = tables.compute_results(sel.rows, boot)
         found = claims.findings(results, sel, boot, profile)
+        times = stage_times(*open_experiment(str(cfg.tracking.uri), str(cfg.tracking.experiment), profile),
+                            profile=profile)
         if out_dir.exists():
             shutil.rmtree(out_dir / "figures", ignore_errors=True)
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -299,7 +303,7 @@ def build_report(cfg: DictConfig) -> Report:
         try:
             md = out_dir / "report.md"
             tex = out_dir / "report.tex"
-            md.write_text(render_markdown(sel, results, figures, profile, boot, weight_source, run_id, found))
+            md.write_text(render_markdown(sel, results, figures, profile, boot, weight_source, run_id, found, times))
             tex.write_text(render_latex(sel, results, figures, profile, boot, weight_source, run_id, found))
             pngs = sorted((out_dir / "figures").glob("*.png"))
             if client is not None:

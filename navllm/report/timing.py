@@ -1,0 +1,70 @@
+"""Where the time goes: every stage's compute time, read back from the MLflow store.
+
+Each computed stage is one FINISHED MLflow run (tag `navllm.stage`); a stage reused from the
+cache logs no run, so the table sums what was really computed. Runs of parallel jobs overlap, so
+the stage times add up to more than the wall time; `span` (first start to last end) is the
+store's wall time when one ablation filled it.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import pandas as pd
+from mlflow.entities import ViewType
+from mlflow.tracking import MlflowClient
+
+STAGE_TAG = "navllm.stage"
+
+
+@dataclass
+class StageTimes:
+    table: pd.DataFrame  # one row per stage: runs, minutes (sum), share, longest (min), variant of the longest
+    span_min: float      # first start to last end, minutes
+    runs: int
+
+
+def stage_times(client: MlflowClient, experiment_id: str, profile: str | None = None) -> StageTimes | None:
+    """The compute time of every stage in the experiment, longest first; None without stage runs."""
+    rows = []
+    for run in client.search_runs([experiment_id], filter_string="attributes.status = 'FINISHED'",
+                                  run_view_type=ViewType.ACTIVE_ONLY, max_results=50000):
+        tags, info = run.data.tags, run.info
+        stage = tags.get(STAGE_TAG)
+        if stage in (None, "report") or info.end_time is None or info.start_time is None:
+            continue
+        if profile is not None and tags.get("navllm.profile", profile) != profile:
+            continue
+        trial = "mlflow.parentRunId" in tags
+        rows.append({"stage": stage + (" (sweep trial)" if trial else ""),
+                     "variant": tags.get("navllm.variant", "?"),
+                     "start": info.start_time, "end": info.end_time,
+                     "minutes": (info.end_time - info.start_time) / 60000.0})
+    if not rows:
+        return None
+    runs = pd.DataFrame(rows)
+    grouped = runs.groupby("stage")
+    table = pd.DataFrame({
+        "runs": grouped.size(),
+        "minutes": grouped["minutes"].sum(),
+        "longest_min": grouped["minutes"].max(),
+        "longest_variant": grouped.apply(lambda g: g.loc[g["minutes"].idxmax(), "variant"],
+                                         include_groups=False),
+    }).sort_values("minutes", ascending=False)
+    table["share"] = table["minutes"] / table["minutes"].sum()
+    span = (runs["end"].max() - runs["start"].min()) / 60000.0
+    return StageTimes(table.reset_index(), float(span), len(runs))
+
+
+def markdown_stage_times(times: StageTimes | None) -> str:
+    if times is None:
+        return "No stage runs in this experiment."
+    lines = [f"{times.runs} computed stage runs; first start to last end: {times.span_min:.1f} min "
+             "(stages of parallel jobs overlap, so their minutes add up to more). Stages reused "
+             "from the cache log no run and cost nothing here.", "",
+             "| stage | runs | minutes | share | longest run (min, variant) |",
+             "|---|---:|---:|---:|---|"]
+    for row in times.table.itertuples(index=False):
+        lines.append(f"| {row.stage} | {row.runs} | {row.minutes:.1f} | {row.share:.0%} | "
+                     f"{row.longest_min:.1f} ({row.longest_variant}) |")
+    lines.append(f"| **all** | {times.runs} | {times.table['minutes'].sum():.1f} | 100% | |")
+    return "\n".join(lines)
