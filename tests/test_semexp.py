@@ -53,7 +53,7 @@ def test_depth_to_points_wall_and_floor():
 
 def test_map_marks_wall_obstacle_free_space_and_semantics():
     cam = Camera.from_sim(SIM)
-    m = SemanticMap(SemExpConfig(initial_spin=False), cam)
+    m = SemanticMap(SemExpConfig(initial_spin=False, goal_min_frames=1), cam)  # the first glimpse counts
     semantic = np.full((32, 32, 1), -1, np.int8)
     semantic[10:20, 14:18] = CHAIR
     # heading 90 deg (facing +y) at (1, 0): the wall lies along y = 2
@@ -75,7 +75,7 @@ def test_goal_cells_need_goal_min_frames_frames_of_evidence():
     semantic = np.full((32, 32, 1), -1, np.int8)
     semantic[10:20, 14:18] = CHAIR
     pose, depth = (1.0, 0.0, math.pi / 2), wall_depth(cam, 2.0)
-    first = SemanticMap(SemExpConfig(initial_spin=False), cam)
+    first = SemanticMap(SemExpConfig(initial_spin=False, goal_min_frames=1), cam)
     first.update(depth, semantic, pose)
     m = SemanticMap(SemExpConfig(initial_spin=False, goal_min_frames=3), cam)
     for frame in range(3):
@@ -137,7 +137,8 @@ def play(monkeypatch, home, start, heading, goal_category, max_steps=300, image_
     env = ObjectNavEnv(sim_cfg=sim, split="val")
     ep = Episode("hand_0", "val", -1, start, heading, goal_category, 0.0)
     obs, info = env.reset(options={"episode": ep})
-    agent = SemExpAgent({"goal_policy": "frontier"}, sim, SensorLabels())  # the planner, with the frontier rule
+    # the planner with the frontier rule; perfect labels need no evidence threshold
+    agent = SemExpAgent({"goal_policy": "frontier", "goal_min_frames": 1}, sim, SensorLabels())
     agent.reset(1)
     agent.start_episode(0, ep)
     actions, distances = [], []

@@ -77,7 +77,7 @@ class SemExpConfig:
     # Evidence before a cell counts as the goal: the number of frames whose segmenter labels put
     # the category on it (1: the first glimpse). Mask R-CNN's score threshold in SemExp keeps
     # phantom detections off its map; this is the same filter for the segmenter's noise.
-    goal_min_frames: int = 1
+    goal_min_frames: int = 16          # chosen on val (README: what stands in for what)
     turn_threshold_deg: float = 15.0    # turn if the waypoint is off by more, else forward
     lookahead_m: float = 0.5            # waypoint distance along the planned path
     min_frontier_cells: int = 4         # smaller frontier clusters are noise

@@ -22,7 +22,7 @@ inflations:                 # tried in turn when no goal is reachable: map noise
   - {scale: 1.0, collisions: true}   # can close a doorway at full inflation (SemExp does the same);
   - {scale: 0.6, collisions: true}   # scale: of the inflation radius, collisions: block collision marks
 stop_distance: 0.8          # m from the goal's map cells (around obstacles) to call stop; < sim.view_point_radius
-goal_min_frames: 1          # frames that must label a cell as the goal before it counts (Mask R-CNN's score threshold)
+goal_min_frames: 16         # frames that must label a cell as the goal before it counts (Mask R-CNN's score threshold); chosen on val
 turn_threshold_deg: 15.0    # turn if the waypoint is off by more, else move forward
 lookahead_m: 0.5            # waypoint distance along the planned path
 min_frontier_cells: 4
