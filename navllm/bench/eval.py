@@ -65,7 +65,9 @@ def _overrides(args) -> list[str]:
             "training.finetune.episodes=16", f"training.finetune.warmup={scaled(50)}",
             f"training.finetune.checkpoint_every={scaled(800)}", f"obs_encoder.pretrain.steps={scaled(600)}",
             "obs_encoder.pretrain.episodes=16", f"obs_encoder.pretrain.checkpoint_every={scaled(600)}",
-            f"llm.pretrain.steps={scaled(300)}", f"eval.episodes={args.episodes}", f"eval.max_steps={args.max_steps}",
+            f"llm.pretrain.steps={scaled(300)}", f"training.segmenter.steps={scaled(1000)}",
+            f"training.align.steps={scaled(300)}", "training.align.episodes=16",
+            f"training.align.checkpoint_every={scaled(300)}", "eval.split=val", f"eval.episodes={args.episodes}", f"eval.max_steps={args.max_steps}",
             *args.override]
 
 
@@ -99,6 +101,7 @@ def run(args) -> dict:
     from navllm import stages
     from navllm.config import load_config
     from navllm.eval.evaluate import evaluate
+    from navllm.pipeline import segmenter_of
     from navllm.sim import vector
     from navllm.validate import check_config
 
@@ -107,18 +110,21 @@ def run(args) -> dict:
     t0 = time.perf_counter()
     ctx = stages.setup_run(cfg)
     mlflow.set_tracking_uri(cfg.tracking.uri)
-    world = stages.world_stage(ctx)
+    # the stages of navllm.pipeline.run_navllm, in its order
+    world = stages.world_stage(ctx, "train")
     demos = stages.demos_stage(ctx, world)
-    llm = stages.llm_stage(ctx)
+    llm = stages.llm_stage(ctx, world)
     obs_enc = stages.obs_encoder_stage(ctx, world, demos)
-    il = stages.il_stage(ctx, world, demos)
+    align = stages.align_stage(ctx, world, demos, llm, obs_enc)
+    il = stages.il_stage(ctx, world, demos, segmenter_of(ctx, world, demos))
     examples = stages.examples_stage(ctx, world, demos, il, obs_enc)
-    finetuned = stages.finetune_stage(ctx, examples, llm, obs_enc, il)
+    finetuned = stages.finetune_stage(ctx, examples, llm, obs_enc, il, align)
     build_s = time.perf_counter() - t0
-    episodes = stages.load_episodes_of(world, cfg.eval.split)[: int(cfg.eval.episodes)]
+    eval_world = stages.world_stage(ctx, str(cfg.eval.split))
+    episodes = stages.load_episodes_of(eval_world, cfg.eval.split)[: int(cfg.eval.episodes)]
     make_env = stages.env_factory(cfg, cfg.eval.split)
     num_envs = int(cfg.eval.num_envs)
-    make_navllm = stages.navllm_agent_factory(cfg, llm, obs_enc, il, finetuned)
+    make_navllm = stages.navllm_agent_factory(cfg, llm, obs_enc, il, finetuned, align)
 
     # --- NavLLM full, timed by part; every act call's inputs recorded for the replay
     timers, calls = Timers(), []
