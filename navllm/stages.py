@@ -33,6 +33,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from navllm.config_values import to_plain
 from navllm.devices import resolve_device
+from navllm.tracking import mlflow_store
 from navllm.tracking.stage_cache import RunContext, StageOutput, run_stage
 
 log = logging.getLogger(__name__)
@@ -41,8 +42,9 @@ EPISODES_FILE = "{split}_episodes.json"
 
 
 def log_metric(name: str, value: float, step: int | None = None) -> None:
-    """What trainers call to log a metric of the active stage's run."""
-    mlflow.log_metric(name, float(value), step=step)
+    """What trainers call to log a metric of the active stage's run (a step's metrics are
+    written together: navllm.tracking.mlflow_store.log_metric)."""
+    mlflow_store.log_metric(name, value, step)
 
 
 def setup_run(cfg: DictConfig) -> RunContext:

@@ -148,3 +148,36 @@ def test_a_stage_another_process_holds_is_waited_for_and_the_wait_is_logged(ctx,
     assert len(waiting) == 1 and f"pid {holder.pid} (variant other)" in waiting[0], caplog.text
     assert any("after waiting" in r.getMessage() for r in caplog.records)
     assert not lock.with_name(lock.name + ".holder").exists()  # cleared when released
+
+
+def test_a_steps_metrics_are_written_together_and_none_is_lost(ctx):
+    from navllm.stages import log_metric
+
+    def train(workdir):
+        for step in (1, 2, 3):
+            log_metric("train/loss", 1.0 / step, step)
+            log_metric("train/lr", 0.1 * step, step)
+        log_metric("train/loss", 0.25, 3)  # the same name twice in a step: both kept, in order
+        log_metric("final", 7.0)
+
+    def crash(workdir):
+        log_metric("train/loss", 2.0, 1)
+        log_metric("train/loss", 1.5, 2)
+        raise KeyboardInterrupt
+
+    run_id = run_stage(ctx, "train_il", {"x": 1}, {}, train).run_id
+    client = MlflowClient()
+    history = [(m.step, m.value) for m in client.get_metric_history(run_id, "train/loss")]
+    assert sorted(history) == sorted([(1, 1.0), (2, 0.5), (3, 1 / 3), (3, 0.25)])
+    assert [m.value for m in sorted(client.get_metric_history(run_id, "train/lr"), key=lambda m: m.step)] == \
+        pytest.approx([0.1, 0.2, 0.3])
+    assert client.get_run(run_id).data.metrics["final"] == 7.0
+    stamps = {name: {m.step: m.timestamp for m in client.get_metric_history(run_id, name)}
+              for name in ("train/loss", "train/lr")}
+    assert stamps["train/lr"][1] == stamps["train/loss"][1]  # one write per step, not one per metric
+
+    with pytest.raises(KeyboardInterrupt):  # a stopped stage's last step reaches the store too
+        run_stage(ctx, "train_il", {"x": 2}, {}, crash)
+    partial = next((ctx.cache_dir / "train_il").glob("*.partial"))
+    killed = (partial / "mlflow_run_id").read_text()
+    assert sorted(m.step for m in client.get_metric_history(killed, "train/loss")) == [1, 2]

@@ -15,7 +15,9 @@ furthest behind all round differently in the last bits (measured ~2e-7 in the LL
 and a greedy digit or a tie could then flip with num_envs. So the encoders run on
 FORWARD_BATCH rows (the envs' rows, then copies of the first), and the LLM on
 decoding.fixed_batches of FORWARD_BATCH rows (each prompt laid out by its own lengths, decoded
-with fixed_shape=True). The collector is an ILAgent, exact per env by its fixed forward batch.
+with fixed_shape=True). The collector is an ILAgent, exact per env by its fixed forward batch,
+here FORWARD_BATCH rows too (ILAgent's own 8 would pad every 4-env call with 4 zero rows,
+segmenter and ResNet included: ~15% of a step).
 tests/test_eval.py checks that records do not change with num_envs or the other episodes.
 """
 from __future__ import annotations
@@ -50,6 +52,8 @@ class NavLLMAgent:
             raise ValueError("model.history=collector needs the IL policy (the train_il stage's checkpoint)")
         self.model = model.eval()
         self.collector = ILAgent(history_collector) if model.history == "collector" else None
+        if self.collector is not None:  # the collector acts for the same envs: same rows, no zero padding
+            self.collector.FORWARD_BATCH = self.FORWARD_BATCH
         self.sample, self.seed = bool(sample), int(seed)
 
     def reset(self, num_envs: int) -> None:

@@ -89,6 +89,32 @@ def stage_tags(ctx: "RunContext", name: str, key: str, upstream: dict[str, "Stag
     return tags
 
 
+# A trainer logs a few metrics per step (loss, accuracy, lr, ...); one store write per metric
+# costs ~12 ms on sqlite here (36 s over small's IL training), so the metrics of one step are
+# written together, in one call, when the next step begins and when the stage's run ends.
+_step_metrics: dict = {"step": None, "values": {}}
+
+
+def log_metric(name: str, value: float, step: int | None = None) -> None:
+    """Log a metric of the active run; those of one step are written together (flush_metrics)."""
+    pending = _step_metrics["values"]
+    if step is None:
+        mlflow.log_metric(name, float(value))
+        return
+    if pending and (step != _step_metrics["step"] or name in pending):
+        flush_metrics()
+    _step_metrics["step"] = step
+    _step_metrics["values"][name] = float(value)
+
+
+def flush_metrics() -> None:
+    """Write the metrics log_metric holds back (those of the last step logged)."""
+    values, step = _step_metrics["values"], _step_metrics["step"]
+    _step_metrics["values"], _step_metrics["step"] = {}, None
+    if values:
+        mlflow.log_metrics(values, step=step)
+
+
 @contextmanager
 def start_stage_run(ctx: "RunContext", name: str, tags: dict, previous_run_id: str | None):
     """Start (or, for an interrupted stage, resume) the stage's run."""
@@ -106,8 +132,13 @@ def start_stage_run(ctx: "RunContext", name: str, tags: dict, previous_run_id: s
         run = mlflow.start_run(run_name=run_name, tags=tags)
     try:
         yield run
+        flush_metrics()
         mlflow.end_run("FINISHED")
     except BaseException as exc:
+        try:
+            flush_metrics()  # what the stage logged before it stopped
+        except Exception:  # noqa: BLE001 - the stage's own error is the one to report
+            _step_metrics["values"] = {}
         if isinstance(exc, TrialPruned):
             mlflow.set_tag("navllm.pruned", "true")
         stopped = isinstance(exc, (KeyboardInterrupt, TrialPruned))
