@@ -67,7 +67,8 @@ def _overrides(args) -> list[str]:
             "obs_encoder.pretrain.episodes=16", f"obs_encoder.pretrain.checkpoint_every={scaled(600)}",
             f"llm.pretrain.steps={scaled(300)}", f"training.segmenter.steps={scaled(1000)}",
             f"training.align.steps={scaled(300)}", "training.align.episodes=16",
-            f"training.align.checkpoint_every={scaled(300)}", "eval.split=val", f"eval.episodes={args.episodes}", f"eval.max_steps={args.max_steps}",
+            f"training.align.checkpoint_every={scaled(300)}", "eval.split=val", f"eval.episodes={args.episodes}",
+            f"eval.max_steps={args.max_steps}",
             *args.override]
 
 

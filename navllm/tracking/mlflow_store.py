@@ -90,7 +90,7 @@ def stage_tags(ctx: "RunContext", name: str, key: str, upstream: dict[str, "Stag
 
 
 # A trainer logs a few metrics per step (loss, accuracy, lr, ...); one store write per metric
-# costs ~12 ms on sqlite here (36 s over small's IL training), so the metrics of one step are
+# costs ~12 ms on sqlite here (~43 s of writes over small's IL training), so the metrics of one step are
 # written together, in one call, when the next step begins and when the stage's run ends.
 _step_metrics: dict = {"step": None, "values": {}}
 
@@ -118,6 +118,7 @@ def flush_metrics() -> None:
 @contextmanager
 def start_stage_run(ctx: "RunContext", name: str, tags: dict, previous_run_id: str | None):
     """Start (or, for an interrupted stage, resume) the stage's run."""
+    flush_metrics()  # held-back metrics belong to the run that was active, not to this one
     setup(ctx.cfg.tracking.uri, ctx.cfg.tracking.experiment)
     run_name = f"{ctx.variant}/{name}"
     if previous_run_id is not None:
