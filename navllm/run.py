@@ -37,10 +37,15 @@ def run(cfg: DictConfig) -> dict[str, float]:
     return metrics
 
 
+def check_or_exit(cfg: DictConfig) -> None:
+    """A config that cannot work: one line on stderr and exit 2, before any stage runs."""
+    exit_on_config_error(lambda: check_config(cfg))
+
+
 @hydra.main(config_path=str(CONF_DIR), config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> dict[str, float]:
     """Returns the eval metrics; a sweep optimises the one its `optuna.objective` names."""
-    exit_on_config_error(lambda: check_config(cfg))  # one line and exit 2, before any stage
+    check_or_exit(cfg)
     return run(cfg)
 
 

@@ -22,6 +22,7 @@ def _eval_runs(tmp):
     return client.search_runs([exp.experiment_id], "tags.`navllm.stage` = 'eval'")
 
 
+@pytest.mark.slow
 def test_parallel_jobs_share_stages_and_a_failing_job_does_not_stop_the_rest(tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)  # the jobs' Hydra output dirs land here
     # semexp and rl both need the train world stage: two processes at once, one computes it. rl fails

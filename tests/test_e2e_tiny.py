@@ -60,6 +60,11 @@ def test_navllm_variant_end_to_end(tiny_store, variant):
     metrics = run(load_config([f"+variant={variant}", *store_overrides(tiny_store), *SHORT_EVAL]))
     assert metrics["episodes"] == 4
     assert 0.0 <= metrics["parse_failure_rate"] <= 1.0
+    cfg = load_config([f"+variant={variant}", "profile=tiny"])
+    if cfg.model.history == "collector":  # how often Ours took the IL collector's most likely action
+        assert 0.0 <= metrics["suggestion_follow_rate"] <= 1.0
+    else:
+        assert "suggestion_follow_rate" not in metrics
     client, runs = eval_runs(tiny_store, variant)
     assert runs and runs[0].data.metrics["parse_failure_rate"] == pytest.approx(metrics["parse_failure_rate"])
     tags = runs[0].data.tags

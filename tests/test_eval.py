@@ -108,6 +108,26 @@ def test_records_do_not_depend_on_num_envs_or_the_other_episodes(cfg, episodes, 
     if make_agent is make_il:
         steps = [r["steps"] for r in runs[1]]
         assert max(steps) == max_steps and len(set(steps)) > 3, steps
+    # NavLLM with a collector counts the steps that took the collector's most likely action
+    followed = [r["followed_suggestion"] for r in runs[1]]
+    if make_agent is make_navllm:
+        assert all(0 <= f <= r["steps"] for f, r in zip(followed, runs[1])), followed
+    else:
+        assert followed == [None] * len(followed)
+
+
+def test_suggestion_follow_rate_counts_steps_and_is_absent_without_a_collector():
+    from navllm.eval.evaluate import summarize
+
+    base = {"success": 1.0, "spl": 0.5, "soft_spl": 0.5, "distance_to_goal": 0.2, "collisions": 0,
+            "parse_failures": 0, "goal_category": "bed"}
+    records = [{**base, "steps": 10, "followed_suggestion": 9}, {**base, "steps": 30, "followed_suggestion": 3}]
+    assert summarize(records)["suggestion_follow_rate"] == pytest.approx(12 / 40)
+    assert "suggestion_follow_rate" not in summarize([{**r, "followed_suggestion": None} for r in records])
+    # an episodes.csv written before the column existed, or by an agent without a collector (NaN)
+    assert "suggestion_follow_rate" not in summarize([{k: v for k, v in r.items() if k != "followed_suggestion"}
+                                                      for r in records])
+    assert "suggestion_follow_rate" not in summarize([{**r, "followed_suggestion": float("nan")} for r in records])
 
 
 @pytest.mark.parametrize("make_agent", [make_il, make_navllm, make_navllm_window, make_semexp],

@@ -26,17 +26,39 @@ BAD_INPUTS = [
 ]
 
 
+def assert_one_line_naming(stderr: str, names: str) -> None:
+    lines = [line for line in stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("navllm: config error: ") and names in lines[0], lines
+    assert "Fix:" in lines[0] or "models/llm=hf" in lines[0] or "must be" in lines[0]
+
+
+# In process, through the check `python -m navllm.run` makes once Hydra has composed (a launch
+# costs ~9 s of imports and composing; the CLI path itself is the test below).
 @pytest.mark.parametrize("overrides,names", BAD_INPUTS, ids=lambda x: " ".join(x) if isinstance(x, list) else None)
-def test_bad_input_fails_in_one_line_and_leaves_nothing(overrides, names, tmp_path):
+def test_bad_input_fails_in_one_line_and_leaves_nothing(overrides, names, tmp_path, capsys, monkeypatch):
+    from navllm.config import load_config
+    from navllm.run import check_or_exit
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("HYDRA_FULL_ERROR", raising=False)
+    cfg = load_config(["profile=tiny", *overrides, f"cache_dir={tmp_path}/cache",
+                       f"tracking.uri=sqlite:///{tmp_path}/mlflow.db"])
+    with pytest.raises(SystemExit) as stopped:
+        check_or_exit(cfg)
+    assert stopped.value.code == 2
+    assert_one_line_naming(capsys.readouterr().err, names)
+    assert not (tmp_path / "cache").exists() and not (tmp_path / "mlflow.db").exists()
+
+
+def test_the_cli_fails_in_one_line_and_leaves_nothing(tmp_path):
+    overrides, names = BAD_INPUTS[0]
     proc = subprocess.run(
         [sys.executable, "-m", "navllm.run", "profile=tiny", *overrides, f"cache_dir={tmp_path}/cache",
          f"tracking.uri=sqlite:///{tmp_path}/mlflow.db"],
         cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(REPO), "HYDRA_FULL_ERROR": "0"},
         capture_output=True, text=True, timeout=120)
-    lines = [line for line in proc.stderr.splitlines() if line.strip()]
     assert proc.returncode == 2, proc.stdout + proc.stderr
-    assert len(lines) == 1 and lines[0].startswith("navllm: config error: ") and names in lines[0], lines
-    assert "Fix:" in lines[0] or "models/llm=hf" in lines[0] or "must be" in lines[0]
+    assert_one_line_naming(proc.stderr, names)
     assert not (tmp_path / "cache").exists() and not (tmp_path / "mlflow.db").exists()
 
 

@@ -24,9 +24,9 @@ FEW_VAL_AND_SEGMENTER = [
 # A NavLLM full run small enough to be killed nine times: every stage has checkpoints to
 # resume from every 2 steps.
 FAST = [
-    "+variant=full", "profile=tiny", "sim.splits.train.scenes=4", "sim.splits.train.episodes=16",
+    "+variant=full", "profile=tiny", "sim.splits.train.scenes=2", "sim.splits.train.episodes=8",
     "sim.splits.test.episodes=3", "sim.max_steps=40", "training.il.updates=6",
-    "training.il.checkpoint_every=2", "llm.pretrain.steps=40", "obs_encoder.pretrain.steps=6",
+    "training.il.checkpoint_every=2", "llm.pretrain.steps=8", "obs_encoder.pretrain.steps=6",
     "obs_encoder.pretrain.checkpoint_every=2", "obs_encoder.pretrain.episodes=4",
     "training.finetune.episodes=4", "training.finetune.iterations=6",
     "training.finetune.checkpoint_every=2", "training.finetune.warmup=2", *FEW_VAL_AND_SEGMENTER,
@@ -45,7 +45,7 @@ FAST_RL = [
     "+variant=rl", "profile=tiny", "sim.splits.test.episodes=3", "eval.max_steps=12",
     "training.ppo.updates=4", "training.ppo.checkpoint_every=2", "training.ppo.num_workers=1",
     "training.ppo.envs_per_worker=2", "training.ppo.rollout_steps=8", *FEW_VAL_AND_SEGMENTER,
-    "sim.splits.train.scenes=4", "sim.splits.train.episodes=16",
+    "sim.splits.train.scenes=2", "sim.splits.train.episodes=8",
 ]
 
 

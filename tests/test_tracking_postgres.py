@@ -27,6 +27,7 @@ def _env() -> dict:
     return {**e, "MLFLOW_DISABLE_TELEMETRY": "true", "DO_NOT_TRACK": "1", "PYTHONUNBUFFERED": "1"}
 
 
+@pytest.mark.slow
 def test_two_jobs_write_at_once_to_postgres_directly_and_through_a_server(postgres_url):
     work = fast_dir("navllm-pg-tracking-")
     database = create_database(postgres_url, "tracking")

@@ -65,7 +65,7 @@ def evaluate(
             raise RuntimeError(f"env {i} was reset to {info['episode_id']}, expected {ep.episode_id}")
         agent.start_episode(i, ep)
         traces[i] = {"episode": ep, "index": int(first[i] + started[i]), "path": [info["position"].tolist()],
-                     "collision_points": [], "actions": [], "parse_failures": 0}
+                     "collision_points": [], "actions": [], "parse_failures": 0, "followed_suggestion": None}
         started[i] += 1
 
     # Two workers step the envs (one each half); the caller holds none, so that it computes the
@@ -87,7 +87,7 @@ def evaluate(
             begin(i, _info_of(infos, i))
         active = np.ones(num_envs, dtype=bool)  # envs still playing an episode
         bar = tqdm(total=len(episodes), desc="eval episodes", disable=not progress, unit="ep")
-        pending: dict[int, tuple] = {}  # worker -> (its envs acting, their actions, parse failures, step mask)
+        pending: dict[int, tuple] = {}  # worker -> (envs acting, their actions, parse failures, followed, step mask)
 
         def act_and_step(w: int, group: np.ndarray) -> None:
             envs = group[active[group]]
@@ -95,12 +95,13 @@ def evaluate(
                 return
             env_actions = agent.act({k: v[envs] for k, v in obs.items()}, envs)
             failures = getattr(agent, "last_parse_failures", None)
+            followed = getattr(agent, "last_followed_suggestion", None)
             actions = np.zeros(num_envs, dtype=np.int64)  # inactive envs are not stepped
             actions[envs] = env_actions
             mask = np.zeros(num_envs, dtype=bool)
             mask[envs] = True
-            pending[w] = (envs, env_actions, None if failures is None else np.asarray(failures), venv.step_async(
-                actions, active=mask))
+            pending[w] = (envs, env_actions, None if failures is None else np.asarray(failures),
+                          None if followed is None else np.asarray(followed), venv.step_async(actions, active=mask))
 
         groups = venv.worker_envs if pipelined else [np.arange(num_envs)]
         for w, group in enumerate(groups):
@@ -109,7 +110,7 @@ def evaluate(
             for w, group in enumerate(groups):
                 if w not in pending:
                     continue
-                envs, env_actions, failures, mask = pending.pop(w)
+                envs, env_actions, failures, followed, mask = pending.pop(w)
                 new_obs, _, terminated, truncated, infos = venv.step_wait(mask)
                 for k in obs:
                     obs[k][envs] = new_obs[k][envs]
@@ -122,6 +123,8 @@ def evaluate(
                         trace["collision_points"].append(infos["position"][i].tolist())
                     if failures is not None:
                         trace["parse_failures"] += int(failures[j])
+                    if followed is not None:
+                        trace["followed_suggestion"] = (trace["followed_suggestion"] or 0) + int(followed[j])
                     if ended[i]:
                         records[trace["index"]] = _record(trace, _info_of(infos, i))
                         finished += 1
@@ -165,6 +168,8 @@ def _record(state: dict, info: dict) -> dict:
         "collisions": int(info["collisions"]),
         "steps": steps,
         "parse_failures": int(state["parse_failures"]),
+        # steps whose action was the history collector's most likely one (NavLLM with a collector)
+        "followed_suggestion": state["followed_suggestion"],
         "called_stop": bool(state["actions"] and state["actions"][-1] == 0),
         "path": state["path"],
         "collision_points": state["collision_points"],
@@ -178,6 +183,10 @@ def summarize(records: list[dict]) -> dict[str, float]:
     out["episodes"] = float(len(records))
     total_steps = sum(r["steps"] for r in records)
     out["parse_failure_rate"] = sum(r["parse_failures"] for r in records) / max(total_steps, 1)
+    followed = [r.get("followed_suggestion") for r in records]
+    if followed and all(f is not None and f == f for f in followed):  # NaN: a CSV row without it
+        # how often Ours took the IL collector's most likely action: near 1, Ours is IL (argmax)
+        out["suggestion_follow_rate"] = sum(followed) / max(total_steps, 1)
     for cat in sorted({r["goal_category"] for r in records}):
         vals = [r["success"] for r in records if r["goal_category"] == cat]
         out[f"success_{cat}"] = float(np.mean(vals))

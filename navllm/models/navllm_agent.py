@@ -100,6 +100,9 @@ class NavLLMAgent:
             self.window.record(envs, actions)
         self.last_action_probs = np.concatenate(probs)
         self.last_parse_failures = np.concatenate(failed).astype(np.int64)
+        # the eval's suggestion_follow_rate: the action taken is the collector's most likely one
+        self.last_followed_suggestion = None if self.collector is None else \
+            actions == np.asarray(self.collector.last_action_probs).argmax(axis=1)
         return actions
 
     def _choose(self, most_likely: np.ndarray, probs: np.ndarray, envs: np.ndarray) -> np.ndarray:
