@@ -32,10 +32,6 @@ def pytest_collection_modifyitems(items):
     for item in items:
         if "tiny_store" in getattr(item, "fixturenames", ()):
             item.add_marker(pytest.mark.xdist_group("tiny_store"))
-    # Slow tests first (stable, so the tiny store's chain keeps its file order): xdist hands
-    # out tests in this order, and a minutes-long test handed out last keeps one worker busy
-    # while the other idles (the suite's wall time was ~220 s above half its test time).
-    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
 
 
 # --- PostgreSQL and an MLflow tracking server, on loopback only --------------------------
