@@ -64,7 +64,8 @@ def _log_run(client, experiment_id, tmp, variant, seed, table, *, split="test", 
     return run_id
 
 
-def _outcomes(template: pd.DataFrame, success, soft_spl=None, parse_failures=0, steps=20) -> pd.DataFrame:
+def _outcomes(template: pd.DataFrame, success, soft_spl=None, parse_failures=0, steps=20,
+              followed=None) -> pd.DataFrame:
     table = template[["episode_id", "scene_seed", "goal_category"]].copy()
     table["success"] = np.asarray(success, dtype=float)
     table["soft_spl"] = table["success"] * 0.5 if soft_spl is None else soft_spl
@@ -73,6 +74,8 @@ def _outcomes(template: pd.DataFrame, success, soft_spl=None, parse_failures=0, 
     table["distance_to_goal"] = 1.0 - table["success"]
     table["steps"] = steps
     table["parse_failures"] = parse_failures
+    # as episodes.csv writes it: a count for agents with the collector's suggestion, else empty
+    table["followed_suggestion"] = np.nan if followed is None else followed
     return table
 
 
@@ -135,7 +138,8 @@ def store(tmp_path_factory):
         "il_legacy": log("il", 0, _outcomes(template, ones), mode="sampled", tagged=False, start=22),
         # the other mode of IL and of Ours
         "il_argmax": log("il", 0, _outcomes(template, ones, soft_spl=ones), mode="argmax", start=30),
-        "full_sampled": log("full", 0, _outcomes(template, ones, soft_spl=ones, parse_failures=2, steps=20),
+        "full_sampled": log("full", 0, _outcomes(template, ones, soft_spl=ones, parse_failures=2, steps=20,
+                                                      followed=5),
                             mode="sampled", weight=DEFAULT_WEIGHT, start=31),
         "rl": log("rl", 0, _outcomes(template, alternating), mode="sampled", start=32),
     }
@@ -341,7 +345,7 @@ def test_paired_differences_on_matched_episodes(store):
             assert diff.mean == pytest.approx((merged[metric] - merged[f"{metric}_ours"]).mean())
 
 
-def test_mode_and_parse_failure_columns(store):
+def test_mode_parse_failure_and_follow_rate_columns(store):
     md = store["report"].markdown.read_text()
     table1 = md.split("### Table 1")[1].split("###")[0]
     header = table1.splitlines()[2]
@@ -353,11 +357,14 @@ def test_mode_and_parse_failure_columns(store):
     modes = md.split("### Evaluation mode")[1].split("###")[0]
     sampled = next(line for line in modes.splitlines() if line.startswith("| Ours (sampled)"))
     assert " | sampled | " in sampled and "0.1000 [0.1000, 0.1000]" in sampled  # 2 failures / 20 steps
+    assert "0.250 [0.250, 0.250]" in sampled  # 5 of 20 steps took the collector's suggestion
+    assert "| Follow rate |" in header
+    assert cells["| IL (`il`)"][9] == "n/a"  # an empty followed_suggestion column: no rate
     assert any(line.startswith("| IL (argmax) (`il`) | argmax |") for line in modes.splitlines())
     table3 = md.split("### Table 3")[1].split("###")[0]
     assert "| Mode | argmax | argmax |" in table3 and "Parse-failure rate" in table3
     tex = store["report"].latex.read_text()
-    assert "Methods & Mode &" in tex and "Parse fail." in tex and "IL (argmax)" in tex
+    assert "Methods & Mode &" in tex and "Parse fail. & Follow" in tex and "IL (argmax)" in tex
 
 
 # --- the hierarchical bootstrap ------------------------------------------------------------

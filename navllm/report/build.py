@@ -120,7 +120,9 @@ def boot_line(boot: HierarchicalBootstrap) -> str:
             "with replacement. Δ = method − Ours: the mean per-episode difference on the episodes "
             "both played (same world key, matched on `episode_id`), with the same home and episode "
             "draws for both methods and each method's seeds drawn on their own; n is the number of "
-            "matched episodes. Parse-failure rate: parse failures per step (sum over sum), NavLLM rows only.")
+            "matched episodes. Parse-failure rate: parse failures per step (sum over sum), NavLLM rows only. "
+            "Follow rate: steps that took the IL collector's most likely action, per step (sum over "
+            "sum), NavLLM rows whose prompt carries the collector's suggestion.")
 
 
 def render_markdown(sel: Selection, results: dict[str, MethodResult], figures: dict[str, Any],

@@ -14,10 +14,13 @@ from navllm.sim.categories import CATEGORIES
 
 METRICS = ("success", "soft_spl", "spl", "collisions", "distance_to_goal")
 PARSE_RATE = "parse_failure_rate"  # parse failures per step (NavLLM rows): a ratio of sums
+# steps that took the IL collector's most likely action, per step (NavLLM rows with the
+# collector: full, direct_action, no_collision_check, sweep trials): a ratio of sums
+FOLLOW_RATE = "suggestion_follow_rate"
 METRIC_LABELS = {"success": "Success", "soft_spl": "SoftSPL", "spl": "SPL",
                  "collisions": "Collisions", "distance_to_goal": "Distance to goal",
-                 PARSE_RATE: "Parse-failure rate"}
-DIGITS = {"collisions": 2, "distance_to_goal": 2, PARSE_RATE: 4}
+                 PARSE_RATE: "Parse-failure rate", FOLLOW_RATE: "Follow rate"}
+DIGITS = {"collisions": 2, "distance_to_goal": 2, PARSE_RATE: 4, FOLLOW_RATE: 3}
 NOT_RUN = "not run"
 
 
@@ -79,6 +82,9 @@ def compute_results(rows: dict[str, list[EvalRun]], boot: HierarchicalBootstrap
             if res.is_navllm:
                 res.est[PARSE_RATE] = boot.estimate(tables, "parse_failures", stream=key,
                                                     denominator="steps")
+                if all(has_follow_counts(t) for t in tables):
+                    res.est[FOLLOW_RATE] = boot.estimate(tables, "followed_suggestion", stream=key,
+                                                         denominator="steps")
             first = res.est.get("success") or next(iter(res.est.values()), NAN)
             res.episodes, res.homes = first.n, first.homes
             if all("goal_category" in t and "success" in t for t in tables):
@@ -96,6 +102,12 @@ def compute_results(rows: dict[str, list[EvalRun]], boot: HierarchicalBootstrap
             for m in METRICS:
                 res.diff[m] = boot.difference(res.tables, ours.tables, m, key, OURS)
     return results
+
+
+def has_follow_counts(table) -> bool:
+    """Whether an eval's episodes.csv counts followed suggestions (an agent with the collector
+    writes a count per episode; one without leaves the column empty)."""
+    return "followed_suggestion" in table and bool(table["followed_suggestion"].notna().all())
 
 
 def fmt_est(est: Estimate | None, metric: str, signed: bool = False) -> str:
@@ -123,6 +135,13 @@ def parse_cell(res: "MethodResult", latex: bool = False) -> str:
     if not res.is_navllm:
         return "n/a"
     return (tex_est if latex else fmt_est)(res.est.get(PARSE_RATE), PARSE_RATE)
+
+
+def follow_cell(res: "MethodResult", latex: bool = False) -> str:
+    """n/a for agents without the collector's suggestion (IL itself, no_ft, consecutive_obs, ...)."""
+    if FOLLOW_RATE not in res.est:
+        return "n/a"
+    return (tex_est if latex else fmt_est)(res.est[FOLLOW_RATE], FOLLOW_RATE)
 
 
 def paper_value(variant: str, metric: str) -> str:
@@ -157,7 +176,7 @@ def _md_method_row(res: MethodResult, profile: str, metrics: list[str]) -> list[
                                                paper_value(res.variant, "soft_spl")]
     if not res.ran:
         cells = [f"{NOT_RUN}: `{row_command(res, profile)}`"] + [NOT_RUN] * len(metrics)
-        return [label, res.mode, *paper, *cells, "-", "-", "-", "-"]
+        return [label, res.mode, *paper, *cells, "-", "-", "-", "-", "-"]
     ours = [fmt_est(res.est.get(m), m) for m in metrics]
     if res.key == OURS:
         deltas = "reference"
@@ -166,7 +185,7 @@ def _md_method_row(res: MethodResult, profile: str, metrics: list[str]) -> list[
         deltas = (f"{fmt_est(d_s, 'success', True)} / {fmt_est(d_ss, 'soft_spl', True)}"
                   f" (n={d_s.n if d_s else 0})") if d_s and d_s.n else "no matched episodes"
     runs = ", ".join(f"`{short(r.run_id)}`" for r in res.runs)
-    return [label, res.mode, *paper, *ours, parse_cell(res), deltas,
+    return [label, res.mode, *paper, *ours, parse_cell(res), follow_cell(res), deltas,
             f"{res.episodes} ({res.homes} homes), {seeds_cell(res)}", runs]
 
 
@@ -177,7 +196,7 @@ def markdown_grouped_table(spec, results: dict[str, MethodResult], profile: str)
     title, _caption, groups = spec
     header = ["Method", "Mode", "Success (paper)", "SoftSPL (paper)",
               *[f"{METRIC_LABELS[m]} (ours)" for m in TABLE_METRICS], "Parse-failure rate",
-              "Δ Success / Δ SoftSPL vs Ours (paired)", "Episodes, seeds", "Eval runs"]
+              "Follow rate", "Δ Success / Δ SoftSPL vs Ours (paired)", "Episodes, seeds", "Eval runs"]
     rows = []
     for group, keys in groups:
         rows.append([f"*{group}*"] + [""] * (len(header) - 1))
@@ -193,7 +212,8 @@ def markdown_table3(results: dict[str, MethodResult], profile: str) -> str:
               f"{name} (paper)", "Ours (paper)"]
     rows = [["Mode", o.mode, u.mode, "", "", ""]]
     for m, label in (("success", "Success (↑)"), ("soft_spl", "SoftSPL (↑)"),
-                     ("collisions", "Collision count (↓)"), (PARSE_RATE, "Parse-failure rate")):
+                     ("collisions", "Collision count (↓)"), (PARSE_RATE, "Parse-failure rate"),
+                     (FOLLOW_RATE, "Follow rate")):
         cell_o = fmt_est(o.est.get(m), m) if o.ran else f"{NOT_RUN}: `{row_command(o, profile)}`"
         cell_u = fmt_est(u.est.get(m), m) if u.ran else f"{NOT_RUN}: `{row_command(u, profile)}`"
         delta = fmt_est(o.diff.get(m), m, signed=True) if o.ran and u.ran and m in o.diff else "-"
@@ -301,14 +321,14 @@ def _tex_table(caption: str, label: str, colspec: str, body: list[str]) -> str:
 
 def latex_grouped_table(spec, results: dict[str, MethodResult], profile: str, label: str) -> str:
     title, caption, groups = spec
-    ncols = 2 + 2 + len(TABLE_METRICS) + 3
+    ncols = 2 + 2 + len(TABLE_METRICS) + 4
     body = [
-        r"& & \multicolumn{2}{c}{Paper (HM3D val)} & \multicolumn{7}{c}{navllm, profile "
+        r"& & \multicolumn{2}{c}{Paper (HM3D val)} & \multicolumn{8}{c}{navllm, profile "
         + tex_escape(profile) + f" ({ci_label(results, True)}; "
         + r"$\Delta$ = method $-$ Ours, paired)} \\",
-        r"\cmidrule(lr){3-4}\cmidrule(lr){5-11}",
+        r"\cmidrule(lr){3-4}\cmidrule(lr){5-12}",
         r"Methods & Mode & Success ($\uparrow$) & Soft SPL ($\uparrow$) & Success ($\uparrow$) & "
-        r"Soft SPL ($\uparrow$) & SPL ($\uparrow$) & Collisions ($\downarrow$) & Parse fail. & "
+        r"Soft SPL ($\uparrow$) & SPL ($\uparrow$) & Collisions ($\downarrow$) & Parse fail. & Follow & "
         r"$\Delta$ Success & $\Delta$ Soft SPL \\",
     ]
     for group, keys in groups:
@@ -320,9 +340,10 @@ def latex_grouped_table(spec, results: dict[str, MethodResult], profile: str, la
                                                        paper_value(res.variant, "soft_spl")]
             cells = [res.row.latex, res.mode, *paper]
             if not res.ran:
-                cells += [rf"\multicolumn{{7}}{{c}}{{not run: \texttt{{{tex_escape(row_command(res, profile))}}}}}"]
+                cells += [rf"\multicolumn{{8}}{{c}}{{not run: \texttt{{{tex_escape(row_command(res, profile))}}}}}"]
             else:
-                cells += [tex_est(res.est.get(m), m) for m in TABLE_METRICS] + [parse_cell(res, True)]
+                cells += [tex_est(res.est.get(m), m) for m in TABLE_METRICS]
+                cells += [parse_cell(res, True), follow_cell(res, True)]
                 if k == OURS:
                     cells += ["--", "--"]
                 else:
@@ -330,7 +351,7 @@ def latex_grouped_table(spec, results: dict[str, MethodResult], profile: str, la
                               tex_est(res.diff.get("soft_spl"), "soft_spl", True)]
             body.append(" & ".join(cells) + r" \\")
     return _tex_table(caption + f" Ours: navllm's numbers on profile {tex_escape(profile)}.",
-                      label, "c|c|cc|ccccccc", body)
+                      label, "c|c|cc|cccccccc", body)
 
 
 def latex_table3(results: dict[str, MethodResult], profile: str) -> str:
@@ -345,7 +366,8 @@ def latex_table3(results: dict[str, MethodResult], profile: str) -> str:
         rf"Mode & & & {o.mode} & {u.mode} & \\",
     ]
     for m, label in (("success", r"Success ($\uparrow$)"), ("soft_spl", r"Soft SPL ($\uparrow$)"),
-                     ("collisions", r"Collision Count ($\downarrow$)"), (PARSE_RATE, "Parse-failure rate")):
+                     ("collisions", r"Collision Count ($\downarrow$)"), (PARSE_RATE, "Parse-failure rate"),
+                     (FOLLOW_RATE, "Follow rate")):
         cells = [label, paper_value(other, m), paper_value(ours, m)]
         for res in (o, u):
             cells.append(tex_est(res.est.get(m), m) if res.ran
