@@ -74,3 +74,26 @@ def test_finetune_resumes_after_interruption_with_the_same_weights(model, tmp_pa
     assert straight.keys() == resumed.keys()
     assert all(torch.equal(straight[k], resumed[k]) for k in straight)
     assert latest_checkpoint(tmp_path / "cut") is None  # deleted once the final file is written
+
+
+def test_inflection_sampling_weights_each_action_change_by_the_inverse_rate():
+    from navllm.training.finetune import draw_weights
+
+    # two episodes: [fwd, fwd, left, stop] and [fwd, fwd, fwd, fwd]; prev_actions are encoded
+    actions = torch.tensor([1, 1, 2, 0, 1, 1, 1, 1])
+    prev = torch.tensor([0, 2, 2, 3, 0, 2, 2, 2])
+    ex = {"actions": actions, "prev_actions": prev}
+    pool = torch.arange(8)
+    assert draw_weights(ex, pool, "uniform") is None
+    w = draw_weights(ex, pool, "inflection")
+    # 2 inflections (left, stop) in 8 steps: c = 4; an episode's first step is never one
+    assert w.tolist() == [1, 1, 4, 4, 1, 1, 1, 1]
+    w_pool = draw_weights(ex, torch.tensor([0, 1, 3]), "inflection")  # rate over the pool drawn from
+    assert w_pool.tolist() == [1, 1, 3]
+
+
+def test_finetune_sampling_is_checked():
+    from navllm.training.finetune import FinetuneConfig
+
+    with pytest.raises(ValueError, match="training.finetune.sampling"):
+        FinetuneConfig(sampling="balanced")

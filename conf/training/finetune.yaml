@@ -16,3 +16,4 @@ max_grad_norm: 1.0
 checkpoint_every: 500 # resumable checkpoints in the stage workdir
 log_every: 50
 seed: ${seed}
+sampling: uniform     # uniform (the paper: every pair alike) | inflection (PIRLNav's inflection weighting)

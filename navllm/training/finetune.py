@@ -40,6 +40,9 @@ from navllm import checkpoints
 log = logging.getLogger(__name__)
 
 
+SAMPLINGS = ("uniform", "inflection")
+
+
 @dataclass
 class FinetuneConfig:
     """The schema of conf/training/finetune.yaml (cfg.training.finetune); defaults are its values."""
@@ -54,8 +57,15 @@ class FinetuneConfig:
     checkpoint_every: int = 500
     log_every: int = 50
     seed: int = 0
+    # How a minibatch draws its pairs: `uniform` (the paper: every pair alike) or `inflection`
+    # (the collector's own BC weighting, PIRLNav's: a step whose action differs from the
+    # previous one, every STOP among them, is drawn 1 / inflection-rate times as often)
+    sampling: str = "uniform"
 
     def __post_init__(self) -> None:
+        if self.sampling not in SAMPLINGS:
+            raise ValueError(f"training.finetune.sampling={self.sampling!r}; expected one of {SAMPLINGS} "
+                             "(uniform: the paper's; inflection: PIRLNav's inflection weighting)")
         for key in ("episodes", "iterations", "batch_size", "checkpoint_every", "log_every"):
             if getattr(self, key) < 1:
                 raise ValueError(f"training.finetune.{key}={getattr(self, key)}: must be a positive integer; "
@@ -160,6 +170,20 @@ def collision_check_changed(ex: dict[str, torch.Tensor], idx: torch.Tensor, mix_
 FINAL = "navllm_trainable.safetensors"  # what finetune writes into its workdir
 
 
+def draw_weights(examples: dict[str, torch.Tensor], pool: torch.Tensor, sampling: str) -> torch.Tensor | None:
+    """Per-pool-entry draw weights (None: uniform). `inflection`: w = c at a step whose action
+    differs from the step before it in its episode, else 1, c = 1 / the pool's inflection rate
+    (as navllm.training.il weights the collector's BC loss)."""
+    if sampling == "uniform":
+        return None
+    prev = examples["prev_actions"][pool]  # 0 at an episode start, else the previous action + 1
+    inflection = (prev > 0) & (prev - 1 != examples["actions"][pool])
+    if not inflection.any():
+        return None
+    coef = len(pool) / float(inflection.sum())
+    return torch.where(inflection, coef, 1.0).double()
+
+
 def _lr_at(step: int, cfg: FinetuneConfig) -> float:
     warm = min(1.0, (step + 1) / max(1, cfg.warmup))
     decay = max(0.0, 1.0 - step / max(1, cfg.iterations))
@@ -204,6 +228,11 @@ def finetune(model, examples: dict[str, torch.Tensor], ft_cfg: Mapping, model_cf
     if len(pool) == 0:
         raise ValueError("finetune: no example is a training target (every train_mask is 0); "
                          "check demos.perturbation (train_on_perturbations or lower prob)")
+    weights = draw_weights(examples, pool, cfg.sampling)
+    if weights is not None:
+        stops = examples["actions"][pool] == 0
+        log.info("finetune: %s sampling draws STOP steps %.4f of the time (uniform: %.4f)", cfg.sampling,
+                 float(weights[stops].sum() / weights.sum()), float(stops.float().mean()))
     changed = collision_check_changed(examples, pool, w, collision_check, output, direct_target)
     log_metric("collision_check_changed", changed, 0)
     log.info("finetune: the collision check changed %.4f of %d training targets", changed, len(pool))
@@ -213,7 +242,8 @@ def finetune(model, examples: dict[str, torch.Tensor], ft_cfg: Mapping, model_cf
     running = None
     for step in bar:
         g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
-        idx = pool[torch.randint(len(pool), (cfg.batch_size,), generator=g)]
+        idx = pool[torch.randint(len(pool), (cfg.batch_size,), generator=g) if weights is None else
+                   torch.multinomial(weights, cfg.batch_size, replacement=True, generator=g)]
         batch = make_batch(examples, idx, history, window, w, collision_check, output, direct_target)
         for group in optimizer.param_groups:
             group["lr"] = _lr_at(step, cfg)
