@@ -22,8 +22,7 @@ policy:                       # PIRLNav IL policy, shrunk for 32x32 frames and 2
 segmenter: {channels: [8, 16, 32]}   # 32x32 frames: two poolings are enough
 training:
   segmenter: {episodes: 24, steps: 300, batch_size: 16, checkpoint_every: 100}
-  finetune: {episodes: 16, iterations: 150, batch_size: 6, lr: 3.0e-3, warmup: 15, checkpoint_every: 30, log_every: 10,
-             sampling: inflection}   # as small's
+  finetune: {episodes: 16, iterations: 150, batch_size: 6, lr: 3.0e-3, warmup: 15, checkpoint_every: 30, log_every: 10}
   align: {episodes: 8, frame_stride: 3, steps: 40, batch_size: 16, warmup: 5, checkpoint_every: 20, log_every: 10}
   il: {updates: 300, batch_episodes: 8}
   ppo: {updates: 3, num_workers: 2, envs_per_worker: 1, rollout_steps: 16, checkpoint_every: 2}
