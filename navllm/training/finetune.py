@@ -35,6 +35,7 @@ from tqdm import tqdm
 from navllm.config_values import to_dataclass
 from navllm.models.answers import format_distribution
 from navllm.models.targets import check_mix_weight, direct_targets, mix_targets
+from navllm.sim.actions import STOP
 from navllm import checkpoints
 
 log = logging.getLogger(__name__)
@@ -230,7 +231,7 @@ def finetune(model, examples: dict[str, torch.Tensor], ft_cfg: Mapping, model_cf
                          "check demos.perturbation (train_on_perturbations or lower prob)")
     weights = draw_weights(examples, pool, cfg.sampling)
     if weights is not None:
-        stops = examples["actions"][pool] == 0
+        stops = examples["actions"][pool] == STOP
         log.info("finetune: %s sampling draws STOP steps %.4f of the time (uniform: %.4f)", cfg.sampling,
                  float(weights[stops].sum() / weights.sum()), float(stops.float().mean()))
     changed = collision_check_changed(examples, pool, w, collision_check, output, direct_target)
