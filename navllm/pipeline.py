@@ -15,6 +15,7 @@ Every pipeline returns the eval metrics (`run.py` logs them; a sweep optimises o
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Callable
 
 from omegaconf import DictConfig
@@ -25,6 +26,7 @@ from navllm.stages import (
     navllm_agent_factory, obs_encoder_stage, policy_agent, segmenter_scores_stage, segmenter_stage, semexp_agent_factory, setup_run,
     train_rl_ft_stage, train_rl_stage, train_semexp_stage, world_stage,
 )
+from navllm.tracking.stage_cache import StageOutput
 
 
 def run_il(cfg: DictConfig) -> dict:
@@ -67,8 +69,24 @@ def run_semexp(cfg: DictConfig) -> dict:
     return eval_metrics(eval_stage(ctx, eval_world(ctx), goal_policy or segmenter, factory, agent_config))
 
 
-def run_navllm(cfg: DictConfig) -> dict:
-    ctx = setup_run(cfg)
+@dataclass
+class NavLLMChain:
+    """The stages a NavLLM variant's model is made of (examples/finetuned: None without fine-tuning;
+    il: None when neither the history nor the examples need the collector)."""
+    world: StageOutput
+    demos: StageOutput
+    llm: StageOutput
+    obs_enc: StageOutput
+    align: StageOutput
+    il: StageOutput | None
+    examples: StageOutput | None
+    finetuned: StageOutput | None
+
+
+def navllm_chain(ctx, need_examples: bool = False) -> NavLLMChain:
+    """world_train -> demos -> llm, obs_encoder -> align, segmenter, train_il -> examples -> finetune.
+    need_examples: build the examples (and the collector) even for a variant that does not fine-tune."""
+    cfg = ctx.cfg
     world = world_stage(ctx, "train")
     demos = demos_stage(ctx, world)
     llm = llm_stage(ctx, world)
@@ -76,12 +94,18 @@ def run_navllm(cfg: DictConfig) -> dict:
     align = align_stage(ctx, world, demos, llm, obs_enc)  # MiniGPT-4's first stage: no_ft's model
     # the IL collector: the history source, and the source of the fine-tuning examples' P_SOTA.
     # After llm and obs_encoder, so that a parallel job computes those while another trains IL.
-    needs_il = cfg.model.history == "collector" or bool(cfg.model.finetune)
+    needs_examples = bool(cfg.model.finetune) or need_examples
+    needs_il = cfg.model.history == "collector" or needs_examples
     il = il_stage(ctx, world, demos, segmenter_of(ctx, world, demos)) if needs_il else None
-    finetuned = None
-    if cfg.model.finetune:
-        examples = examples_stage(ctx, world, demos, il, obs_enc)
-        finetuned = finetune_stage(ctx, examples, llm, obs_enc, il, align)
+    examples = examples_stage(ctx, world, demos, il, obs_enc) if needs_examples else None
+    finetuned = finetune_stage(ctx, examples, llm, obs_enc, il, align) if cfg.model.finetune else None
+    return NavLLMChain(world, demos, llm, obs_enc, align, il, examples, finetuned)
+
+
+def run_navllm(cfg: DictConfig) -> dict:
+    ctx = setup_run(cfg)
+    chain = navllm_chain(ctx)
+    il, finetuned, align = chain.il, chain.finetuned, chain.align
     agent_config = {
         "kind": "navllm", "history": cfg.model.history, "output": cfg.model.output,
         "mix_weight": cfg.model.mix_weight, "collision_check": cfg.model.collision_check,
@@ -91,7 +115,7 @@ def run_navllm(cfg: DictConfig) -> dict:
         "history_collector": il.key if il is not None else None,
     }
     agent_stage = finetuned or il
-    factory = navllm_agent_factory(cfg, llm, obs_enc, il, finetuned, align)
+    factory = navllm_agent_factory(cfg, chain.llm, chain.obs_enc, il, finetuned, align)
     return eval_metrics(eval_stage(ctx, eval_world(ctx), agent_stage, factory, agent_config,
                                    also_upstream=(align,)))
 

@@ -1,0 +1,159 @@
+"""`python -m navllm.eval.teacher_forced +variant=NAME [profile=...] [overrides] [--steps N] [--out FILE]`
+
+What a NavLLM variant answers on its fine-tuning examples, teacher-forced: each example's
+observation, history tokens and prompt are the demonstrator's, not the agent's own rollout, so
+the answers show what fine-tuning taught, apart from where the agent's own mistakes lead it.
+It builds (or reuses) the variant's stages as `navllm.run` does, up to the fine-tuned model,
+and evaluates nothing in the simulator. The model acts as in evaluation (argmax of the decoded
+answer, `rows` as the agent's fixed batches).
+
+Printed as a summary and one JSON line (`--out FILE` also writes the JSON):
+- `random`: N pool steps drawn with a fixed generator (`--seed`): the shares of the target's
+  action (the argmax of the mixed target, or the direct-action target) and of the chosen one,
+  `chosen_is_target`, `chosen_is_suggestion` (the collector's most likely action),
+  `suggestion_is_target`, `chose_stop` and the confusion matrix (rows target, columns chosen);
+- `stop_steps`: every pool step whose target is STOP (up to N): `chose_stop` there;
+- direct-action form: `target_nll`, the mean -log p(target phrase) among the six phrases, and
+  `marginal_entropy`, the entropy of the targets' shares: `target_nll` close to
+  `marginal_entropy` means the answer does not depend on its inputs (fine-tuning taught the
+  targets' marginal, nothing conditional).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from navllm.sim.actions import ACTION_NAMES, NUM_ACTIONS, STOP
+
+log = logging.getLogger("navllm.teacher_forced")
+ROWS = 4  # fixed-batch rows, as the evaluation agent decodes
+
+
+def action_shares(actions: np.ndarray) -> list[float]:
+    return (np.bincount(actions, minlength=NUM_ACTIONS) / max(len(actions), 1)).round(4).tolist()
+
+
+def entropy(shares) -> float:
+    p = np.asarray(shares, dtype=np.float64)
+    p = p[p > 0]
+    return max(0.0, float(-(p * np.log(p)).sum()))
+
+
+def answer_stats(model, batch: dict, output: str) -> dict:
+    """Teacher-forced answers on one batch of examples, against their targets."""
+    out = model.act(batch, rows=ROWS)
+    chosen = np.asarray(out.actions, dtype=np.int64)
+    if output == "action":
+        target = np.asarray(batch["target_action"], dtype=np.int64)
+    else:
+        target = np.asarray(batch["target_probs"]).argmax(1)
+    stats = {"n": int(len(target)), "target_shares": action_shares(target), "chosen_shares": action_shares(chosen),
+             "chosen_is_target": float(np.mean(chosen == target)), "chose_stop": float(np.mean(chosen == STOP)),
+             "parse_failures": int(out.parse_failures)}
+    if "suggested_probs" in batch:
+        suggestion = np.asarray(batch["suggested_probs"]).argmax(1)
+        stats["chosen_is_suggestion"] = float(np.mean(chosen == suggestion))
+        stats["suggestion_is_target"] = float(np.mean(suggestion == target))
+    confusion = np.zeros((NUM_ACTIONS, NUM_ACTIONS), dtype=np.int64)
+    np.add.at(confusion, (target, chosen), 1)
+    stats["confusion"] = confusion.tolist()
+    if output == "action":  # out.probs: the six phrases' likelihoods, normalised
+        probs = np.asarray(out.probs, dtype=np.float64)
+        stats["target_nll"] = float(-np.log(np.clip(probs[np.arange(len(target)), target], 1e-12, None)).mean())
+        stats["marginal_entropy"] = entropy(stats["target_shares"])
+    return stats
+
+
+def teacher_forced(cfg, steps: int = 240, seed: int = 0) -> dict:
+    """Build the variant's model as navllm.run does and score it on its fine-tuning examples."""
+    from navllm.models.navllm_model import load_trainable
+    from navllm.pipeline import navllm_chain
+    from navllm.stages import EXAMPLES_FILE, build_navllm_of, setup_run
+    from navllm.training.finetune import FINAL, load_examples, make_batch
+
+    if "variant" not in cfg:
+        raise ValueError("teacher_forced needs +variant=NAME (a NavLLM variant, e.g. +variant=full)")
+    if cfg.variant.kind != "navllm":
+        raise ValueError(f"teacher_forced scores NavLLM variants; +variant={cfg.variant.name} is a baseline "
+                         "(pick one of no_ft, consecutive_obs, direct_action, no_collision_check, full)")
+    if steps < 1:
+        raise ValueError(f"--steps {steps}: need at least 1 example to score")
+    ctx = setup_run(cfg)
+    chain = navllm_chain(ctx, need_examples=True)
+    examples = load_examples(chain.examples.path(EXAMPLES_FILE))
+    model = build_navllm_of(cfg, chain.llm, chain.obs_enc, chain.il, chain.align)
+    if chain.finetuned is not None:
+        load_trainable(model, chain.finetuned.path(FINAL))
+    model.eval()
+
+    m = cfg.model
+    pool = torch.nonzero(examples["train_mask"]).squeeze(1)
+    actions = examples["actions"][pool]
+    g = torch.Generator().manual_seed(int(seed))
+    random_idx = pool[torch.randperm(len(pool), generator=g)[:steps]]
+    stop_idx = pool[actions == STOP][:steps]
+
+    def batch_of(idx):
+        return make_batch(examples, idx, model.history, model.window, float(m.mix_weight), bool(m.collision_check),
+                          model.output, str(m.get("direct_target", "demo")))
+
+    log.info("teacher-forced: %d random pool steps and %d stop steps of %d (%s)", len(random_idx), len(stop_idx),
+             len(pool), cfg.variant.name)
+    result = {"variant": str(cfg.variant.name), "profile": str(cfg.profile.name), "output": model.output,
+              "finetune": chain.finetuned.key if chain.finetuned is not None else None, "pool": int(len(pool)),
+              "pool_stop_steps": int((actions == STOP).sum()), "seed": int(seed),
+              "random": answer_stats(model, batch_of(random_idx), model.output)}
+    if len(stop_idx):
+        result["stop_steps"] = answer_stats(model, batch_of(stop_idx), model.output)
+    return result
+
+
+def summary(result: dict) -> str:
+    names = [n.replace("move ", "").replace("turn ", "").replace("look ", "") for n in ACTION_NAMES]
+    lines = [f"{result['variant']} ({result['profile']}, {result['output']} answers, finetune "
+             f"{result['finetune']}): pool {result['pool']} steps, {result['pool_stop_steps']} STOP"]
+    for part in ("random", "stop_steps"):
+        s = result.get(part)
+        if s is None:
+            continue
+        line = (f"  {part:10s} n={s['n']:4d}  chosen=target {s['chosen_is_target']:.3f}  chose STOP {s['chose_stop']:.3f}")
+        if "chosen_is_suggestion" in s:
+            line += f"  chosen=suggestion {s['chosen_is_suggestion']:.3f}  suggestion=target {s['suggestion_is_target']:.3f}"
+        if "target_nll" in s and part == "random":
+            line += f"  target NLL {s['target_nll']:.3f} vs marginal entropy {s['marginal_entropy']:.3f}"
+        lines.append(line)
+        lines.append("    shares " + "  ".join(f"{n}: {t:.2f}->{c:.2f}" for n, t, c in
+                                              zip(names, s["target_shares"], s["chosen_shares"])) + "  (target->chosen)")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    from navllm.config import load_config
+    from navllm.run import check_or_exit
+
+    parser = argparse.ArgumentParser(prog="python -m navllm.eval.teacher_forced", description=__doc__.split("\n\n")[1])
+    parser.add_argument("--steps", type=int, default=240, help="random pool steps to score (and at most as many stop steps)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the draw of random steps")
+    parser.add_argument("--out", type=Path, default=None, help="also write the JSON here")
+    args, overrides = parser.parse_known_args(sys.argv[1:] if argv is None else argv)
+    logging.basicConfig(level=logging.INFO, format="[%(asctime)s][%(name)s][%(levelname)s] - %(message)s")
+    cfg = load_config(overrides)
+    check_or_exit(cfg)
+    result = teacher_forced(cfg, args.steps, args.seed)
+    print(summary(result))
+    line = json.dumps(result)
+    print(line)
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(line + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
