@@ -8,7 +8,7 @@ import pytest
 from navllm.config import load_config
 from navllm.eval.teacher_forced import entropy, main, teacher_forced
 from navllm.sim.actions import STOP
-from tests.conftest import store_overrides
+from conftest import store_overrides
 
 
 def test_direct_action_answers_are_scored_against_their_targets(tiny_store, tmp_path, capsys):

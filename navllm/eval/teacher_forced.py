@@ -1,4 +1,4 @@
-"""`python -m navllm.eval.teacher_forced +variant=NAME [profile=...] [overrides] [--steps N] [--out FILE]`
+"""`python -m navllm.eval.teacher_forced +variant=NAME [profile=...] [overrides] [--steps N] [--out FILE] [--cfg job]`
 
 What a NavLLM variant answers on its fine-tuning examples, teacher-forced: each example's
 observation, history tokens and prompt are the demonstrator's, not the agent's own rollout, so
@@ -141,10 +141,17 @@ def main(argv=None) -> int:
     parser.add_argument("--steps", type=int, default=240, help="random pool steps to score (and at most as many stop steps)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the draw of random steps")
     parser.add_argument("--out", type=Path, default=None, help="also write the JSON here")
+    parser.add_argument("--cfg", choices=["job"], default=None,
+                        help="print the composed and checked config and exit, as navllm.run's --cfg job")
     args, overrides = parser.parse_known_args(sys.argv[1:] if argv is None else argv)
     logging.basicConfig(level=logging.INFO, format="[%(asctime)s][%(name)s][%(levelname)s] - %(message)s")
     cfg = load_config(overrides)
     check_or_exit(cfg)
+    if args.cfg == "job":
+        from omegaconf import OmegaConf
+
+        print(OmegaConf.to_yaml(cfg))
+        return 0
     result = teacher_forced(cfg, args.steps, args.seed)
     print(summary(result))
     line = json.dumps(result)
