@@ -437,6 +437,18 @@ def build_navllm_of(cfg: DictConfig, llm: StageOutput | None, obs_enc: StageOutp
     return model.to(resolve_device(cfg.device))
 
 
+def finetuned_navllm_of(cfg: DictConfig, llm, obs_enc, il, finetuned: StageOutput | None,
+                        align: StageOutput | None = None):
+    """build_navllm_of, then the finetune stage's weights (none: the aligned model, no_ft's)."""
+    from navllm.models.navllm_model import load_trainable
+    from navllm.training.finetune import FINAL
+
+    model = build_navllm_of(cfg, llm, obs_enc, il, align)
+    if finetuned is not None:
+        load_trainable(model, finetuned.path(FINAL))
+    return model
+
+
 def finetune_stage(ctx: RunContext, examples: StageOutput, llm: StageOutput | None,
                    obs_enc: StageOutput | None, il: StageOutput, align: StageOutput | None = None) -> StageOutput:
     from navllm.training.finetune import finetune, load_examples
@@ -599,12 +611,8 @@ def navllm_agent_factory(cfg: DictConfig, llm, obs_enc, il, finetuned: StageOutp
     def make():
         from navllm.models.il_policy import load_policy
         from navllm.models.navllm_agent import NavLLMAgent
-        from navllm.models.navllm_model import load_trainable
-        from navllm.training.finetune import FINAL
 
-        model = build_navllm_of(cfg, llm, obs_enc, il, align)
-        if finetuned is not None:
-            load_trainable(model, finetuned.path(FINAL))
+        model = finetuned_navllm_of(cfg, llm, obs_enc, il, finetuned, align)
         collector = load_policy(policy_checkpoint(il)).to(model.device) if model.history == "collector" else None
         # sampled mode draws from the decoded distribution with each episode's own generator
         return NavLLMAgent(model, collector, sample=eval_mode(cfg, "navllm") == "sampled", seed=int(cfg.seed))

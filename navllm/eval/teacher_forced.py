@@ -72,10 +72,9 @@ def answer_stats(model, batch: dict, output: str) -> dict:
 
 def teacher_forced(cfg, steps: int = 240, seed: int = 0) -> dict:
     """Build the variant's model as navllm.run does and score it on its fine-tuning examples."""
-    from navllm.models.navllm_model import load_trainable
     from navllm.pipeline import navllm_chain
-    from navllm.stages import EXAMPLES_FILE, build_navllm_of, setup_run
-    from navllm.training.finetune import FINAL, load_examples, make_batch
+    from navllm.stages import EXAMPLES_FILE, finetuned_navllm_of, setup_run
+    from navllm.training.finetune import load_examples, make_batch
 
     if "variant" not in cfg:
         raise ValueError("teacher_forced needs +variant=NAME (a NavLLM variant, e.g. +variant=full)")
@@ -87,10 +86,7 @@ def teacher_forced(cfg, steps: int = 240, seed: int = 0) -> dict:
     ctx = setup_run(cfg)
     chain = navllm_chain(ctx, need_examples=True)
     examples = load_examples(chain.examples.path(EXAMPLES_FILE))
-    model = build_navllm_of(cfg, chain.llm, chain.obs_enc, chain.il, chain.align)
-    if chain.finetuned is not None:
-        load_trainable(model, chain.finetuned.path(FINAL))
-    model.eval()
+    model = finetuned_navllm_of(cfg, chain.llm, chain.obs_enc, chain.il, chain.finetuned, chain.align).eval()
 
     m = cfg.model
     pool = torch.nonzero(examples["train_mask"]).squeeze(1)
