@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import re
 import subprocess
 import sys
 
@@ -510,6 +511,19 @@ def test_three_tables_with_numbers_and_not_run(store):
     for token in (r"\toprule", r"\midrule", r"\bottomrule", "not run", "tbl:sota_bc",
                   "tbl:variants", "tbl:collision", "tbl:modes"):
         assert token in tex
+
+
+def test_every_markdown_table_row_has_its_headers_cells(store):
+    """A not-run row once carried one cell too many, shifting every column after it."""
+    md = store["report"].markdown.read_text()
+    tables = re.findall(r"(?m)^(\|.*\|\n\|(?:---\|)+\n(?:\|.*\|\n?)*)", md)
+    assert len(tables) >= 5
+    for table in tables:
+        header, _rule, *rows = table.strip().splitlines()
+        width = len(header.split(" | "))
+        for row in rows:
+            # split on the cell separator outside inline code (commands hold no " | ")
+            assert len(row.split(" | ")) == width, f"{row!r} under {header!r}"
 
 
 def test_mix_weight_lookup():

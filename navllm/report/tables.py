@@ -175,7 +175,7 @@ def _md_method_row(res: MethodResult, profile: str, metrics: list[str]) -> list[
     paper = ["-", "-"] if res.row.extra else [paper_value(res.variant, "success"),
                                                paper_value(res.variant, "soft_spl")]
     if not res.ran:
-        cells = [f"{NOT_RUN}: `{row_command(res, profile)}`"] + [NOT_RUN] * len(metrics)
+        cells = [f"{NOT_RUN}: `{row_command(res, profile)}`"] + [NOT_RUN] * (len(metrics) - 1)
         return [label, res.mode, *paper, *cells, "-", "-", "-", "-", "-"]
     ours = [fmt_est(res.est.get(m), m) for m in metrics]
     if res.key == OURS:
