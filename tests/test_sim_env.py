@@ -282,6 +282,29 @@ def test_vector_env_next_step_autoreset_and_errors(tiny):
         venv.close()
 
 
+def _vector_env_step_counts(sim_cfg) -> list[int]:
+    from navllm.sim.vector import make_vector_env
+
+    venv = make_vector_env(2, num_processes=2, sim_cfg=sim_cfg)  # env 1 lives in a spawned worker
+    try:
+        venv.reset(seed=0)
+        _, _, _, _, infos = venv.step(np.array([TURN_LEFT, TURN_LEFT]))
+        return [int(n) for n in infos["steps"]]
+    finally:
+        venv.close()
+
+
+def test_vector_env_workers_start_inside_a_joblib_worker(tiny):
+    """A sweep trial under hydra/launcher=local_parallel runs in a joblib (loky) worker, whose
+    default start method is loky's: a spawned env worker used to die at start ("cannot find
+    context for 'loky'"), failing every trial's evaluation (navllm.processes)."""
+    import joblib
+
+    # n_jobs=2 as the launcher's (n_jobs=1 would run in this process, not in a loky worker)
+    results = joblib.Parallel(n_jobs=2, backend="loky")(joblib.delayed(_vector_env_step_counts)(tiny) for _ in [0, 1])
+    assert results == [[1, 1], [1, 1]]
+
+
 def test_vector_env_steps_and_resets_a_subset(tiny):
     """What evaluation uses: autoreset disabled, `step(actions, active=)` and a masked reset."""
     from navllm.sim.vector import make_vector_env

@@ -6,7 +6,6 @@ import math
 import zlib
 from collections import defaultdict
 from concurrent.futures import ProcessPoolExecutor
-from multiprocessing import get_context
 
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
@@ -15,6 +14,7 @@ from navllm.demos.demonstrators import SOURCES, ExplorerParams, Imperfection, Pe
 from navllm.demos.mapping import visible_cells
 from navllm.demos.storage import Demo
 from navllm.demos.world import SimDemoWorld
+from navllm.processes import spawn_context
 from navllm.sim import measures
 from navllm.sim.actions import STOP
 from navllm.sim.episodes import Episode
@@ -170,7 +170,7 @@ def generate_demos(episodes: list[Episode], sim_cfg, demos_cfg, num_workers: int
         outputs = map(_demonstrate_scene, args)
         pool = None
     else:
-        pool = ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"))
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=spawn_context())
         outputs = pool.map(_demonstrate_scene, args)
     try:
         for job, demos in zip(jobs, outputs):

@@ -9,13 +9,13 @@ from __future__ import annotations
 
 from collections import defaultdict
 from concurrent.futures import ProcessPoolExecutor
-from multiprocessing import get_context
 from typing import Iterator
 
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from navllm.demos.storage import Demo
+from navllm.processes import spawn_context
 from navllm.sim.actions import STOP
 from navllm.sim.grid import wrap_angle
 
@@ -135,7 +135,7 @@ def iter_replay(demos: list[Demo], sim_cfg, num_workers: int = 1, progress: bool
                 env.close()
             return
         chunks = [demos[i:i + chunk_size] for i in range(0, len(demos), chunk_size)]
-        with ProcessPoolExecutor(max_workers=num_workers, mp_context=get_context("spawn")) as pool:
+        with ProcessPoolExecutor(max_workers=num_workers, mp_context=spawn_context()) as pool:
             for out in pool.map(_replay_chunk, [(c, scfg) for c in chunks]):
                 for item in out:
                     yield item

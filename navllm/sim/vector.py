@@ -56,6 +56,7 @@ import numpy as np
 from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
+from navllm.processes import spawn_context
 from navllm.sim.episodes import Episode
 
 AUTORESET_MODES = {"same_step": AutoresetMode.SAME_STEP, "next_step": AutoresetMode.NEXT_STEP,
@@ -224,7 +225,7 @@ class ObjectNavVectorEnv(gym.vector.VectorEnv):
         self.metadata = {**probe.metadata, "autoreset_mode": AUTORESET_MODES[autoreset_mode]}
         self.render_mode, self.spin_s, self.closed = None, float(spin_s), False
 
-        ctx = mp.get_context(context)
+        ctx = spawn_context() if context == "spawn" else mp.get_context(context)
         # RawArray: plain shared memory handed to the workers at start (no locks, no resource tracker)
         self._buffers = {k: ctx.RawArray(ctypes.c_uint8, self.num_envs * int(np.prod(s.shape)) * s.dtype.itemsize)
                          for k, s in self.single_observation_space.items()}

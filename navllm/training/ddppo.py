@@ -33,10 +33,10 @@ from typing import Any, Callable, Mapping, Sequence
 
 import torch
 import torch.distributed as dist
-import torch.multiprocessing as mp
 import torch.nn as nn
 
 from navllm.config_values import to_dataclass
+from navllm.processes import spawn_context
 from navllm.devices import resolve_device
 from navllm.training.ppo import EpisodeSampler, PPOConfig, PPOTrainer, RolloutCollector, linear_decay_lr
 
@@ -170,7 +170,7 @@ def launch(fn: Callable, world_size: int, payload: Any, log_metric: Callable | N
     port = _free_port()
     store = dist.TCPStore("127.0.0.1", port, world_size, is_master=True, wait_for_workers=False,
                           timeout=datetime.timedelta(seconds=timeout_s))
-    ctx = mp.get_context("spawn")
+    ctx = spawn_context()
     errors = ctx.SimpleQueue()
     procs = []
     for rank in range(1, world_size):
