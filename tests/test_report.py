@@ -246,7 +246,9 @@ def test_methods_on_different_worlds_name_the_runs(written_db, tmp_path):
 
 
 @pytest.mark.parametrize("success_at, verdict_expected", [
-    ({0.2: [1, 0, 1, 0], 0.8: [1, 1, 1, 1]}, HOLDS),  # 0.8 is the best weight
+    ({0.2: [0, 0, 0, 0], 0.8: [1, 1, 1, 1]}, HOLDS),  # 0.8 is the best weight, clear of the next
+    ({0.2: [1, 1, 1, 0], 0.8: [1, 1, 1, 1], 1.0: [0, 0, 0, 0]}, INCONCLUSIVE),  # 0.8 best by one episode
+    ({0.2: [1, 1, 1, 1], 0.8: [1, 1, 1, 1]}, INCONCLUSIVE),  # tied with 0.2: not a win
     ({0.5: [1, 1, 1, 1], 0.8: [1, 1, 1, 0]}, INCONCLUSIVE),  # 0.5 best, within noise of 0.8
     ({0.5: [1, 1, 1, 1], 0.8: [0, 0, 0, 0]}, REVERSED),
 ])
@@ -254,7 +256,7 @@ def test_sweep_claim(written_db, tmp_path, success_at, verdict_expected):
     from navllm.report.findings import sweep_finding
 
     client = MlflowClient(tracking_uri=written_db)
-    name = f"sweep-{verdict_expected}"
+    name = f"sweep-{tmp_path.name}"  # one experiment per case
     exp = client.create_experiment(name)
     parent = client.create_run(exp, tags={"navllm.stage": "sweep"}).info.run_id
     template = pd.DataFrame({"episode_id": [f"val_{i}" for i in range(4)], "scene_seed": [1, 1, 2, 2],
@@ -265,8 +267,13 @@ def test_sweep_claim(written_db, tmp_path, success_at, verdict_expected):
     sel = select_runs(written_db, name, "tiny", EXPECT4, DEFAULT_WEIGHT, tmp_path / "s")
     found = sweep_finding(sel, HierarchicalBootstrap(2000, 0), "tiny")
     assert found.verdict == verdict_expected, found
+    # the chosen weight: the best val success; of tied weights the one with a test run (none
+    # here), else the lowest
     best = max(success_at, key=lambda w: (np.mean(success_at[w]), -w))
     assert sel.chosen_weight == best and f"best w = {best:g}" in found.note
+    assert found.delta is not None  # every verdict comes with its paired difference
+    if best == 0.8:
+        assert "next-best w (0.2)" in found.claim
 
 
 def test_store_without_identity_tags_builds_with_not_run_rows(written_db, tmp_path):

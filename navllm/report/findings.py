@@ -8,9 +8,11 @@ Every claim says "A is better than B" in one metric. Our evidence is the paired 
 - inconclusive: the interval contains 0,
 - not run: a row the claim needs has no run (the line names the command).
 
-The sweep's claim ("the best mixing weight is 0.8") holds when 0.8 has the best val success;
-otherwise Δ = success(best w) − success(0.8), paired on the val episodes: inconclusive when its
-interval contains 0, reversed when it excludes 0.
+The sweep's claim ("the best mixing weight is 0.8") is tested like the others, on the val
+episodes: when 0.8 has the best val success, Δ = success(0.8) − success(the next-best w), which
+holds only when its interval excludes 0 (a tie or a one-episode lead is inconclusive, not a
+win); otherwise Δ = success(best w) − success(0.8): reversed when its interval excludes 0,
+else inconclusive.
 """
 from __future__ import annotations
 
@@ -26,10 +28,10 @@ VERDICT_RULE = (
     "Δ = the claimed-better method minus the other, paired on the same episodes (same world, "
     "same episode ids; hierarchical bootstrap). **holds**: the interval excludes 0 in the "
     "claimed direction (Δ > 0; for fewer collisions Δ < 0); **reversed**: it excludes 0 the other way; **inconclusive**: it "
-    "contains 0; **not run**: a row the claim needs has no run. Mixing weight: holds when "
-    f"{PAPER_MIX_WEIGHT:g} has the best val success, else Δ = success(best w) − "
-    f"success({PAPER_MIX_WEIGHT:g}) on val: inconclusive when its interval contains 0, "
-    "reversed when it excludes 0."
+    "contains 0; **not run**: a row the claim needs has no run. Mixing weight, on val: when "
+    f"{PAPER_MIX_WEIGHT:g} has the best success, Δ = success({PAPER_MIX_WEIGHT:g}) − success(next-best w): "
+    f"holds when its interval excludes 0, else inconclusive; otherwise Δ = success(best w) − "
+    f"success({PAPER_MIX_WEIGHT:g}): reversed when its interval excludes 0, else inconclusive."
 )
 
 # (source, better row, worse row, metric); collisions: fewer is better.
@@ -118,8 +120,12 @@ def sweep_finding(sel: Selection, boot: HierarchicalBootstrap, profile: str) -> 
     if sel.chosen_test:
         test = boot.estimate([r.episodes for r in sel.chosen_test], "success", stream=f"test w={best.weight:g}")
         note += f"; test Success at w = {best.weight:g}: {fmt_est(test, 'success')}"
-    if best is paper_point:
-        return Finding("Mixing-weight sweep", claim, paper, None, HOLDS, note)
+    if best is paper_point:  # 0.8 leads: by more than the noise? (ties: the lowest other weight)
+        runner_up = max((p for p in points if p is not paper_point), key=lambda p: (p.mean_success, -p.weight))
+        delta = boot.difference([r.episodes for r in paper_point.runs], [r.episodes for r in runner_up.runs],
+                                "success", f"w={paper_point.weight:g}", f"w={runner_up.weight:g}")
+        claim = f"Success at w = {PAPER_MIX_WEIGHT:g} (the best) minus at the next-best w ({runner_up.weight:g}), val"
+        return Finding("Mixing-weight sweep", claim, paper, delta, verdict(delta), note)
     delta = boot.difference([r.episodes for r in best.runs], [r.episodes for r in paper_point.runs],
                             "success", f"w={best.weight:g}", f"w={paper_point.weight:g}")
     claim = f"Success at the best w ({best.weight:g}) minus at w = {PAPER_MIX_WEIGHT:g}, val"
