@@ -34,6 +34,7 @@ from typing import Any, Sequence
 
 from hydra import compose, initialize_config_dir
 from hydra.core.config_store import ConfigStore
+from hydra.core.object_type import ObjectType
 from omegaconf import MISSING, DictConfig, OmegaConf
 
 from navllm.config_values import to_dataclass
@@ -110,11 +111,13 @@ def schemas() -> list[Schema]:
 
 
 def register_schemas() -> None:
-    """Store every schema in Hydra's ConfigStore; call before composing (storing again is harmless).
-    `load_config` does; so do the `@hydra.main` entry points (navllm.run, navllm.report)."""
+    """Store every schema in Hydra's ConfigStore; call before composing. `load_config` does; so do
+    the `@hydra.main` entry points (navllm.run, navllm.report). A schema already stored is kept:
+    building the nodes again cost ~0.2 s of every compose (the ablation's check composes 14)."""
     store = ConfigStore.instance()
     for schema in schemas():
-        store.store(group=schema.group, name=schema.name, node=_schema_node(schema.dataclass))
+        if store.get_type(f"{schema.group}/{schema.name}.yaml") != ObjectType.CONFIG:
+            store.store(group=schema.group, name=schema.name, node=_schema_node(schema.dataclass))
 
 
 def _schema_node(schema: type) -> DictConfig:
