@@ -546,7 +546,13 @@ def eval_stage(
     config = {"eval": {k: identity[k] for k in ("split", "episodes", "max_steps")}, "agent": agent_config}
     tags = {"navllm.agent": json.dumps(to_plain(agent_config), default=str)[:5000]}
     tags.update({f"navllm.eval.{k}": str(v) for k, v in identity.items()})
-    return run_stage(ctx, "eval", config, upstream, compute, tags=tags)
+    out = run_stage(ctx, "eval", config, upstream, compute, tags=tags)
+    if out.reused and cfg.tracking.get("parent_run_id"):  # a sweep trial: its point needs a run
+        run_tags = {**mlflow_store.stage_tags(ctx, "eval", out.key, upstream), **tags}
+        run_id = mlflow_store.log_reused_stage(ctx, out, config, run_tags, files=("episodes.csv",),
+                                               metrics=eval_metrics(out))
+        log.info("stage %-12s reused for this sweep trial: recorded as run %s", "eval", run_id)
+    return out
 
 
 TRAJECTORY_KEYS = ("path", "collision_points", "actions")

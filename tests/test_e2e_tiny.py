@@ -116,6 +116,40 @@ def test_changing_the_test_split_recomputes_its_world_and_the_eval_only(tiny_sto
     assert (tags["navllm.eval.episodes"], tags["navllm.eval.mode"]) == ("3", "argmax")
 
 
+def test_a_sweep_trial_whose_eval_is_reused_has_a_run_of_its_own(tiny_store, tmp_path):
+    """The w = 0.8 trial of a sweep run after `+variant=full eval.split=val` finds that eval in
+    the cache. It still gets a run under the sweep's parent (identity, weight, metrics, episodes),
+    or the report's sweep figure and claim would miss the point; the run computed nothing, so the
+    report's timing leaves it out."""
+    import pandas as pd
+
+    from navllm.report.timing import stage_times
+
+    client = MlflowClient(f"sqlite:///{tiny_store}/mlflow.db")
+    exp = client.get_experiment_by_name("navllm-tiny").experiment_id
+    overrides = ["+variant=full", *store_overrides(tiny_store), "eval.split=val", "eval.max_steps=40", "eval.episodes=2"]
+    computed = run(load_config(overrides))
+    timed = stage_times(client, exp).runs
+    parent = client.create_run(exp, tags={"navllm.stage": "sweep"}).info.run_id
+    reused = run(load_config([*overrides, f"++tracking.parent_run_id={parent}"]))
+    assert reused["success"] == computed["success"]
+    [trial] = client.search_runs([exp], f"tags.`mlflow.parentRunId` = '{parent}'")
+    source = client.get_run(trial.data.tags["navllm.reused_run"])
+    assert trial.info.status == "FINISHED" and trial.data.tags["navllm.reused"] == "true"
+    assert "mlflow.parentRunId" not in source.data.tags
+    for key in ("navllm.stage", "navllm.variant", "navllm.cache_key", "navllm.eval.split", "navllm.eval.world",
+                "navllm.eval.episodes", "navllm.eval.max_steps", "navllm.eval.mode"):
+        assert trial.data.tags[key] == source.data.tags[key], key
+    assert trial.data.params["agent.mix_weight"] == "0.8"
+    assert trial.data.metrics["success"] == pytest.approx(computed["success"])
+    copies = []
+    for r in (trial, source):
+        (tmp_path / r.info.run_id).mkdir()
+        copies.append(pd.read_csv(client.download_artifacts(r.info.run_id, "episodes.csv", str(tmp_path / r.info.run_id))))
+    pd.testing.assert_frame_equal(*copies)
+    assert stage_times(client, exp).runs == timed
+
+
 UPSTREAM_COMPUTED = re.compile(r"stage (world_\w+|demos|train_il|llm|obs_encoder|examples|finetune) +computing")
 
 

@@ -13,6 +13,8 @@ import pandas as pd
 from mlflow.entities import ViewType
 from mlflow.tracking import MlflowClient
 
+from navllm.tracking.mlflow_store import REUSED_TAG
+
 STAGE_TAG = "navllm.stage"
 
 
@@ -33,6 +35,8 @@ def stage_times(client: MlflowClient, experiment_id: str, profile: str | None = 
         if stage in (None, "report") or info.end_time is None or info.start_time is None:
             continue
         if profile is not None and tags.get("navllm.profile", profile) != profile:
+            continue
+        if tags.get(REUSED_TAG) == "true":  # records a stage another run computed: no compute time
             continue
         trial = "mlflow.parentRunId" in tags
         rows.append({"stage": stage + (" (sweep trial)" if trial else ""),

@@ -147,6 +147,26 @@ def start_stage_run(ctx: "RunContext", name: str, tags: dict, previous_run_id: s
         raise
 
 
+REUSED_TAG = "navllm.reused"  # a run that records a stage another run computed (it computed nothing)
+
+
+def log_reused_stage(ctx: "RunContext", out: "StageOutput", stage_config: Any, tags: dict,
+                     files: tuple[str, ...], metrics: dict) -> str:
+    """A run of its own for a stage this job reused from the cache: a sweep trial's eval that
+    another run computed (the w = 0.8 trial after `+variant=full eval.split=val`) would otherwise
+    leave the trial without a run, and the report without its point. The run carries the stage's
+    tags (the trial's parent among them) and config, `navllm.reused=true`, the computing run's id
+    (`navllm.reused_run`), its final `metrics` and copies of `files`; timing skips it
+    (navllm.report.timing)."""
+    with start_stage_run(ctx, out.name, {**tags, REUSED_TAG: "true", "navllm.reused_run": out.run_id},
+                         None) as run:
+        log_stage_config(ctx, stage_config)
+        mlflow.log_metrics({k: float(v) for k, v in metrics.items()})
+        for name in files:
+            mlflow.log_artifact(str(out.path(name)))
+        return run.info.run_id
+
+
 def flatten(config: Any, prefix: str = "") -> dict[str, str]:
     out: dict[str, str] = {}
     if isinstance(config, dict):
