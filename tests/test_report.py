@@ -45,10 +45,12 @@ IDENTITY = ("split", "world", "episodes", "max_steps", "mode")
 
 
 def _log_run(client, experiment_id, tmp, variant, seed, table, *, split="test", world, mode,
-             episodes=EPISODES, max_steps=MAX_STEPS, weight=None, parent=None, start=0, tagged=True):
+             episodes=EPISODES, max_steps=MAX_STEPS, weight=None, parent=None, start=0, tagged=True,
+             extra_tags=None):
     """An eval run written with MLflow's client: tags, params and an episodes.csv artifact."""
     tags = {"navllm.stage": "eval", "navllm.variant": variant, "navllm.profile": "tiny",
-            "navllm.seed": str(seed), "navllm.cache_key": f"written-{variant}-{seed}-{start}"}
+            "navllm.seed": str(seed), "navllm.cache_key": f"written-{variant}-{seed}-{start}",
+            **(extra_tags or {})}
     if tagged:
         tags.update({f"navllm.eval.{k}": str(v) for k, v in zip(
             IDENTITY, (split, world, episodes, max_steps, mode))})
@@ -243,6 +245,26 @@ def test_methods_on_different_worlds_name_the_runs(written_db, tmp_path):
     with pytest.raises(ReportError, match=r"2 different worlds") as err:
         select_runs(uri, name, "tiny", EXPECT4, DEFAULT_WEIGHT, tmp_path / "s")
     assert f"{ids[0]} (il)" in str(err.value) and f"{ids[1]} (rl)" in str(err.value)
+
+
+def test_rows_from_two_kinds_of_machine_are_noted(written_db, tmp_path):
+    """Trained stages differ in their last bits between CPU instruction sets, so a report whose
+    rows ran on two kinds of machine says so; one kind (or runs without the tags) says nothing."""
+    client = MlflowClient(tracking_uri=written_db)
+    template = pd.DataFrame({"episode_id": [f"val_{i}" for i in range(4)], "scene_seed": [1, 1, 2, 2],
+                             "goal_category": ["bed"] * 4})
+    machines = {"a": ("EPYC", "AVX512"), "b": ("Xeon", "AVX2")}
+    for name, kinds in (("two-machines", "ab"), ("one-machine", "aa")):
+        exp = client.create_experiment(name)
+        for i, (variant, kind) in enumerate(zip(("il", "rl"), kinds)):
+            cpu, isa = machines[kind]
+            _log_run(client, exp, tmp_path, variant, 0, _outcomes(template, np.ones(4)), episodes=4,
+                     world="worldA", mode="sampled", start=i,
+                     extra_tags={"navllm.machine.cpu": cpu, "navllm.machine.isa": isa})
+    notes = select_runs(written_db, "two-machines", "tiny", EXPECT4, DEFAULT_WEIGHT, tmp_path / "s").notes
+    assert any("2 kinds of machine" in n and "EPYC (AVX512)" in n and "Xeon (AVX2)" in n for n in notes), notes
+    notes = select_runs(written_db, "one-machine", "tiny", EXPECT4, DEFAULT_WEIGHT, tmp_path / "s").notes
+    assert not any("kinds of machine" in n for n in notes), notes
 
 
 @pytest.mark.parametrize("success_at, verdict_expected", [

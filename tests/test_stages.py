@@ -38,6 +38,9 @@ def test_stage_computes_once_then_reuses(ctx):
     assert run.data.metrics["answer"] == 42 and run.data.params["a"] == "1"
     assert run.data.tags["navllm.stage"] == "world" and run.data.tags["navllm.seed"] == "3"
     assert run.data.tags["navllm.git_commit"]
+    import torch  # the machine it ran on: trained stages are bit-identical only on one kind of CPU
+    assert run.data.tags["navllm.machine.isa"] == torch.backends.cpu.get_cpu_capability()
+    assert run.data.tags["navllm.machine.cpu"] and run.data.tags["navllm.machine.torch"] == torch.__version__
     assert "config.yaml" in [a.path for a in MlflowClient().list_artifacts(first.run_id)]
 
 

@@ -288,6 +288,12 @@ def search_eval_runs(client: MlflowClient, experiment_id: str) -> list[Run]:
             return runs
 
 
+def machine_of(run: EvalRun) -> str | None:
+    """`cpu (isa)` of the machine an eval run ran on (None for runs logged before the tags)."""
+    cpu, isa = run.tags.get("navllm.machine.cpu"), run.tags.get("navllm.machine.isa")
+    return f"{cpu} ({isa})" if cpu or isa else None
+
+
 def one_per_seed(runs: list[EvalRun], notes: list[str], what: str) -> list[EvalRun]:
     """The latest run (by start time) with an episodes.csv of each training seed, by seed."""
     by_seed: dict[str, list[EvalRun]] = defaultdict(list)
@@ -375,6 +381,11 @@ def select_runs(
         _one_world({key: match}, "test", tracking_uri)
     chosen_rows = {key: one_per_seed(match, notes, key) for key, match in candidates.items()}
     world_key = _one_world(chosen_rows, "test", tracking_uri)
+    machines = sorted({machine_of(r) for runs in chosen_rows.values() for r in runs} - {None})
+    if len(machines) > 1:
+        notes.append(f"The rows' eval runs ran on {len(machines)} kinds of machine ({'; '.join(machines)}): "
+                     "trained stages are bit-identical only on one kind (README, \"Determinism\"), so a "
+                     "row rebuilt on another kind of machine can differ per episode.")
 
     # The sweep: val trials of `full`, one point per weight.
     trials = [r for r in tagged if r.variant == OURS and r.is_sweep_trial and r.mix_weight is not None

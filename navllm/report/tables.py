@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 
 from navllm.report.paper import DEFAULT_MODE, METHODS, NAVLLM_VARIANTS, OURS, PAPER, ROWS, TABLE3, Row
 from navllm.report.stats import NAN, Estimate, HierarchicalBootstrap
-from navllm.report.store import EvalRun
+from navllm.report.store import EvalRun, machine_of
 from navllm.sim.categories import CATEGORIES
 
 METRICS = ("success", "soft_spl", "spl", "collisions", "distance_to_goal")
@@ -273,11 +273,11 @@ def _std(vals: list[float]) -> float:
 
 def markdown_appendix(results: dict[str, MethodResult]) -> str:
     header = ["Method", "Variant", "Mode", "Eval run id", "Upstream run ids", "Git commit",
-              "Cache key", "Seed", "Mix weight", "World key"]
+              "Machine", "Cache key", "Seed", "Mix weight", "World key"]
     rows = []
     for res in results.values():
         if not res.ran:
-            rows.append([res.row.label, f"`{res.variant}`", res.mode, NOT_RUN] + ["-"] * 6)
+            rows.append([res.row.label, f"`{res.variant}`", res.mode, NOT_RUN] + ["-"] * 7)
             continue
         for r in res.runs:
             upstream = "<br>".join(f"{k}: `{u}`" for k, u in r.upstream.items()) or "-"
@@ -286,7 +286,8 @@ def markdown_appendix(results: dict[str, MethodResult]) -> str:
                 commit += " (dirty)"
             weight = f"{r.mix_weight:g}" if r.mix_weight is not None else "-"
             rows.append([res.row.label, f"`{res.variant}`", res.mode, f"`{r.run_id}`", upstream,
-                         f"`{commit}`", f"`{r.tags.get('navllm.cache_key', '?')}`", r.seed, weight,
+                         f"`{commit}`", machine_of(r) or "-", f"`{r.tags.get('navllm.cache_key', '?')}`",
+                         r.seed, weight,
                          f"`{r.world_key}`"])
     return _md_table(header, rows)
 

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import functools
 import logging
+import os
+import platform
 import subprocess
 import tempfile
 from contextlib import contextmanager
@@ -50,6 +52,30 @@ def code_version() -> dict[str, str]:
     return {"navllm.git_commit": commit, "navllm.git_dirty": str(dirty).lower()}
 
 
+@functools.lru_cache(maxsize=1)
+def machine() -> dict[str, str]:
+    """The CPU and the kernels a stage ran on. Trained stages are bit-identical from run to run
+    on one kind of machine, not across kinds: oneDNN picks its convolution kernels by the CPU's
+    instruction set (AVX2, AVX-512, ...), and their last bits differ, so the weights drift
+    apart over training (README, "Determinism"). These tags say which runs can be compared bit
+    for bit."""
+    import torch
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    tags = {"navllm.machine.cpu": cpu, "navllm.machine.isa": torch.backends.cpu.get_cpu_capability(),
+            "navllm.machine.torch": torch.__version__}
+    if os.environ.get("ONEDNN_MAX_CPU_ISA"):  # a cap on oneDNN's kernels changes its results too
+        tags["navllm.machine.onednn_max_isa"] = os.environ["ONEDNN_MAX_CPU_ISA"]
+    return tags
+
+
 def get_or_create_experiment(client: MlflowClient, name: str) -> str:
     """The id of the MLflow experiment `name`, created if it does not exist yet."""
     found = client.get_experiment_by_name(name)
@@ -78,6 +104,7 @@ def stage_tags(ctx: "RunContext", name: str, key: str, upstream: dict[str, "Stag
         "navllm.cache_key": key,
         "navllm.seed": str(cfg.seed),
         **code_version(),
+        **machine(),
     }
     for up_name, up in upstream.items():
         tags[f"navllm.upstream.{up_name}"] = up.run_id
