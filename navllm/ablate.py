@@ -9,7 +9,10 @@ evaluates its best point on test. Every job but a sweep runs once per training s
 demonstrations, the IL collector, the LLM, the observation encoder) through the stage cache,
 whose per-stage lock makes a job that needs a stage another job is computing wait for it and
 reuse it: nothing is computed twice. Every stage is cached, so re-running after it finished
-recomputes nothing. A job that fails is reported with the tail of its log and the rest go on
+recomputes nothing, and a job whose stages are all cached is not even launched: before the
+first job starts, each job's pipeline runs here under `stage_cache.reuse_only()` (a few tenths
+of a second; a process costs ~10 s of imports), and a sweep whose study already holds its
+trials is not relaunched (`ablate.reuse_check: false` launches every job). A job that fails is reported with the tail of its log and the rest go on
 (its report cell says "not run" with the command that fills it).
 
 Each job's output goes to `<ablate.log_dir>/<job>.log`; the console shows one line per job.
@@ -26,6 +29,7 @@ postgresql+psycopg2://...), see the README.
 """
 from __future__ import annotations
 
+import contextlib
 import logging
 import shlex
 import subprocess
@@ -115,6 +119,59 @@ def best_point(sweep: str, overrides: list[str], launch_dir: Path) -> list[str]:
         raise RuntimeError(f"sweep {sweep}: no COMPLETE trial in study {sweeper.study_name}; run the sweep first")
     best = study.best_trial
     return [f"{name}={value}" for name, value in sorted(best.params.items())]
+
+
+def sweep_is_complete(sweep: str, overrides: list[str], launch_dir: Path, n_trials: int) -> bool:
+    """Whether relaunching the sweep would add no trial: its study holds n_trials counted trials
+    and none of them is still RUNNING (its sweeper may be alive elsewhere, or dead and due to be
+    replaced by the next launch)."""
+    import optuna
+
+    from navllm.sweep.study import counted_trials, resolve_storage
+
+    sweeper = sweep_config(sweep, overrides).hydra.sweeper
+    storage = resolve_storage(sweeper.storage, str(sweeper.study_name), launch_dir)
+    try:
+        trials = optuna.load_study(study_name=str(sweeper.study_name), storage=storage).get_trials(deepcopy=False)
+    except KeyError:  # no study of that name yet
+        return False
+    running = any(t.state == optuna.trial.TrialState.RUNNING for t in trials)
+    return not running and counted_trials(trials) >= n_trials
+
+
+@contextlib.contextmanager
+def navllm_logs_to(log_path: Path):
+    """navllm's log records (the stages' "reused" lines) into `log_path`, not the console."""
+    logger = logging.getLogger("navllm")
+    handler = logging.FileHandler(log_path, mode="w")
+    handler.setFormatter(logging.Formatter("[%(asctime)s][%(name)s][%(levelname)s] - %(message)s"))
+    propagate, level = logger.propagate, logger.level
+    logger.addHandler(handler)
+    logger.propagate = False
+    logger.setLevel(logging.INFO)
+    try:
+        yield
+    finally:
+        logger.removeHandler(handler)
+        handler.close()
+        logger.propagate, logger.level = propagate, level
+
+
+def cached_metrics(command: list[str], log_path: Path) -> dict | None:
+    """A `navllm.run` job's eval metrics when every one of its stages is finished in the cache,
+    run in this process under `reuse_only()` (nothing is computed or written; its log says so);
+    None when some stage has work to do, and the job needs a process of its own."""
+    from navllm.run import run
+    from navllm.tracking.stage_cache import NotCached, reuse_only
+
+    with navllm_logs_to(log_path), reuse_only():
+        logging.getLogger("navllm").info("$ %s  (every stage cached: checked by navllm.ablate in its process)",
+                                         " ".join(command[1:]))
+        try:
+            return run(load_config(command[3:]))  # [python, -m, navllm.run, *overrides]
+        except NotCached as missing:
+            logging.getLogger("navllm").info("%s: the job runs in its own process", missing)
+            return None
 
 
 def run_job(command: list[str], log_path: Path, cwd: Path | None = None) -> tuple[int, float]:
@@ -258,6 +315,32 @@ def main(overrides: list[str]) -> int:
 
     failed, started = [], time.time()
     sweep_done: dict[str, Future] = {}  # sweep name -> its job's future, which best: jobs wait on
+    log_paths = {job: log_dir / f"{job.replace(':', '_').replace(' ', '_')}.log" for job in jobs_order}
+
+    def best_overrides(job: str) -> list[str]:
+        name, job_overrides = split_job(job)
+        return [*overrides, *(o for o in job_overrides if not o.startswith("seed="))]
+
+    # Jobs with nothing to compute: done here, without a process each.
+    cached: dict[str, str] = {}  # job -> what the console says of it
+    if cfg.ablate.reuse_check:
+        for job in jobs_order:
+            name, job_overrides = split_job(job)
+            if name.startswith(SWEEP_PREFIX):
+                sweep = name[len(SWEEP_PREFIX):]
+                if sweep_is_complete(sweep, best_overrides(job), Path.cwd(), int(cfg.ablate.sweep_trials)):
+                    cached[job] = f"its study already holds its {int(cfg.ablate.sweep_trials)} trials"
+                    sweep_done[sweep] = Future()
+                    sweep_done[sweep].set_result((0, 0.0))
+                continue
+            best = None
+            if name.startswith(BEST_PREFIX):
+                if name[len(BEST_PREFIX):] not in sweep_done:  # its sweep has trials to run first
+                    continue
+                best = best_point(name[len(BEST_PREFIX):], best_overrides(job), Path.cwd())
+            metrics = cached_metrics(job_command(cfg, job, overrides, threads, best), log_paths[job])
+            if metrics is not None:
+                cached[job] = f"every stage cached (success {metrics['success']:.3f})"
 
     def play(job: str, log_path: Path) -> tuple[int, float]:
         name, job_overrides = split_job(job)
@@ -266,8 +349,7 @@ def main(overrides: list[str]) -> int:
             sweep = name[len(BEST_PREFIX):]
             code, _ = sweep_done[sweep].result()  # the sweep before it in jobs_order has been submitted
             try:
-                best = best_point(sweep, [*overrides, *(o for o in job_overrides if not o.startswith("seed="))],
-                                  Path.cwd())
+                best = best_point(sweep, best_overrides(job), Path.cwd())
             except Exception as error:  # noqa: BLE001 - reported as this job's failure, the rest go on
                 log_path.write_text(f"sweep {sweep} (exit {code}) gave no best point: {error}\n")
                 return 1, 0.0
@@ -276,9 +358,12 @@ def main(overrides: list[str]) -> int:
 
     with ThreadPoolExecutor(max_workers=n_jobs) as pool, tqdm(total=len(jobs_order), desc="ablation",
                                                                 unit="job") as bar:
+        for job, what in cached.items():
+            tqdm.write(f"{job}: nothing to run, {what}")
+            bar.update(1)
         futures = {}
-        for job in jobs_order:  # the pool starts them in this order as workers free up
-            log_path = log_dir / f"{job.replace(':', '_').replace(' ', '_')}.log"
+        for job in (j for j in jobs_order if j not in cached):  # started in this order as workers free up
+            log_path = log_paths[job]
             future = pool.submit(play, job, log_path)
             futures[future] = (job, log_path)
             if job.startswith(SWEEP_PREFIX):

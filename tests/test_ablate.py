@@ -46,13 +46,22 @@ def test_parallel_jobs_share_stages_and_a_failing_job_does_not_stop_the_rest(tmp
     assert stopped.value.code == 2 and "job no_such_variant" in err and "Fix:" in err
     assert not (tmp_path / "logs" / "no_such_variant.log").exists()
 
-    # with the way cleared rl runs; once finished, a rerun (one job at a time) computes nothing
+    # with the way cleared rl runs (semexp, all cached, launches no process); once finished, a
+    # rerun (one job at a time) computes nothing and starts no job process
     (tmp_path / "cache" / "train_rl").unlink()
     assert ablate.main(_overrides(tmp_path, ["semexp", "rl"], jobs=1)) == 0
+    out = capsys.readouterr().out
+    assert "semexp: nothing to run, every stage cached" in out and "rl: done" in out
     assert ablate.main(_overrides(tmp_path, ["semexp", "rl"], jobs=1)) == 0
+    out = capsys.readouterr().out
     for job in ("semexp", "rl"):
-        assert "computing" not in (tmp_path / "logs" / f"{job}.log").read_text()
+        assert f"{job}: nothing to run, every stage cached" in out and f"{job}: done" not in out
+        log = (tmp_path / "logs" / f"{job}.log").read_text()
+        assert "computing" not in log and "stage eval         reused" in log
     assert len(_eval_runs(tmp_path)) == 2
+    # ablate.reuse_check=false launches every job all the same
+    assert ablate.main([*_overrides(tmp_path, ["semexp"], jobs=1), "ablate.reuse_check=false"]) == 0
+    assert "semexp: done" in capsys.readouterr().out
 
 
 def test_jobs_repeat_per_seed_and_the_sweep_tunes_once():
@@ -86,6 +95,29 @@ def test_best_point_reads_the_sweeps_study(tmp_path):
         ablate.best_point("mixing_weight", ["profile=small"], tmp_path)
     with pytest.raises(SystemExit):  # best: without its sweep fails before any job starts
         ablate.main(_overrides(tmp_path, ["semexp", "best:mixing_weight"]))
+
+
+def test_a_sweep_is_relaunched_until_its_study_holds_its_trials(tmp_path):
+    """A rerun of the ablation skips the sweep job only when relaunching it would add no trial:
+    n_trials counted trials (an interrupted FAIL does not count) and none still RUNNING."""
+    import optuna
+
+    from navllm.sweep.study import INTERRUPTED
+
+    complete = lambda: ablate.sweep_is_complete("mixing_weight", ["profile=tiny"], tmp_path, 3)  # noqa: E731
+    assert not complete()  # no study yet
+    study = optuna.create_study(study_name="mixing_weight-tiny", direction="maximize",
+                                storage=f"sqlite:///{tmp_path}/mixing_weight-tiny.optuna.db")
+    for success in (0.25, 0.5):
+        study.add_trial(optuna.trial.create_trial(params={}, distributions={}, value=success))
+    interrupted = study.ask()
+    interrupted.set_user_attr(INTERRUPTED, True)
+    study.tell(interrupted, state=optuna.trial.TrialState.FAIL)
+    assert not complete()  # 2 of 3 count
+    running = study.ask()
+    assert not complete()  # 3 count, but one may still be running (or be replaced)
+    study.tell(running, 0.75)
+    assert complete()
 
 
 def test_launcher_configs_map_to_submitit_parameters_it_accepts(tmp_path, capsys):

@@ -156,8 +156,9 @@ UPSTREAM_COMPUTED = re.compile(r"stage (world_\w+|demos|train_il|llm|obs_encoder
 def test_ablation_through_submitit_local_reuses_the_tiny_store_and_builds_the_report(tiny_store, tmp_path,
                                                                                       monkeypatch, capsys):
     """`navllm.ablate hydra/launcher=submitit_local` end to end on the store the tests above filled:
-    every job is submitted through submitit (a job folder and result each), reuses every stage it
-    can, logs its runs, and the report is built."""
+    the job with work to do (il's eval at SHORT_EVAL) is submitted through submitit (a job folder
+    and result), reuses every stage it can and logs its run; the jobs whose stages the tests above
+    all computed are done in the ablation's process, submitting nothing; the report is built."""
     from navllm import ablate
 
     monkeypatch.chdir(tmp_path)  # the report and the jobs' Hydra output dirs land here
@@ -170,13 +171,16 @@ def test_ablation_through_submitit_local_reuses_the_tiny_store_and_builds_the_re
     assert ablate.main(overrides) == 0
     out = capsys.readouterr().out
     for job in jobs:
-        assert f"{job}: submitted as local job" in out and f"{job}: done" in out, out
+        if job == "il":  # il's eval at SHORT_EVAL is new
+            assert f"{job}: submitted as local job" in out and f"{job}: done" in out, out
+        else:  # the NavLLM variants ran it above
+            assert f"{job}: nothing to run, every stage cached" in out and f"{job}: submitted" not in out, out
         log = (tmp_path / "logs" / f"{job}.log").read_text()
         assert "hydra/launcher" not in log.splitlines()[0]  # the job itself runs plainly
         assert not UPSTREAM_COMPUTED.search(log), (job, UPSTREAM_COMPUTED.findall(log))
-        if job != "il":  # il's eval at SHORT_EVAL is new; the NavLLM variants ran it above
+        if job != "il":
             assert f"stage {'eval':<12} reused" in log, job
-    assert len(list((tmp_path / "logs" / ".submitit").glob("*_result.pkl"))) == len(jobs)
+    assert len(list((tmp_path / "logs" / ".submitit").glob("*_result.pkl"))) == 1
     assert len(eval_runs(tiny_store, "il")[1]) == il_evals + 1  # il at SHORT_EVAL, logged once
     report = (tmp_path / "reports" / "tiny" / "report.md").read_text()
     for row in ("IL (`il`)", "Ours (`full`)", "LLM_no_ft (`no_ft`)"):  # each job's row has its numbers

@@ -6,7 +6,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 from omegaconf import OmegaConf
 
-from navllm.tracking.stage_cache import RunContext, run_stage
+from navllm.tracking.stage_cache import NotCached, RunContext, reuse_only, run_stage
 
 
 @pytest.fixture
@@ -51,6 +51,35 @@ def test_upstream_and_reuse_recorded_on_consumer(ctx):
     tags = MlflowClient().get_run(demos.run_id).data.tags
     assert tags["navllm.upstream.world"] == world.run_id
     assert tags["navllm.reused.world"] == "true"
+
+
+def test_reuse_only_reuses_finished_entries_and_computes_nothing(ctx):
+    """navllm.ablate's check of whether a job has work: a finished entry is reused; a missing,
+    partial or damaged one raises NotCached, and nothing is written (no entry, no MLflow run)."""
+    calls = []
+
+    def compute(workdir):
+        calls.append(workdir)
+        (workdir / "out.txt").write_text("hello")
+
+    done = run_stage(ctx, "world", {"a": 1}, {}, compute)
+    (ctx.cache_dir / "world" / "feedbeefcafe0000.partial").mkdir()  # another key's interrupted run
+    runs_before = MlflowClient().search_runs([MlflowClient().get_experiment_by_name("navllm-tiny").experiment_id])
+    with reuse_only():
+        again = run_stage(ctx, "world", {"a": 1}, {}, compute)
+        assert again.reused and again.run_id == done.run_id
+        with pytest.raises(NotCached) as missing:
+            run_stage(ctx, "world", {"a": 2}, {}, compute)
+        assert missing.value.name == "world"
+        (done.dir / "out.txt").write_text("edited")  # damaged: the process that recomputes moves it aside
+        with pytest.raises(NotCached):
+            run_stage(ctx, "world", {"a": 1}, {}, compute)
+    assert len(calls) == 1 and done.dir.is_dir()
+    assert sorted(p.name for p in (ctx.cache_dir / "world").iterdir() if not p.name.endswith(".lock")) == \
+        sorted([done.key, "feedbeefcafe0000.partial"])
+    exp = MlflowClient().get_experiment_by_name("navllm-tiny").experiment_id
+    assert len(MlflowClient().search_runs([exp])) == len(runs_before)
+    assert not run_stage(ctx, "world", {"a": 2}, {}, compute).reused  # outside it: computed
 
 
 def test_killed_stage_leaves_no_entry_and_resumes_in_same_run(ctx):

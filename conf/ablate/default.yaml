@@ -19,3 +19,4 @@ sweep_trials: 6          # the study's total trials: the grid's six weights (rel
 log_dir: ablate_logs/${profile.name}   # one <job>.log each; relative to the launch directory
 report: true
 dry_run: false          # true: check every job's config and print its command; run nothing
+reuse_check: true       # a job whose stages are all cached is done in-process, not launched (~10 s each)

@@ -39,6 +39,8 @@ from optuna.trial import TrialState
 from navllm.sweep.space import Dimension, flatten, parse_space, quote
 from navllm.validate import ConfigError, exit_on_config_error
 from navllm.sweep.study import (
+    INTERRUPTED,
+    counted_trials,
     make_pruner,
     make_sampler,
     pick_objective,
@@ -50,10 +52,6 @@ from navllm.sweep.study import (
 
 log = logging.getLogger(__name__)
 
-# A trial cut short because its sweeper stopped (Ctrl-C, SIGTERM, a launcher error, a
-# killed sweeper found later) is FAIL with this user attr, and does not count towards
-# n_trials: relaunching the sweep replaces it.
-INTERRUPTED = "navllm.interrupted"
 WORKER = "navllm.worker"
 DIRECTIONS = ("maximize", "minimize")
 
@@ -262,15 +260,8 @@ class OptunaSweeperImpl(Sweeper):
         return study
 
     def _count(self, study: optuna.Study) -> int:
-        """Trials that count towards n_trials: RUNNING, COMPLETE, PRUNED, and FAIL unless
-        the trial was interrupted by its sweeper stopping."""
-        active = (TrialState.RUNNING, TrialState.COMPLETE, TrialState.PRUNED)
-        failed = self.storage.get_all_trials(
-            self.study_id, deepcopy=False, states=(TrialState.FAIL,)
-        )
-        return self.storage.get_n_trials(self.study_id, state=active) + sum(
-            not t.user_attrs.get(INTERRUPTED) for t in failed
-        )
+        """Trials that count towards n_trials (navllm.sweep.study.counted_trials)."""
+        return counted_trials(self.storage.get_all_trials(self.study_id, deepcopy=False))
 
     def _interrupt(self, study: optuna.Study, number: int, reason: str) -> None:
         trial_id = self._trial_id(number)

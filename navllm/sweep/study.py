@@ -9,6 +9,7 @@
   `<db>.lock` file beside a sqlite database. The sweeper holds it while it counts the study's trials and
   creates the next one, which makes `n_trials` exact with any number of workers.
 - `make_sampler(spec, trial_number)`, `make_pruner(spec)`: from the sweeper's config.
+- `counted_trials(trials)`: how many of a study's trials count towards `n_trials`.
 """
 from __future__ import annotations
 
@@ -27,6 +28,10 @@ from navllm.locks import file_lock
 log = logging.getLogger(__name__)
 
 SAMPLERS = ("tpe", "random", "grid", "qmc")
+# A trial cut short because its sweeper stopped (Ctrl-C, SIGTERM, a launcher error, a
+# killed sweeper found later) is FAIL with this user attr, and does not count towards
+# n_trials: relaunching the sweep replaces it.
+INTERRUPTED = "navllm.interrupted"
 PRUNERS = ("median", "percentile", "none")
 
 
@@ -108,6 +113,14 @@ def study_lock(url: str, study_name: str) -> Iterator[None]:
     )
     with _thread_locks.setdefault(f"{url}|{study_name}", threading.Lock()):
         yield
+
+
+def counted_trials(trials: Sequence[optuna.trial.FrozenTrial]) -> int:
+    """Trials that count towards n_trials: RUNNING, COMPLETE, PRUNED, and FAIL unless the trial
+    was interrupted by its sweeper stopping (enqueued WAITING points do not count)."""
+    TrialState = optuna.trial.TrialState
+    return sum(t.state in (TrialState.RUNNING, TrialState.COMPLETE, TrialState.PRUNED)
+               or (t.state == TrialState.FAIL and not t.user_attrs.get(INTERRUPTED)) for t in trials)
 
 
 def pick_objective(value: Any, objective: str) -> float:

@@ -7,9 +7,14 @@ so a trainer can resume from the checkpoints it left there) and renames it into 
 the computation returns: a rename is atomic, so a killed stage never leaves a half-written
 entry. A file lock serialises processes that need the same stage at once (parallel sweep
 trials share the world, demonstrations and the IL checkpoint).
+
+Under `reuse_only()` a stage that is not finished raises `NotCached` instead of computing:
+`navllm.ablate` runs a job in its own process only when some stage of it has work to do.
 """
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import hashlib
 import json
 import logging
@@ -17,7 +22,7 @@ import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import mlflow
 from omegaconf import DictConfig
@@ -30,6 +35,28 @@ log = logging.getLogger(__name__)
 
 STAGE_RECORD = "stage.json"  # written last into a finished entry: key, run id, config, timing
 RUN_ID_FILE = "mlflow_run_id"  # written first into a partial entry so a resumed stage reuses its run
+
+
+class NotCached(Exception):
+    """Raised by `run_stage` under `reuse_only()` for a stage that has no finished entry."""
+
+    def __init__(self, name: str, key: str):
+        super().__init__(f"stage {name} (key {key}) has no finished entry")
+        self.name, self.key = name, key
+
+
+_REUSE_ONLY = contextvars.ContextVar("navllm_reuse_only", default=False)
+
+
+@contextlib.contextmanager
+def reuse_only() -> Iterator[None]:
+    """Within it, `run_stage` reuses finished entries and raises `NotCached` where it would
+    compute (or resume, or wait on another process computing): nothing is written."""
+    token = _REUSE_ONLY.set(True)
+    try:
+        yield
+    finally:
+        _REUSE_ONLY.reset(token)
 
 
 @dataclass
@@ -110,13 +137,16 @@ def entry_damage(final_dir: Path, record: dict) -> str | None:
     return None
 
 
-def _load_finished(final_dir: Path, name: str, key: str) -> StageOutput | None:
-    """The finished entry, or None if there is none or it was damaged (then moved aside)."""
+def _load_finished(final_dir: Path, name: str, key: str, move_damaged: bool = True) -> StageOutput | None:
+    """The finished entry, or None if there is none or it was damaged (then moved aside, unless
+    `move_damaged` is false: the process that computes it again does that)."""
     record_path = final_dir / STAGE_RECORD
     if not record_path.exists():
         return None
     record = json.loads(record_path.read_text())
     damage = entry_damage(final_dir, record)
+    if damage is not None and not move_damaged:
+        return None
     if damage is not None:
         stamp, n = time.strftime("%Y%m%d-%H%M%S"), 0
         while (aside := final_dir.with_name(f"{key}.corrupt-{stamp}" + (f"-{n}" if n else ""))).exists():
@@ -145,6 +175,13 @@ def run_stage(
     key = stage_key(name, version, config, upstream)
     final_dir = ctx.cache_dir / name / key
     partial_dir = ctx.cache_dir / name / f"{key}.partial"
+
+    if _REUSE_ONLY.get():  # no lock: a finished entry is renamed into place whole
+        finished = _load_finished(final_dir, name, key, move_damaged=False)
+        if finished is None:
+            raise NotCached(name, key)
+        log.info("stage %-12s reused  (key %s, run %s)", name, key, finished.run_id)
+        return finished
 
     # a job that needs a stage another job is computing waits here, and says so in its log
     waiting = lambda message: log.info("stage %-12s %s", name, message)  # noqa: E731
