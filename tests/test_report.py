@@ -648,6 +648,7 @@ def test_stage_times_sum_each_stages_computed_runs(tmp_path):
     run("eval", "il", 30, 2)
     run("eval", "full", 31, 4)
     run("eval", "full", 40, 1, **{"mlflow.parentRunId": "sweep"})
+    run("sweep", "full", 39.5, 2)  # the trials' parent: its minutes are theirs, not counted twice
     run("finetune", "full", 32, 10, status="FAILED")  # an interrupted stage is no cost of a result
     run("report", "none", 45, 0.5)
     run("eval", "il", 50, 3, **{"navllm.profile": "small"})  # another profile's run

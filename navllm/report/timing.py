@@ -32,7 +32,8 @@ def stage_times(client: MlflowClient, experiment_id: str, profile: str | None = 
                                   run_view_type=ViewType.ACTIVE_ONLY, max_results=50000):
         tags, info = run.data.tags, run.info
         stage = tags.get(STAGE_TAG)
-        if stage in (None, "report") or info.end_time is None or info.start_time is None:
+        # a sweep's run is the parent of its trials, whose stages are counted on their own
+        if stage in (None, "report", "sweep") or info.end_time is None or info.start_time is None:
             continue
         if profile is not None and tags.get("navllm.profile", profile) != profile:
             continue
