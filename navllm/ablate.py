@@ -30,6 +30,7 @@ postgresql+psycopg2://...), see the README.
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import shlex
 import subprocess
@@ -168,7 +169,7 @@ def cached_metrics(command: list[str], log_path: Path) -> dict | None:
         logging.getLogger("navllm").info("$ %s  (every stage cached: checked by navllm.ablate in its process)",
                                          " ".join(command[1:]))
         try:
-            return run(load_config(command[3:]))  # [python, -m, navllm.run, *overrides]
+            return run(composed(tuple(command[3:])))  # [python, -m, navllm.run, *overrides]
         except NotCached as missing:
             logging.getLogger("navllm").info("%s: the job runs in its own process", missing)
             return None
@@ -249,6 +250,13 @@ def _tail(path: Path, lines: int = 15) -> str:
     return "\n".join("    " + line for line in text[-lines:])
 
 
+@functools.lru_cache(maxsize=None)
+def composed(overrides: tuple[str, ...]) -> DictConfig:
+    """`load_config(overrides)`, composed once per ablation (~1 s each): `check_jobs` and
+    `cached_metrics` compose the same jobs."""
+    return load_config(list(overrides))
+
+
 def job_config(job: str, overrides: list[str]) -> DictConfig:
     """The composed config the job's `navllm.run` process will see (its sweep's base config for a
     sweep or best-point job)."""
@@ -259,7 +267,7 @@ def job_config(job: str, overrides: list[str]) -> DictConfig:
         choice = f"+variant={sweep_variant(name[len(BEST_PREFIX):], overrides)}"
     else:
         choice = f"+variant={name}"
-    return load_config([choice, *overrides, *job_overrides])
+    return composed((choice, *overrides, *job_overrides))
 
 
 def check_jobs(cfg: DictConfig, jobs_order: list[str], overrides: list[str]) -> None:
@@ -290,6 +298,7 @@ def check_jobs(cfg: DictConfig, jobs_order: list[str], overrides: list[str]) -> 
 
 def main(overrides: list[str]) -> int:
     logging.basicConfig(level=logging.INFO, format="[%(asctime)s][%(name)s] %(message)s")
+    composed.cache_clear()  # conf/ may have changed since an earlier call in this process
     cfg = exit_on_config_error(lambda: load_config(overrides))
     launcher = load_hydra_config(overrides).hydra.get("launcher")
     cluster = submitit_cluster(launcher)
