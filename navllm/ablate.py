@@ -10,10 +10,11 @@ demonstrations, the IL collector, the LLM, the observation encoder) through the 
 whose per-stage lock makes a job that needs a stage another job is computing wait for it and
 reuse it: nothing is computed twice. Every stage is cached, so re-running after it finished
 recomputes nothing, and a job whose stages are all cached is not even launched: before the
-first job starts, each job's pipeline runs here under `stage_cache.reuse_only()` (a few tenths
-of a second; a process costs ~10 s of imports), and a sweep whose study already holds its
-trials is not relaunched (`ablate.reuse_check: false` launches every job). A job that fails is reported with the tail of its log and the rest go on
-(its report cell says "not run" with the command that fills it).
+first job starts, each job's pipeline runs here under `stage_cache.reuse_only()` (~1 s; a
+process costs ~10 s of imports), and a sweep whose study already holds its trials is not
+relaunched (`ablate.reuse_check: false` launches every job). A job that fails is reported with
+the tail of its log and the rest go on (its report cell says "not run" with the command that
+fills it).
 
 Each job's output goes to `<ablate.log_dir>/<job>.log`; the console shows one line per job.
 With `jobs` > 1 each job gets `threads // jobs` torch threads (at least 1; the default `threads`
@@ -172,7 +173,9 @@ def cached_metrics(command: list[str], log_path: Path) -> dict | None:
             return run(composed(tuple(command[3:])))  # [python, -m, navllm.run, *overrides]
         except NotCached as missing:
             logging.getLogger("navllm").info("%s: the job runs in its own process", missing)
-            return None
+        except Exception as error:  # noqa: BLE001 - the job's own process meets it again and reports it
+            logging.getLogger("navllm").info("%s: the job runs in its own process", error)
+    return None
 
 
 def run_job(command: list[str], log_path: Path, cwd: Path | None = None) -> tuple[int, float]:
@@ -346,7 +349,10 @@ def main(overrides: list[str]) -> int:
             if name.startswith(BEST_PREFIX):
                 if name[len(BEST_PREFIX):] not in sweep_done:  # its sweep has trials to run first
                     continue
-                best = best_point(name[len(BEST_PREFIX):], best_overrides(job), Path.cwd())
+                try:
+                    best = best_point(name[len(BEST_PREFIX):], best_overrides(job), Path.cwd())
+                except RuntimeError:  # no COMPLETE trial: play() reports it as this job's failure
+                    continue
             metrics = cached_metrics(job_command(cfg, job, overrides, threads, best), log_paths[job])
             if metrics is not None:
                 cached[job] = f"every stage cached (success {metrics['success']:.3f})"
