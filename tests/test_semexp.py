@@ -110,6 +110,65 @@ def test_planner_goes_around_a_mapped_obstacle():
     assert action in (MOVE_FORWARD, TURN_RIGHT)
 
 
+def test_blocked_is_the_inflation_inside_each_window_and_follows_every_write():
+    """blocked() inflates once per map state over `touched` and cuts windows from it: the same
+    cells as inflating inside the window (any window that holds `touched`), after every write."""
+    from scipy import ndimage
+
+    from navllm.models.semexp import _disk
+
+    cam = Camera.from_sim(SIM)
+    cfg = SemExpConfig()
+    m = SemanticMap(cfg, cam)
+    rng = np.random.default_rng(0)
+
+    def window_inflation(win, scale, collisions):
+        occ = m.obstacle[win] | m.collision[win] if collisions else m.obstacle[win]
+        return ndimage.binary_dilation(occ, structure=_disk(scale * cam.agent_radius / m.cs))
+
+    for step in range(4):
+        m._mark(m.obstacle, rng.uniform(-2, 2, (30, 2)))
+        m.mark_collision((rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(-3, 3)))
+        for extra in (None, np.array([[m.n // 2 + 80, m.n // 2 - 90]])):
+            win = m.window((rng.uniform(-1, 1), rng.uniform(-1, 1), 0.0), extra)
+            for scale, collisions in ((1.0, True), (0.6, True), (1.0, False)):
+                np.testing.assert_array_equal(m.blocked(win, scale, collisions),
+                                              window_inflation(win, scale, collisions))
+
+
+def test_planner_answers_none_when_the_agent_is_walled_in():
+    cam = Camera.from_sim(SIM)
+    cfg = SemExpConfig()
+    m = SemanticMap(cfg, cam)
+    ring = np.linspace(0, 2 * math.pi, 400)  # a closed wall 0.6 m around the agent
+    m._mark(m.obstacle, 0.6 * np.stack([np.cos(ring), np.sin(ring)], 1))
+    m._mark(m.explored, np.array([[0.0, 0.0], [2.0, 2.0], [-2.0, -2.0]]))
+    goal = np.array([m.cell_of((1.5, 0.0))])
+    assert LocalPlanner(cfg).plan(m, (0.0, 0.0, 0.0), goal) == (None, None)
+
+
+def test_the_planners_reachability_labelling_agrees_with_the_distance_field():
+    """_plan skips the Dijkstra when ndimage.label's 4-connected components put no goal cell
+    beside the agent: exactly where the no-corner-cutting 8-connected field is inf."""
+    from scipy import ndimage
+
+    from navllm.sim.grid import distance_field
+
+    rng = np.random.default_rng(0)
+    finite = 0
+    for _ in range(300):
+        free = rng.random((12, 12)) > rng.uniform(0.2, 0.5)
+        goals = np.zeros_like(free)
+        goals[tuple(rng.integers(0, 12, (2, 2)))] = True
+        agent = tuple(rng.integers(0, 12, 2))
+        free[agent] = True
+        components, _ = ndimage.label(free)
+        shares = bool(goals[components == components[agent]].any())
+        reachable = bool(np.isfinite(distance_field(free, goals)[agent]))
+        assert shares == reachable
+        finite += reachable
+    assert 30 < finite < 270  # both outcomes were tried
+
 # --- the agent in the simulator, in hand-built homes ------------------------------------------
 
 

@@ -53,6 +53,25 @@ def test_graph_stores_each_edge_once():
     assert graph[1, 2] == pytest.approx(0.1 * SQRT2) and graph[1, 0] == 0
 
 
+def test_the_symmetric_graph_is_the_one_way_graph_both_ways_and_gives_the_same_fields():
+    """distance_field without a graph searches grid_graph(symmetric=True) directed; its fields
+    equal, to the bit, the undirected search of the one-way graph (the nav grid's)."""
+    from scipy.sparse.csgraph import dijkstra
+
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        free = rng.random((rng.integers(1, 30), rng.integers(1, 30))) > rng.uniform(0.1, 0.5)
+        one_way, both = grid_graph(free, 0.05), grid_graph(free, 0.05, symmetric=True)
+        assert (abs(both - (one_way + one_way.T)) > 0).nnz == 0
+        sources = rng.random(free.shape) < 0.05
+        src = np.flatnonzero(sources[free])
+        if not len(src):
+            continue
+        want = np.full(free.shape, np.inf)
+        want[free] = dijkstra(one_way, directed=False, indices=src, min_only=True)
+        np.testing.assert_array_equal(distance_field(free, sources, 0.05), want)
+
+
 def test_unreachable_and_impassable_cells_are_inf():
     free = np.ones((5, 5), bool)
     free[:, 2] = False  # a wall cuts the grid in two

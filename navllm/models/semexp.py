@@ -179,6 +179,9 @@ class SemanticMap:
         self.semantic = np.zeros((NUM_CATEGORIES, *shape), bool)  # the goal cells: enough evidence
         self.semantic_frames = np.zeros((NUM_CATEGORIES, *shape), np.uint8)  # frames that labelled it so
         self.touched = np.array([self.n, self.n, -1, -1])  # bbox (iy0, ix0, iy1, ix1) of known cells
+        # (scale, collisions) -> inflated obstacles over `touched` (blocked); every write goes
+        # through _mark, update or mark_collision, which clear it
+        self._inflated: dict = {}
 
     def to_cells(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """World (..., 2) -> (iy, ix, inside) integer cell indices."""
@@ -198,6 +201,7 @@ class SemanticMap:
     def _mark(self, layer: np.ndarray, xy: np.ndarray) -> None:
         if xy.size == 0:
             return
+        self._inflated.clear()
         iy, ix, inside = self.to_cells(xy)
         iy, ix = iy[inside], ix[inside]
         layer[iy, ix] = True
@@ -260,6 +264,7 @@ class SemanticMap:
         self.obstacle[sl] &= ~sub
         self.collision[sl] &= ~sub
         self.visited[iy, ix] = True
+        self._inflated.clear()
 
     def mark_collision(self, pose) -> None:
         """A forward step from `pose` did not move the agent: something is just ahead."""
@@ -283,10 +288,36 @@ class SemanticMap:
         return (slice(max(y0 - m, 0), min(y1 + m + 1, self.n)), slice(max(x0 - m, 0), min(x1 + m + 1, self.n)))
 
     def blocked(self, win: tuple[slice, slice], scale: float = 1.0, collisions: bool = True) -> np.ndarray:
-        """Obstacle (+ collision) cells inflated by `scale` x (agent radius + inflate_m), in `win`."""
-        occ = self.obstacle[win] | self.collision[win] if collisions else self.obstacle[win].copy()
+        """Obstacle (+ collision) cells inflated by `scale` x (agent radius + inflate_m), in `win`.
+
+        Every obstacle and collision cell lies in `touched`, so the inflation is computed once
+        per map state over `touched` plus the radius and cut to each window: the same cells as
+        inflating inside the window itself (a planning window always holds `touched`), for the
+        several windows a step plans in."""
+        key = (scale, collisions)
+        if key not in self._inflated:
+            self._inflated[key] = self._inflate(scale, collisions)
+        inflated, (y0, x0) = self._inflated[key]
+        out = np.zeros((win[0].stop - win[0].start, win[1].stop - win[1].start), bool)
+        ys = slice(max(win[0].start, y0), min(win[0].stop, y0 + inflated.shape[0]))
+        xs = slice(max(win[1].start, x0), min(win[1].stop, x0 + inflated.shape[1]))
+        if ys.start < ys.stop and xs.start < xs.stop:
+            out[ys.start - win[0].start: ys.stop - win[0].start, xs.start - win[1].start: xs.stop - win[1].start] = \
+                inflated[ys.start - y0: ys.stop - y0, xs.start - x0: xs.stop - x0]
+        return out
+
+    def _inflate(self, scale: float, collisions: bool) -> tuple[np.ndarray, tuple[int, int]]:
+        """(inflated obstacles over `touched` + the radius, that region's corner cell)."""
         radius = scale * (self.cam.agent_radius + self.cfg.inflate_m) / self.cs
-        return ndimage.binary_dilation(occ, structure=_disk(radius)) if occ.any() and radius > 0 else occ
+        y0, x0, y1, x1 = self.touched
+        if y1 < y0:  # nothing known yet
+            return np.zeros((0, 0), bool), (0, 0)
+        r = int(math.ceil(max(radius, 0.0)))
+        region = (slice(max(y0 - r, 0), min(y1 + r + 1, self.n)), slice(max(x0 - r, 0), min(x1 + r + 1, self.n)))
+        occ = self.obstacle[region] | self.collision[region] if collisions else self.obstacle[region].copy()
+        if occ.any() and radius > 0:
+            occ = ndimage.binary_dilation(occ, structure=_disk(radius))
+        return occ, (region[0].start, region[1].start)
 
     def frontier(self, win: tuple[slice, slice], blocked: np.ndarray) -> np.ndarray:
         """Explored free cells 4-adjacent to unknown cells, not blocked, in `win`."""
@@ -316,13 +347,12 @@ class LocalPlanner:
 
     def plan(self, m: SemanticMap, pose, goal_cells: np.ndarray) -> tuple[int | None, np.ndarray | None]:
         """(action, distance field over the window) towards `goal_cells` (K, 2) [iy, ix] of the
-        full map; action None when no goal cell is reachable, even with a thinner inflation."""
-        field_ = None
+        full map; (None, None) when no goal cell is reachable, even with a thinner inflation."""
         for inflation in self.cfg.inflations:
             action, field_ = self._plan(m, pose, goal_cells, inflation.scale, inflation.collisions)
             if action is not None:
                 return action, field_
-        return None, field_
+        return None, None
 
     def _plan(self, m: SemanticMap, pose, goal_cells: np.ndarray, scale: float, collisions: bool):
         if len(goal_cells) == 0:
@@ -337,9 +367,14 @@ class LocalPlanner:
         gy, gx = goal_cells[:, 0] - win[0].start, goal_cells[:, 1] - win[1].start
         ok = (gy >= 0) & (gy < free.shape[0]) & (gx >= 0) & (gx < free.shape[1])
         goals[gy[ok], gx[ok]] = True
+        # Most plans that fail do so because no goal cell shares the agent's component (e.g. the
+        # agent stands inside an inflated obstacle): a labelling says so without the Dijkstra.
+        # The no-corner-cutting 8-neighbour graph connects exactly the 4-connected cells (a
+        # diagonal step needs both orthogonal cells free), ndimage.label's default structure.
+        components, _ = ndimage.label(free)
+        if not goals[components == components[ly, lx]].any():
+            return None, None
         field_ = distance_field(free, goals, m.cs)
-        if not np.isfinite(field_[ly, lx]):
-            return None, field_
         if field_[ly, lx] <= 0:
             return TURN_LEFT, field_  # on the goal already: caller decides (look around)
         wy, wx = descend(field_, (ly, lx), max(1, int(round(self.cfg.lookahead_m / m.cs))))[-1]

@@ -6,7 +6,9 @@ One grid search serves the nav grid (`navllm.sim.navgrid`), the demonstrators' s
 - `grid_graph`: the 8-connected graph of a boolean mask ``passable[row, col]``. A straight step
   costs ``cell_size``, a diagonal one ``cell_size * sqrt(2)``, and a diagonal step is allowed only
   when both orthogonal cells beside it are passable too (no cutting a blocked corner). Node k is
-  the k-th passable cell in row-major order (``np.argwhere(passable)[k]``).
+  the k-th passable cell in row-major order (``np.argwhere(passable)[k]``). Each edge is stored
+  once (the nav grid's graph, whose predecessors it follows), or with ``symmetric=True`` both
+  ways, for a directed search: scipy's undirected search transposes the graph on every call.
 - `distance_field`: multi-source Dijkstra over that graph: the distance from the nearest source
   cell to every cell, ``inf`` where unreachable or not passable.
 - `descend`: steepest descent along such a field, from a cell down to a source.
@@ -33,11 +35,14 @@ def wrap_angle(a):
     return (a + math.pi) % (2 * math.pi) - math.pi
 
 
-def grid_graph(passable: np.ndarray, cell_size: float = 1.0) -> csr_matrix:
+def grid_graph(passable: np.ndarray, cell_size: float = 1.0, symmetric: bool = False) -> csr_matrix:
     """The 8-connected, no-corner-cutting graph over the True cells of `passable`.
 
-    Each edge is stored once (towards the right / lower cell), so search it with directed=False.
+    Each edge is stored once (towards the right / lower cell), so search it with directed=False;
+    with `symmetric`, both ways (search it with directed=True).
     """
+    if symmetric:
+        return _symmetric_grid_graph(passable, cell_size)
     ny, nx = passable.shape
     node = np.full(passable.shape, -1, np.int64)
     node[passable] = np.arange(int(passable.sum()))
@@ -59,14 +64,43 @@ def grid_graph(passable: np.ndarray, cell_size: float = 1.0) -> csr_matrix:
                       shape=(n, n)).tocsr()
 
 
+_NEIGHBOURS = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
+
+
+def _symmetric_grid_graph(passable: np.ndarray, cell_size: float) -> csr_matrix:
+    """`grid_graph`'s edges, each stored both ways, built straight into CSR (no COO sort): row k
+    lists node k's neighbours in `_NEIGHBOURS` order, read off a padded node-index image."""
+    ny, nx = passable.shape
+    n = int(passable.sum())
+    node = np.full((ny + 2, nx + 2), -1, np.int32)  # a border of -1: no neighbour off the grid
+    node[1:-1, 1:-1][passable] = np.arange(n, dtype=np.int32)
+    ok = node >= 0
+    nbrs, costs = [], []
+    for dy, dx in _NEIGHBOURS:
+        nbr = node[1 + dy: 1 + dy + ny, 1 + dx: 1 + dx + nx][passable]
+        if dy and dx:  # diagonal: both orthogonal neighbours must be passable (no corner cutting)
+            beside = ok[1 + dy: 1 + dy + ny, 1: 1 + nx] & ok[1: 1 + ny, 1 + dx: 1 + dx + nx]
+            nbr = np.where(beside[passable], nbr, -1)
+        nbrs.append(nbr)
+        costs.append(cell_size * math.sqrt(2) if dy and dx else cell_size)
+    nbrs = np.stack(nbrs, axis=1)  # (n, 8), -1 where there is no edge
+    has = nbrs >= 0
+    indptr = np.zeros(n + 1, np.int32)
+    np.cumsum(has.sum(axis=1), out=indptr[1:])
+    data = np.broadcast_to(np.array(costs), nbrs.shape)[has]
+    return csr_matrix((data, nbrs[has], indptr), shape=(n, n))
+
+
 def distance_field(passable: np.ndarray, sources: np.ndarray, cell_size: float = 1.0,
                    graph: csr_matrix | None = None, return_predecessors: bool = False):
     """Distance from the nearest True cell of `sources` to every cell, through passable cells.
 
     Sources outside `passable` are ignored; cells that are unreachable or not passable get inf.
-    `graph` may pass `grid_graph(passable, cell_size)` when one grid serves many fields. With
-    `return_predecessors`, also returns per cell the node (see the module docstring) that comes
-    next on its shortest path towards a source, -9999 at sources, unreachable and impassable cells.
+    `graph` may pass `grid_graph(passable, cell_size)` when one grid serves many fields; without
+    it the search runs on the symmetric graph (the same distances, see the module docstring).
+    With `return_predecessors`, also returns per cell the node (see the module docstring) that
+    comes next on its shortest path towards a source, -9999 at sources, unreachable and
+    impassable cells; the search order breaks ties, so pass the graph whose ties you mean.
     """
     if passable.shape != sources.shape:
         raise ValueError(f"passable {passable.shape} and sources {sources.shape} differ in shape")
@@ -74,13 +108,14 @@ def distance_field(passable: np.ndarray, sources: np.ndarray, cell_size: float =
     pred = np.full(passable.shape, -9999, np.int64)
     src = np.flatnonzero(sources[passable])  # node indices of the passable sources
     if len(src):
+        directed = graph is None
         if graph is None:
-            graph = grid_graph(passable, cell_size)
+            graph = grid_graph(passable, cell_size, symmetric=True)
         if return_predecessors:
-            dist, pred[passable], _ = dijkstra(graph, directed=False, indices=src, min_only=True,
+            dist, pred[passable], _ = dijkstra(graph, directed=directed, indices=src, min_only=True,
                                                return_predecessors=True)
         else:
-            dist = dijkstra(graph, directed=False, indices=src, min_only=True)
+            dist = dijkstra(graph, directed=directed, indices=src, min_only=True)
         field[passable] = dist
     return (field, pred) if return_predecessors else field
 
