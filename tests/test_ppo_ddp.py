@@ -1,11 +1,13 @@
 """DD-PPO: two real gloo worker processes end a PPO update with identical weights, spawned by
 `launch` itself or started by `torchrun` (env://, the many-machines launch) on 127.0.0.1."""
+import logging
 import os
 import socket
 import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 from navllm.models.il_policy import ILPolicy
@@ -66,6 +68,32 @@ def test_two_gloo_workers_end_update_with_identical_weights():
     assert torch.equal(w0, w1)
     w0, w1 = launch(_unsynced, 2, None, timeout_s=120)
     assert not torch.equal(w0, w1)
+
+
+def _sum_ranks(rank, world_size, payload, dist_ctx, log_metric):
+    """All-reduce the ranks; `payload` says how rank 1 misbehaves."""
+    import torch.distributed as dist
+
+    t = torch.tensor([float(rank)])
+    dist.all_reduce(t)
+    if rank == 1 and payload == "raise":
+        raise ValueError("rank 1 cannot go on")
+    if rank == 1 and payload == "exit":
+        os._exit(3)  # dies before finishing its work
+    if rank == 1 and payload == "abort_in_teardown":
+        # its work is done; the process then aborts while leaving the group, as gloo's teardown once did in CI
+        dist.destroy_process_group = lambda *args, **kwargs: os.abort()
+    return float(t[0])
+
+
+def test_a_failed_worker_fails_the_launch_and_one_that_crashes_after_its_work_does_not(caplog):
+    with pytest.raises(RuntimeError, match=r"(?s)worker 1 failed:.*rank 1 cannot go on"):
+        launch(_sum_ranks, 2, "raise", timeout_s=60)
+    with pytest.raises(RuntimeError, match=r"died"):
+        launch(_sum_ranks, 2, "exit", timeout_s=60)
+    with caplog.at_level(logging.WARNING, logger="navllm.training.ddppo"):
+        assert launch(_sum_ranks, 2, "abort_in_teardown", timeout_s=60) == 1.0
+    assert "finished its work, then exited with code -6" in caplog.text
 
 
 def test_torchrun_env_launch_two_processes_end_update_with_identical_weights(tmp_path):

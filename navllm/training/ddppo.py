@@ -25,6 +25,7 @@ import datetime
 import logging
 import os
 import socket
+import sys
 import time
 import traceback
 from dataclasses import dataclass
@@ -110,39 +111,66 @@ def _free_port() -> int:
 
 
 def _run_rank(rank: int, world_size: int, store, timeout_s: float, fn: Callable, payload: Any,
-              log_metric: Callable | None) -> Any:
+              log_metric: Callable | None, on_done: Callable[[], None] | None = None) -> Any:
+    """`fn` on this rank, inside the process group; `on_done` runs once `fn` has returned,
+    before the group is torn down."""
     kwargs = {"store": store} if store is not None else {"init_method": "env://"}
     dist.init_process_group("gloo", rank=rank, world_size=world_size,
                             timeout=datetime.timedelta(seconds=timeout_s), **kwargs)
     try:
-        return fn(rank, world_size, payload, DistContext(rank, world_size), log_metric)
+        result = fn(rank, world_size, payload, DistContext(rank, world_size), log_metric)
+        if on_done is not None:
+            on_done()
+        return result
     finally:
         dist.destroy_process_group()
 
 
 def _child(rank: int, world_size: int, port: int, timeout_s: float, fn: Callable, payload: Any,
-           errors) -> None:
+           reports) -> None:
+    """A spawned rank: it reports (rank, DONE) once `fn` has returned, or (rank, traceback)."""
     try:
         store = dist.TCPStore("127.0.0.1", port, world_size, is_master=False,
                               timeout=datetime.timedelta(seconds=timeout_s))
         store.add(READY_KEY, 1)
-        _run_rank(rank, world_size, store, timeout_s, fn, payload, None)
+        _run_rank(rank, world_size, store, timeout_s, fn, payload, None, lambda: reports.put((rank, DONE)))
     except BaseException:
-        errors.put((rank, traceback.format_exc()))
+        reports.put((rank, traceback.format_exc()))
         raise
+    # Leave without the interpreter's teardown: gloo's threads can abort it ("terminate called
+    # without an active exception", exit -6, seen once in CI after the work was done).
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
 
 
 READY_KEY = "navllm_ddppo_ready"
+DONE = "done"
 
 
-def _child_failure(procs, errors) -> str | None:
-    if not errors.empty():
-        rank, tb = errors.get()
-        return f"DD-PPO worker {rank} failed:\n{tb}"
-    dead = [(p.pid, p.exitcode) for p in procs if p.exitcode not in (None, 0)]
-    if dead:
-        return f"DD-PPO worker processes (pid, exit code) {dead} died"
-    return None
+class _Workers:
+    """The spawned ranks 1..W-1 and what they reported."""
+
+    def __init__(self, procs, reports):
+        self.procs, self.reports, self.done = procs, reports, set()
+
+    def failure(self) -> str | None:
+        """A failed rank's traceback, or the ranks that died before finishing their work. A rank
+        that died after reporting DONE (in the process group's teardown) lost nothing: its
+        collectives are complete, so rank 0's result stands; it is logged, not raised."""
+        while not self.reports.empty():
+            rank, report = self.reports.get()
+            if report != DONE:
+                return f"DD-PPO worker {rank} failed:\n{report}"
+            self.done.add(rank)
+        dead = [(rank, p) for rank, p in enumerate(self.procs, start=1) if p.exitcode not in (None, 0)]
+        lost = [(p.pid, p.exitcode) for rank, p in dead if rank not in self.done]
+        if lost:
+            return f"DD-PPO worker processes (pid, exit code) {lost} died"
+        for rank, p in dead:
+            log.warning("DD-PPO worker %d (pid %d) finished its work, then exited with code %s while "
+                        "leaving the process group; its results are complete", rank, p.pid, p.exitcode)
+        return None
 
 
 def launch(fn: Callable, world_size: int, payload: Any, log_metric: Callable | None = None,
@@ -171,17 +199,18 @@ def launch(fn: Callable, world_size: int, payload: Any, log_metric: Callable | N
     store = dist.TCPStore("127.0.0.1", port, world_size, is_master=True, wait_for_workers=False,
                           timeout=datetime.timedelta(seconds=timeout_s))
     ctx = spawn_context()
-    errors = ctx.SimpleQueue()
+    reports = ctx.SimpleQueue()
     procs = []
     for rank in range(1, world_size):
-        p = ctx.Process(target=_child, args=(rank, world_size, port, timeout_s, fn, payload, errors), daemon=True)
+        p = ctx.Process(target=_child, args=(rank, world_size, port, timeout_s, fn, payload, reports), daemon=True)
         p.start()
         procs.append(p)
+    workers = _Workers(procs, reports)
     try:
         # wait for every worker to reach the store, failing fast if one dies on the way
         deadline = time.time() + timeout_s
         while store.add(READY_KEY, 0) < world_size - 1:
-            failure = _child_failure(procs, errors)
+            failure = workers.failure()
             if failure:
                 raise RuntimeError(failure)
             if time.time() > deadline:
@@ -194,7 +223,7 @@ def launch(fn: Callable, world_size: int, payload: Any, log_metric: Callable | N
                 p.terminate()
         for p in procs:
             p.join(timeout=10)
-        failure = _child_failure(procs, errors)
+        failure = workers.failure()
         if failure:
             raise RuntimeError(failure)
         raise
@@ -203,7 +232,7 @@ def launch(fn: Callable, world_size: int, payload: Any, log_metric: Callable | N
         if p.is_alive():
             p.terminate()
             raise RuntimeError(f"DD-PPO worker process {p.pid} did not finish within {timeout_s} s")
-    failure = _child_failure(procs, errors)
+    failure = workers.failure()
     if failure:
         raise RuntimeError(failure)
     return result
