@@ -281,8 +281,9 @@ def test_pruner_prunes_across_processes(work, mlflow_template):
 
 
 def _running_trials(db: Path) -> list[int]:
-    """Numbers of the RUNNING trials, read with one short sqlite query (no Optuna storage
-    left open beside the sweeper's)."""
+    """Numbers of the RUNNING trials whose point is drawn (Optuna creates a trial RUNNING and
+    writes its parameters a moment later, as the objective suggests them), read with one short
+    sqlite query (no Optuna storage left open beside the sweeper's)."""
     import sqlite3
 
     if not db.exists():
@@ -290,7 +291,9 @@ def _running_trials(db: Path) -> list[int]:
     conn = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=5)
     try:
         return [n for (n,) in conn.execute(
-            "SELECT number FROM trials WHERE state = 'RUNNING' ORDER BY number")]
+            "SELECT number FROM trials WHERE state = 'RUNNING' AND EXISTS "
+            "(SELECT 1 FROM trial_params WHERE trial_params.trial_id = trials.trial_id) "
+            "ORDER BY number")]
     except sqlite3.OperationalError:  # schema not created yet
         return []
     finally:
