@@ -4,6 +4,11 @@ profile:
   name: tiny
 sim:
   image_size: [32, 32]
+  # Episodes end at 300 steps, not Habitat's 500 (small and paper keep 500): tiny homes are 2-3
+  # rooms of at most 3.5 m, start-to-goal geodesics <= 7 m. In the tiny ablation at 4886ac3 the
+  # longest demonstration took 245 steps and no evaluated episode succeeded after step 224, while
+  # every NavLLM variant never stopped and played all 500 steps: most of that ablation's time.
+  max_steps: 300
   home:
     rooms: [2, 3]
     room_size: [3.0, 3.5]
