@@ -190,6 +190,9 @@ def test_selection_by_identity(store):
     for missing in ("semexp", "rl_ft", "no_ft", "consecutive_obs"):
         assert rows[missing] == []
     sel = store["report"].selection
+    # the header's count: every eval run of the profile (rows, debug, legacy, sweep trials)
+    assert sel.all_eval_runs == len(store["real"]) + len(store["written"])
+    assert f"({sel.all_eval_runs} eval runs; " in store["report"].markdown.read_text()
     assert sel.world_key == store["test_world"]
     assert [p.weight for p in sel.sweep_points] == [0.0, 0.2, DEFAULT_WEIGHT, 0.8, 1.0]  # not 0.3
     assert sel.chosen_weight == DEFAULT_WEIGHT and sel.chosen_test == rows["full"]

@@ -415,7 +415,7 @@ def select_runs(
     if points:
         top = max(p.mean_success for p in points)
         tied = [p.weight for p in points if p.mean_success >= top - 1e-12]
-        tested = [(w, runs) for w in tied if (runs := test_runs_at(w))]
+        tested = [(w, at_w) for w in tied if (at_w := test_runs_at(w))]  # a walrus binds in this scope
         chosen_weight, chosen_test = tested[0] if tested else (tied[0], [])
     return Selection(experiment, tracking_uri, chosen_rows, world_key, expected, points,
                      chosen_weight, chosen_test, default_mix_weight, notes, len(runs))
