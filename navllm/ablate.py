@@ -33,6 +33,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import logging
+import math
 import shlex
 import subprocess
 import sys
@@ -42,7 +43,7 @@ from pathlib import Path
 from typing import Callable
 
 from hydra.errors import HydraException
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 from tqdm import tqdm
 
@@ -108,19 +109,39 @@ def sweep_variant(sweep: str, overrides: list[str]) -> str:
 
 
 def best_point(sweep: str, overrides: list[str], launch_dir: Path) -> list[str]:
-    """The best COMPLETE trial's parameters of a sweep's study, as overrides (`model.mix_weight=0.8`)."""
+    """The best COMPLETE trial's parameters of a sweep's study, as overrides (`model.mix_weight=0.8`).
+
+    Ties (the same objective value) go to the trial at the variant's own values (the composed
+    config's, e.g. full's mix_weight 0.8, which its own job evaluates on test), else to the lowest
+    point: the report's rule for the chosen weight, so the two agree. Optuna's best_trial would
+    take the first tied trial, and a grid's order is random."""
     import optuna
 
     from navllm.sweep.study import resolve_storage
 
-    sweeper = sweep_config(sweep, overrides).hydra.sweeper
+    cfg = sweep_config(sweep, overrides)
+    sweeper = cfg.hydra.sweeper
     storage = resolve_storage(sweeper.storage, str(sweeper.study_name), launch_dir)
     study = optuna.load_study(study_name=str(sweeper.study_name), storage=storage)
     done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
     if not done:
         raise RuntimeError(f"sweep {sweep}: no COMPLETE trial in study {sweeper.study_name}; run the sweep first")
-    best = study.best_trial
+    sign = 1.0 if study.direction == optuna.study.StudyDirection.MAXIMIZE else -1.0
+    top = max(sign * t.value for t in done)
+    tied = [t for t in done if sign * t.value >= top - 1e-12]
+
+    def at_own_values(trial) -> bool:
+        return all(_same_value(value, OmegaConf.select(cfg, name)) for name, value in trial.params.items())
+
+    own = [t for t in tied if at_own_values(t)]
+    best = own[0] if own else min(tied, key=lambda t: [value for _, value in sorted(t.params.items())])
     return [f"{name}={value}" for name, value in sorted(best.params.items())]
+
+
+def _same_value(trial_value, config_value) -> bool:
+    if isinstance(trial_value, float) and isinstance(config_value, (int, float)):
+        return math.isclose(trial_value, float(config_value), rel_tol=1e-9, abs_tol=1e-12)
+    return trial_value == config_value
 
 
 def sweep_is_complete(sweep: str, overrides: list[str], launch_dir: Path, n_trials: int) -> bool:
@@ -208,7 +229,6 @@ def submitit_parameters(cluster: str, launcher: DictConfig) -> tuple[dict, dict]
     gpus_per_node, mem_gb, ...) as they are, the others with the executor's prefix
     (partition -> slurm_partition)."""
     from hydra_plugins.hydra_submitit_launcher.config import BaseQueueConf
-    from omegaconf import OmegaConf
 
     params = OmegaConf.to_container(launcher, resolve=False)  # hydra.* interpolations resolve only in a job
     init = {f"{cluster}_max_num_timeout": params.pop("max_num_timeout")} if "max_num_timeout" in params else {}

@@ -90,6 +90,15 @@ def test_best_point_reads_the_sweeps_study(tmp_path):
             params={"model.mix_weight": weight}, value=success,
             distributions={"model.mix_weight": optuna.distributions.FloatDistribution(0.0, 1.0)}))
     assert ablate.best_point("mixing_weight", ["profile=tiny"], tmp_path) == ["model.mix_weight=0.6"]
+    # ties go to the variant's own weight (full: 0.8, which its own job evaluates on test), else
+    # to the lowest: the report's rule for the chosen weight, whatever order the trials ran in
+    for weight in (1.0, 0.8, 0.2):
+        study.add_trial(optuna.trial.create_trial(
+            params={"model.mix_weight": weight}, value=0.75,
+            distributions={"model.mix_weight": optuna.distributions.FloatDistribution(0.0, 1.0)}))
+    assert ablate.best_point("mixing_weight", ["profile=tiny"], tmp_path) == ["model.mix_weight=0.8"]
+    assert ablate.best_point("mixing_weight", ["profile=tiny", "model.mix_weight=0.5"], tmp_path) == \
+        ["model.mix_weight=0.2"]
     with pytest.raises(RuntimeError, match="no COMPLETE trial"):
         optuna.create_study(study_name="mixing_weight-small", storage=f"sqlite:///{tmp_path}/mixing_weight-small.optuna.db")
         ablate.best_point("mixing_weight", ["profile=small"], tmp_path)
