@@ -33,7 +33,6 @@ from __future__ import annotations
 import contextlib
 import functools
 import logging
-import math
 import shlex
 import subprocess
 import sys
@@ -139,8 +138,9 @@ def best_point(sweep: str, overrides: list[str], launch_dir: Path) -> list[str]:
 
 
 def _same_value(trial_value, config_value) -> bool:
+    """A trial's parameter equals the config's value (floats within the report's same_weight 1e-9)."""
     if isinstance(trial_value, float) and isinstance(config_value, (int, float)):
-        return math.isclose(trial_value, float(config_value), rel_tol=1e-9, abs_tol=1e-12)
+        return abs(trial_value - float(config_value)) <= 1e-9
     return trial_value == config_value
 
 
