@@ -225,3 +225,40 @@ def test_episode_seed_is_stable_and_separates_episodes():
     first = [int(agent.act({}, np.array([1]))[0]) for _ in range(20)]
     agent.start_episode(0, ep)  # the same episode in another slot draws the same actions
     assert [int(agent.act({}, np.array([0]))[0]) for _ in range(20)] == first
+
+
+def test_navllm_first_guess_is_episode_state_and_leaves_the_answers_alone(cfg, policy, tmp_path_factory,
+                                                                          monkeypatch):
+    """Decoding guesses each env's previous answer of its episode, or the suggestion (at the
+    episode's first step and after an answer that was the suggestion): the answers are those of
+    guessing the suggestion every step, and a new episode forgets the last one's answers."""
+    from navllm.models.navllm_agent import NavLLMAgent
+
+    model = make_navllm(cfg, policy, tmp_path_factory).model
+    g = np.random.default_rng(2)
+    obs = {"rgb": g.integers(0, 256, (4, 32, 32, 3), dtype=np.uint8),
+           "gps": g.standard_normal((4, 2)).astype(np.float32),
+           "compass": g.standard_normal((4, 1)).astype(np.float32), "objectgoal": g.integers(0, 6, (4, 1)),
+           "semantic": g.integers(-1, 7, (4, 32, 32, 1)).astype(np.int8),
+           "depth": g.random((4, 32, 32, 1)).astype(np.float32)}
+    envs = np.arange(4)
+
+    def play(agent):
+        agent.reset(4)
+        for env in envs:
+            agent.start_episode(env, Episode(f"e{env}", "val", 0, (0.0, 0.0), 0.0, 0, 1.0))
+        return [(agent.act(obs, envs).tolist(), agent.last_action_probs.tolist()) for _ in range(3)]
+
+    agent = NavLLMAgent(model, policy)
+    got = play(agent)
+    suggestion_only = NavLLMAgent(model, policy)
+    monkeypatch.setattr(suggestion_only, "_first_guess", lambda envs, suggested: suggested)
+    assert got == play(suggestion_only)
+
+    suggested = np.array([[10, 20, 30, 40, 0, 0]] * 4)
+    agent.last_cents[:] = [[0, 0, 0, 0, 1, 1]] * 4
+    agent.last_suggested[:] = suggested
+    agent.last_suggested[1] = agent.last_cents[1]           # env 1's last answer was its suggestion
+    agent.start_episode(2, Episode("e9", "val", 0, (0.0, 0.0), 0.0, 0, 1.0))  # env 2 starts afresh
+    guess = agent._first_guess(envs, suggested)
+    assert guess.tolist() == [[0, 0, 0, 0, 1, 1], suggested[1].tolist(), suggested[2].tolist(), [0, 0, 0, 0, 1, 1]]

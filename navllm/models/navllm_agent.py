@@ -19,14 +19,22 @@ with fixed_shape=True). The collector is an ILAgent, exact per env by its fixed 
 here FORWARD_BATCH rows too (ILAgent's own 8 would pad every 4-env call with 4 zero rows,
 segmenter and ResNet included: ~15% of a step).
 tests/test_eval.py checks that records do not change with num_envs or the other episodes.
+
+Guess-and-verify decoding (navllm.models.decoding) is exact whatever it guesses first; a good
+first guess saves forwards (one when it is right, ~3 when wrong). Each env's first guess comes
+from its own episode: the collector's suggestion at the episode's first step and after a step
+whose answer was the suggestion, else the env's previous answer (a model that does not copy
+the suggestion tends to repeat itself). It is episode state, like the GRU's.
 """
 from __future__ import annotations
 
 import numpy as np
 import torch
 
+from navllm.models.answers import round_hundredths
 from navllm.models.il_policy import ILAgent, ILPolicy
 from navllm.models.navllm_model import NavLLM, ObsWindow
+from navllm.sim.actions import NUM_ACTIONS
 from navllm.sim.episodes import episode_seed
 
 
@@ -62,6 +70,9 @@ class NavLLMAgent:
             self.collector.reset(num_envs)
         self.window = ObsWindow(num_envs, self.model.window) if self.model.history == "consecutive_obs" else None
         self.generators: list[torch.Generator | None] = [None] * num_envs
+        # per env, this episode's last decoded answer and the suggestion beside it (hundredths; -1: none yet)
+        self.last_cents = np.full((num_envs, NUM_ACTIONS), -1, np.int64)
+        self.last_suggested = np.full((num_envs, NUM_ACTIONS), -1, np.int64)
 
     def start_episode(self, env: int, episode) -> None:
         if self.collector is not None:
@@ -69,6 +80,7 @@ class NavLLMAgent:
         if self.window is not None:
             self.window.start(env)
         self.generators[env] = torch.Generator(device="cpu").manual_seed(episode_seed(self.seed, episode.episode_id))
+        self.last_cents[env] = self.last_suggested[env] = -1
         # the model's PrefixCache is no episode state: it holds keys/values of fixed prompt text
 
     @torch.no_grad()
@@ -89,7 +101,14 @@ class NavLLMAgent:
             if self.window is not None:
                 window = self.window.push(chunk, features[:n], obs["gps"][part], obs["compass"][part])
                 batch.update({k: _pad_rows(v, B) for k, v in window.items()})
-            out = self.model.act(batch, rows=B)
+            suggested = None if self.collector is None else \
+                np.stack([round_hundredths(p) for p in self.collector.last_action_probs[part]])
+            proposal = self._first_guess(chunk, suggested)
+            out = self.model.act(batch, rows=B, proposal=_pad_rows(proposal, B))
+            if out.cents is not None:
+                self.last_cents[chunk] = out.cents[:n]
+                if suggested is not None:
+                    self.last_suggested[chunk] = suggested
             actions.append(self._choose(out.actions[:n], out.probs[:n], chunk))
             probs.append(out.probs[:n])
             failed.append(out.failed[:n])
@@ -104,6 +123,14 @@ class NavLLMAgent:
         self.last_followed_suggestion = None if self.collector is None else \
             actions == np.asarray(self.collector.last_action_probs).argmax(axis=1)
         return actions
+
+    def _first_guess(self, envs: np.ndarray, suggested: np.ndarray | None) -> np.ndarray:
+        """(n, 6) hundredths for decoding to guess first (see the module docstring)."""
+        last = self.last_cents[envs]
+        if suggested is None:
+            return np.where(last >= 0, last, 0)
+        follow = (last < 0).any(1) | (last == self.last_suggested[envs]).all(1)
+        return np.where(follow[:, None], suggested, last)
 
     def _choose(self, most_likely: np.ndarray, probs: np.ndarray, envs: np.ndarray) -> np.ndarray:
         """The most likely actions, or (sample=True) draws from `probs`, each env's from its own

@@ -108,6 +108,7 @@ class NavLLMOutput:
     failed: np.ndarray       # (B,) bool: malformed answer, fallback used
     texts: list              # the answers as text
     parse_failures: int = 0
+    cents: np.ndarray | None = None  # (B, 6) the decoded hundredths (constrained distribution decoding only)
 
 
 def _llm_autocast(method):
@@ -259,10 +260,13 @@ class NavLLM(nn.Module):
 
     @torch.no_grad()
     @_llm_autocast
-    def act(self, batch, decode: str | None = None, rows: int | None = None) -> NavLLMOutput:
+    def act(self, batch, decode: str | None = None, rows: int | None = None,
+            proposal: np.ndarray | None = None) -> NavLLMOutput:
         """rows (constrained decoding): the LLM runs on fixed_batches of `rows` rows, so that a
         row's answer does not depend on the other rows (the evaluation agent's setting; the
-        caller pads the batch itself for the encoders' sake, see NavLLMAgent)."""
+        caller pads the batch itself for the encoders' sake, see NavLLMAgent).
+        proposal: (B, 6) hundredths that constrained decoding guesses first (it changes how many
+        forwards the exact digits take, not the digits); default the suggestion, else zeros."""
         decode = decode or self.decode
         if decode not in DECODES:
             raise ValueError(f"model.decode={decode!r}; expected one of {DECODES}")
@@ -282,8 +286,9 @@ class NavLLM(nn.Module):
         else:
             parts = fixed_batches(sp.inputs_embeds, sp.attention_mask, sp.text_prefixes, rows)
         if self.output == "distribution":
-            proposal = None if fallback is None else np.stack([round_hundredths(p) for p in fallback])
-            texts = [""] * B
+            if proposal is None and fallback is not None:
+                proposal = np.stack([round_hundredths(p) for p in fallback])
+            texts, cents = [""] * B, np.zeros((B, NUM_ACTIONS), np.int64)
             for part in parts:
                 pad = part.inputs_embeds.shape[0] - len(part.index)
                 rows_of = np.concatenate([part.index, np.repeat(part.index[:1], pad)])  # as FixedBatch pads
@@ -292,8 +297,9 @@ class NavLLM(nn.Module):
                                           part.text_prefixes, part.prefix_end, fixed_shape=rows is not None)
                 for j, b in enumerate(part.index):
                     texts[b] = tok.decode(res["ids"][j], skip_special_tokens=True)
+                cents[part.index] = res["cents"][:len(part.index)].cpu().numpy()
             parsed = parse_answers(texts, "distribution", fallback)  # same numbers, same fallback rule
-            return NavLLMOutput(parsed.actions, parsed.probs, parsed.failed, texts, parsed.failures)
+            return NavLLMOutput(parsed.actions, parsed.probs, parsed.failed, texts, parsed.failures, cents)
         scores = torch.zeros(B, NUM_ACTIONS)
         for part in parts:
             scores[torch.as_tensor(part.index)] = score_actions(
