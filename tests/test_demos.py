@@ -263,7 +263,7 @@ def test_worker_processes_give_the_same_results(sim_cfg, train_demos):
     for a, b in zip(parallel, train_demos[:2]):
         np.testing.assert_array_equal(a.actions, b.actions)
     serial = replay(train_demos[:2], sim_cfg, num_workers=1, progress=False)
-    spawned = replay(train_demos[:2], sim_cfg, num_workers=2, progress=False)
+    spawned = replay(train_demos[:2], sim_cfg, num_workers=2, progress=False, pool_min_demos=1)
     for a, b in zip(serial, spawned):
         assert a["episode_id"] == b["episode_id"]
         np.testing.assert_array_equal(a["rgb"], b["rgb"])

@@ -98,6 +98,11 @@ def replay_demo(env, demo: Demo) -> dict[str, np.ndarray]:
 
 
 _WORKER_ENV = None
+# Fewer demos than this replay in the calling process: starting the pool (two spawned
+# interpreters importing the simulator, ~1 s) costs more than the rendering it would split
+# (tiny: 8 demos 0.35-0.47 s in process, 1.05 s on 2 workers; 16: 0.64-0.78 against 1.24; 128:
+# 5.1-6.1 against 3.9). Rendering is the same either way (tests/test_demos.py).
+POOL_MIN_DEMOS = 32
 
 
 def _replay_chunk(args) -> list[dict]:
@@ -112,8 +117,9 @@ def _replay_chunk(args) -> list[dict]:
 
 
 def iter_replay(demos: list[Demo], sim_cfg, num_workers: int = 1, progress: bool = True,
-                chunk_size: int = 8) -> Iterator[dict]:
-    """Yield `replay_demo` dicts in the order of ``demos`` (streaming, so memory stays bounded)."""
+                chunk_size: int = 8, pool_min_demos: int = POOL_MIN_DEMOS) -> Iterator[dict]:
+    """Yield `replay_demo` dicts in the order of ``demos`` (streaming, so memory stays bounded);
+    `num_workers` processes replay them when there are at least `pool_min_demos`."""
     if num_workers < 1:
         raise ValueError(f"num_workers={num_workers}: need at least 1")
     if not demos:
@@ -123,7 +129,7 @@ def iter_replay(demos: list[Demo], sim_cfg, num_workers: int = 1, progress: bool
 
     bar = tqdm(total=len(demos), desc="replay demos", disable=not progress, unit="ep")
     try:
-        if num_workers == 1:
+        if num_workers == 1 or len(demos) < pool_min_demos:
             from navllm.sim.env import ObjectNavEnv
 
             env = ObjectNavEnv(sim_cfg=scfg, episodes=[demos[0].episode])
@@ -144,7 +150,8 @@ def iter_replay(demos: list[Demo], sim_cfg, num_workers: int = 1, progress: bool
         bar.close()
 
 
-def replay(demos: list[Demo], sim_cfg, num_workers: int = 1, progress: bool = True) -> list[dict]:
+def replay(demos: list[Demo], sim_cfg, num_workers: int = 1, progress: bool = True,
+           pool_min_demos: int = POOL_MIN_DEMOS) -> list[dict]:
     """Re-render every demo's observations (teacher forcing) with the real env.
 
     Returns one dict per demo, in order: ``rgb`` (T, H, W, 3) uint8, ``depth`` (T, H, W, 1),
@@ -155,4 +162,5 @@ def replay(demos: list[Demo], sim_cfg, num_workers: int = 1, progress: bool = Tr
     Observation t is what the agent saw before taking ``actions[t]``. Raises
     `ReplayMismatch` if the env does not reproduce the recorded poses.
     """
-    return list(iter_replay(demos, sim_cfg, num_workers=num_workers, progress=progress))
+    return list(iter_replay(demos, sim_cfg, num_workers=num_workers, progress=progress,
+                            pool_min_demos=pool_min_demos))
