@@ -377,3 +377,50 @@ def test_bench_sim_prints_the_three_rates(capsys):
     for key in ("env_steps_per_s", "raw_render_per_s", "vector_steps_per_s"):
         assert out[key] > 0, out
     assert out["same_walk"] is True and out["num_envs"] == 2 and out["steps"] == 40
+
+
+WORKER_SCRIPT = '''
+import os
+import sys
+
+if __name__ == "__mp_main__":  # a spawned child imported this script
+    with open(os.environ["NAVLLM_MAIN_IMPORTS"], "a") as f:
+        f.write("imported\\n")
+
+
+def factory(**kwargs):
+    from navllm.sim.env import ObjectNavEnv
+    return ObjectNavEnv(**kwargs)
+
+
+if __name__ == "__main__":
+    import numpy as np
+    from navllm.sim.config import load_sim_config
+    from navllm.sim.vector import make_vector_env
+
+    venv = make_vector_env(2, num_processes=2, sim_cfg=load_sim_config("tiny"),
+                           env_factory=factory if sys.argv[1] == "main_factory" else None)
+    try:
+        venv.reset(seed=0)
+        _, _, _, _, infos = venv.step(np.array([2, 2]))
+        print("steps", [int(n) for n in infos["steps"]])
+    finally:
+        venv.close()
+'''
+
+
+@pytest.mark.parametrize("factory,imports", [("default", 0), ("main_factory", 1)])
+def test_env_workers_import_the_main_script_only_for_a_factory_defined_there(tmp_path, factory, imports):
+    """A spawned worker re-imports the parent's __main__ (~2.5 s under `python -m navllm.run`)
+    only when it needs something defined there: a user's env factory (navllm.processes)."""
+    import os
+    import subprocess
+    import sys
+
+    script, marker = tmp_path / "script.py", tmp_path / "imports.txt"
+    script.write_text(WORKER_SCRIPT)
+    out = subprocess.run([sys.executable, str(script), factory], capture_output=True, text=True, timeout=120,
+                         env={**os.environ, "NAVLLM_MAIN_IMPORTS": str(marker)})
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "steps [1, 1]" in out.stdout
+    assert (marker.read_text().count("imported") if marker.exists() else 0) == imports

@@ -14,7 +14,7 @@ from navllm.demos.demonstrators import SOURCES, ExplorerParams, Imperfection, Pe
 from navllm.demos.mapping import visible_cells
 from navllm.demos.storage import Demo
 from navllm.demos.world import SimDemoWorld
-from navllm.processes import spawn_context
+from navllm.processes import main_not_reimported, spawn_context
 from navllm.sim import measures
 from navllm.sim.actions import STOP
 from navllm.sim.episodes import Episode
@@ -171,7 +171,8 @@ def generate_demos(episodes: list[Episode], sim_cfg, demos_cfg, num_workers: int
         pool = None
     else:
         pool = ProcessPoolExecutor(max_workers=workers, mp_context=spawn_context())
-        outputs = pool.map(_demonstrate_scene, args)
+        with main_not_reimported():  # map submits every job, so every worker starts here
+            outputs = pool.map(_demonstrate_scene, args)
     try:
         for job, demos in zip(jobs, outputs):
             for i, demo in zip(job, demos):

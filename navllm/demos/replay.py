@@ -15,7 +15,7 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from navllm.demos.storage import Demo
-from navllm.processes import spawn_context
+from navllm.processes import main_not_reimported, spawn_context
 from navllm.sim.actions import STOP
 from navllm.sim.grid import wrap_angle
 
@@ -142,7 +142,9 @@ def iter_replay(demos: list[Demo], sim_cfg, num_workers: int = 1, progress: bool
             return
         chunks = [demos[i:i + chunk_size] for i in range(0, len(demos), chunk_size)]
         with ProcessPoolExecutor(max_workers=num_workers, mp_context=spawn_context()) as pool:
-            for out in pool.map(_replay_chunk, [(c, scfg) for c in chunks]):
+            with main_not_reimported():  # map submits every chunk, so every worker starts here
+                outputs = pool.map(_replay_chunk, [(c, scfg) for c in chunks])
+            for out in outputs:
                 for item in out:
                     yield item
                 bar.update(len(out))

@@ -56,7 +56,7 @@ import numpy as np
 from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
-from navllm.processes import spawn_context
+from navllm.processes import main_not_reimported, spawn_context
 from navllm.sim.episodes import Episode
 
 AUTORESET_MODES = {"same_step": AutoresetMode.SAME_STEP, "next_step": AutoresetMode.NEXT_STEP,
@@ -247,7 +247,8 @@ class ObjectNavVectorEnv(gym.vector.VectorEnv):
             proc = ctx.Process(target=_worker, daemon=True, name=f"navllm-env-{part.start}-{part.stop - 1}",
                                args=(child, env_kwargs[part], part.start, self._buffers, self.num_envs,
                                      autoreset_mode, self.spin_s, env_factory))
-            proc.start()
+            with main_not_reimported(env_factory):
+                proc.start()
             child.close()
             self._conns.append(parent)
             self._procs.append(proc)
