@@ -37,7 +37,7 @@ import torch.distributed as dist
 import torch.nn as nn
 
 from navllm.config_values import to_dataclass
-from navllm.processes import spawn_context
+from navllm.processes import main_not_reimported, spawn_context
 from navllm.devices import resolve_device
 from navllm.training.ppo import EpisodeSampler, PPOConfig, PPOTrainer, RolloutCollector, linear_decay_lr
 
@@ -203,7 +203,8 @@ def launch(fn: Callable, world_size: int, payload: Any, log_metric: Callable | N
     procs = []
     for rank in range(1, world_size):
         p = ctx.Process(target=_child, args=(rank, world_size, port, timeout_s, fn, payload, reports), daemon=True)
-        p.start()
+        with main_not_reimported(fn):
+            p.start()
         procs.append(p)
     workers = _Workers(procs, reports)
     try:
