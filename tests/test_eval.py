@@ -180,6 +180,15 @@ def test_fixed_forward_batch_makes_a_row_independent_of_its_company(policy):
     assert np.array_equal(features[tuple(range(10))][2], features[(9, 7, 2)][2])
 
 
+def random_obs(g: np.random.Generator, n: int) -> dict:
+    """A batch of `n` random 32x32 observations, every sensor."""
+    return {"rgb": g.integers(0, 256, (n, 32, 32, 3), dtype=np.uint8),
+            "gps": g.standard_normal((n, 2)).astype(np.float32),
+            "compass": g.standard_normal((n, 1)).astype(np.float32), "objectgoal": g.integers(0, 6, (n, 1)),
+            "semantic": g.integers(-1, 7, (n, 32, 32, 1)).astype(np.int8),
+            "depth": g.random((n, 32, 32, 1)).astype(np.float32)}
+
+
 def test_navllm_batched_and_sampled_actions_do_not_depend_on_the_company(cfg, policy, tmp_path_factory):
     """NavLLMAgent batches envs (fixed shapes): an env's probabilities and, with sample=True, its
     draws (from its episode's generator) are the same alone, among 3, or among 10 (three chunks);
@@ -187,12 +196,7 @@ def test_navllm_batched_and_sampled_actions_do_not_depend_on_the_company(cfg, po
     from navllm.models.navllm_agent import NavLLMAgent
 
     model = make_navllm(cfg, policy, tmp_path_factory).model
-    g = np.random.default_rng(1)
-    obs = {"rgb": g.integers(0, 256, (10, 32, 32, 3), dtype=np.uint8),
-           "gps": g.standard_normal((10, 2)).astype(np.float32),
-           "compass": g.standard_normal((10, 1)).astype(np.float32), "objectgoal": g.integers(0, 6, (10, 1)),
-           "semantic": g.integers(-1, 7, (10, 32, 32, 1)).astype(np.int8),
-           "depth": g.random((10, 32, 32, 1)).astype(np.float32)}
+    obs = random_obs(np.random.default_rng(1), 10)
     runs = {}
     for seed, envs in ((5, np.arange(10)), (5, np.array([7])), (5, np.array([9, 7, 2])), (6, np.arange(10))):
         agent = NavLLMAgent(model, policy, sample=True, seed=seed)
@@ -235,12 +239,7 @@ def test_navllm_first_guess_is_episode_state_and_leaves_the_answers_alone(cfg, p
     from navllm.models.navllm_agent import NavLLMAgent
 
     model = make_navllm(cfg, policy, tmp_path_factory).model
-    g = np.random.default_rng(2)
-    obs = {"rgb": g.integers(0, 256, (4, 32, 32, 3), dtype=np.uint8),
-           "gps": g.standard_normal((4, 2)).astype(np.float32),
-           "compass": g.standard_normal((4, 1)).astype(np.float32), "objectgoal": g.integers(0, 6, (4, 1)),
-           "semantic": g.integers(-1, 7, (4, 32, 32, 1)).astype(np.int8),
-           "depth": g.random((4, 32, 32, 1)).astype(np.float32)}
+    obs = random_obs(np.random.default_rng(2), 4)
     envs = np.arange(4)
 
     def play(agent):
