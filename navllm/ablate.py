@@ -10,8 +10,8 @@ demonstrations, the IL collector, the LLM, the observation encoder) through the 
 whose per-stage lock makes a job that needs a stage another job is computing wait for it and
 reuse it: nothing is computed twice. Every stage is cached, so re-running after it finished
 recomputes nothing, and a job whose stages are all cached is not even launched: before the
-first job starts, each job's pipeline runs here under `stage_cache.reuse_only()` (~1 s; a
-process costs ~10 s of imports), and a sweep whose study already holds its trials is not
+first job starts, each job's pipeline runs here under `stage_cache.reuse_only()` (~0.1 s a
+job), and a sweep whose study already holds its trials is not
 relaunched (`ablate.reuse_check: false` launches every job). A job that fails is reported with
 the tail of its log and the rest go on (its report cell says "not run" with the command that
 fills it).
@@ -20,7 +20,9 @@ Each job's output goes to `<ablate.log_dir>/<job>.log`; the console shows one li
 With `jobs` > 1 each job gets `threads // jobs` torch threads (at least 1; the default `threads`
 is 1 already), so the jobs share the cores instead of fighting over them.
 
-Where the jobs run: by default each is a local subprocess. `hydra/launcher=slurm` (conf/hydra/
+Where the jobs run: by default each is a local process, forked from a job server that imported
+torch, transformers, MLflow, Hydra and the pipeline once (navllm.processes.run_module_as_job: it
+runs `navllm.run` as `python -m` would, without ~4 s of imports per job). `hydra/launcher=slurm` (conf/hydra/
 launcher/slurm.yaml, as for sweeps) or `hydra/launcher=submitit_local` submits each job through
 submitit instead: the submitted function is `run_job` itself, so a SLURM job (or a submitit
 local job) runs the very same `navllm.run` command and writes the same log. `ablate.jobs` still
@@ -34,7 +36,6 @@ import contextlib
 import functools
 import logging
 import shlex
-import subprocess
 import sys
 import time
 from concurrent.futures import Future, ThreadPoolExecutor, as_completed
@@ -47,6 +48,7 @@ from omegaconf.errors import OmegaConfBaseException
 from tqdm import tqdm
 
 from navllm.config import load_config, load_hydra_config
+from navllm.processes import run_module_as_job, start_job_server
 from navllm.validate import ConfigError, bad_value, check_config, exit_on_config_error
 
 log = logging.getLogger("navllm.ablate")
@@ -201,12 +203,12 @@ def cached_metrics(command: list[str], log_path: Path) -> dict | None:
 
 def run_job(command: list[str], log_path: Path, cwd: Path | None = None) -> tuple[int, float]:
     """Run one job with its output in `log_path`; returns (exit code, minutes). Called here by
-    the local runner, or inside a submitit job (then `cwd` is the launch directory)."""
+    the local runner, or inside a submitit job (then `cwd` is the launch directory). The job's
+    process is forked from a server that imported its heavy dependencies once
+    (navllm.processes.run_module_as_job): ~0.1 s to start instead of ~4 s of imports."""
     started = time.time()
-    with open(log_path, "w") as out:
-        out.write("$ " + " ".join(command[1:]) + "\n")
-        out.flush()
-        code = subprocess.run(command, stdout=out, stderr=subprocess.STDOUT, cwd=cwd).returncode
+    log_path.write_text("$ " + " ".join(command[1:]) + "\n")
+    code = run_module_as_job(command, log_path, cwd)
     return code, (time.time() - started) / 60
 
 
@@ -341,7 +343,9 @@ def main(overrides: list[str]) -> int:
              f" ({threads} torch thread(s) each)" if threads else "",
              f", each a submitit {cluster} job" if cluster else "", log_dir)
     runner = run_job
-    if cluster is not None:
+    if cluster is None:
+        start_job_server()  # it imports the jobs' dependencies on another core while the checks below run
+    else:
         exit_on_config_error(lambda: submitit_executor(cluster, launcher, log_dir / ".submitit", "check"))
         runner = submitit_runner(cluster, launcher, log_dir / ".submitit", tqdm.write)
 
