@@ -17,6 +17,8 @@ the tail of its log and the rest go on (its report cell says "not run" with the 
 fills it).
 
 Each job's output goes to `<ablate.log_dir>/<job>.log`; the console shows one line per job.
+Ctrl-C stops the ablation (exit 130): no job starts after it, the running ones stop on the same
+signal (they share its process group), and the same command resumes, every finished stage reused.
 With `jobs` > 1 each job gets `threads // jobs` torch threads (at least 1; the default `threads`
 is 1 already), so the jobs share the cores instead of fighting over them.
 
@@ -37,6 +39,7 @@ import functools
 import logging
 import shlex
 import sys
+import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor, as_completed
 from pathlib import Path
@@ -381,12 +384,16 @@ def main(overrides: list[str]) -> int:
             if metrics is not None:
                 cached[job] = f"every stage cached (success {metrics['success']:.3f})"
 
+    interrupted = threading.Event()  # set on Ctrl-C: a best: job waiting for its sweep then starts nothing
+
     def play(job: str, log_path: Path) -> tuple[int, float]:
         name, job_overrides = split_job(job)
         best = None
         if name.startswith(BEST_PREFIX):
             sweep = name[len(BEST_PREFIX):]
             code, _ = sweep_done[sweep].result()  # the sweep before it in jobs_order has been submitted
+            if interrupted.is_set():
+                return 130, 0.0
             try:
                 best = best_point(sweep, best_overrides(job), Path.cwd())
             except Exception as error:  # noqa: BLE001 - reported as this job's failure, the rest go on
@@ -407,16 +414,26 @@ def main(overrides: list[str]) -> int:
             futures[future] = (job, log_path)
             if job.startswith(SWEEP_PREFIX):
                 sweep_done[split_job(job)[0][len(SWEEP_PREFIX):]] = future
-        for future in as_completed(futures):
-            job, log_path = futures[future]
-            code, minutes = future.result()
-            if code == 0:
-                tqdm.write(f"{job}: done in {minutes:.1f} min ({log_path})")
-            else:
-                failed.append(job)
-                tqdm.write(f"{job}: FAILED (exit {code}) after {minutes:.1f} min; the end of {log_path}:\n"
-                           f"{_tail(log_path)}")
-            bar.update(1)
+        try:
+            for future in as_completed(futures):
+                job, log_path = futures[future]
+                code, minutes = future.result()
+                if code == 0:
+                    tqdm.write(f"{job}: done in {minutes:.1f} min ({log_path})")
+                else:
+                    failed.append(job)
+                    tqdm.write(f"{job}: FAILED (exit {code}) after {minutes:.1f} min; the end of {log_path}:\n"
+                               f"{_tail(log_path)}")
+                bar.update(1)
+        except KeyboardInterrupt:  # Ctrl-C: no job starts after it; the running ones get it too (one process group)
+            interrupted.set()
+            unstarted = [job for future, (job, _) in futures.items() if future.cancel()]
+            tqdm.write(f"interrupted: {len(unstarted)} job(s) not started"
+                       f"{' (' + ', '.join(unstarted) + ')' if unstarted else ''}; waiting for the running ones to "
+                       f"stop. Run the same command again to resume: every finished stage is reused")
+    if interrupted.is_set():
+        log.info("ablation interrupted after %.1f min; no report", (time.time() - started) / 60)
+        return 130
 
     report = None
     if cfg.ablate.report:

@@ -1,7 +1,10 @@
 """The ablation runner: jobs as parallel `navllm.run` processes sharing stages through the
 cache, a failing job reported with its log and the others finished, a rerun computing nothing."""
+import os
+import signal
 import subprocess
 import sys
+import time
 
 import pytest
 from mlflow.tracking import MlflowClient
@@ -86,6 +89,27 @@ def test_a_job_forked_from_the_job_server_gives_what_python_m_gives(tmp_path, mo
         logs.append(log.read_text())
         assert logs[-1] == "$ the job's command\n" + expected.stdout + expected.stderr
     assert '{\n    "a": [' in logs[0] and "user base" in logs[1] and "missing.json" in logs[2]
+
+
+@pytest.mark.slow
+def test_ctrl_c_stops_the_ablation_and_starts_no_further_job(tmp_path):
+    """Ctrl-C (SIGINT to the process group, as a terminal sends it) while the first of three jobs
+    runs: exit 130 soon after, the two queued jobs never started, and the console says how to resume."""
+    command = [sys.executable, "-m", "navllm.ablate", *_overrides(tmp_path, ["semexp", "rl", "il"], jobs=1)]
+    ablation = subprocess.Popen(command, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                start_new_session=True)
+    first = tmp_path / "logs" / "semexp.log"  # run_job starts a job's log with "$ " and its command
+    deadline = time.time() + 180
+    while not (first.exists() and first.read_text().startswith("$ ") and "stage " in first.read_text()):
+        assert ablation.poll() is None, ablation.communicate()[0]
+        assert time.time() < deadline, "the first job did not start within 3 minutes"
+        time.sleep(0.2)
+    os.killpg(ablation.pid, signal.SIGINT)
+    out, _ = ablation.communicate(timeout=120)
+    assert ablation.returncode == 130, out
+    assert "interrupted: 2 job(s) not started (rl, il)" in out and "Run the same command again to resume" in out
+    for job in ("rl", "il"):  # their logs hold the ablation's reuse check only, not a job's run
+        assert not (tmp_path / "logs" / f"{job}.log").read_text().startswith("$ ")
 
 
 def test_jobs_repeat_per_seed_and_the_sweep_tunes_once():
