@@ -91,24 +91,31 @@ def test_a_job_forked_from_the_job_server_gives_what_python_m_gives(tmp_path, mo
     assert '{\n    "a": [' in logs[0] and "user base" in logs[1] and "missing.json" in logs[2]
 
 
+def _sigint_as_at_a_terminal() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)  # a shell's background job (CI's, nohup's) inherits it ignored
+
+
 @pytest.mark.slow
 def test_ctrl_c_stops_the_ablation_and_starts_no_further_job(tmp_path):
     """Ctrl-C (SIGINT to the process group, as a terminal sends it) while the first of three jobs
-    runs: exit 130 soon after, the two queued jobs never started, and the console says how to resume."""
-    command = [sys.executable, "-m", "navllm.ablate", *_overrides(tmp_path, ["semexp", "rl", "il"], jobs=1)]
+    trains: exit 130 soon after, the job stopped, the two queued jobs never started, and the console
+    says how to resume."""
+    command = [sys.executable, "-m", "navllm.ablate", *_overrides(tmp_path, ["il", "rl", "semexp"], jobs=1)]
     ablation = subprocess.Popen(command, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                start_new_session=True)
-    first = tmp_path / "logs" / "semexp.log"  # run_job starts a job's log with "$ " and its command
+                                start_new_session=True, preexec_fn=_sigint_as_at_a_terminal)
+    first = tmp_path / "logs" / "il.log"  # run_job starts a job's log with "$ " and its command
     deadline = time.time() + 180
-    while not (first.exists() and first.read_text().startswith("$ ") and "stage " in first.read_text()):
+    while not (first.exists() and first.read_text().startswith("$ ") and "stage train_il     computing" in
+               first.read_text()):
         assert ablation.poll() is None, ablation.communicate()[0]
-        assert time.time() < deadline, "the first job did not start within 3 minutes"
+        assert time.time() < deadline, "the first job did not reach train_il within 3 minutes"
         time.sleep(0.2)
     os.killpg(ablation.pid, signal.SIGINT)
     out, _ = ablation.communicate(timeout=120)
     assert ablation.returncode == 130, out
-    assert "interrupted: 2 job(s) not started (rl, il)" in out and "Run the same command again to resume" in out
-    for job in ("rl", "il"):  # their logs hold the ablation's reuse check only, not a job's run
+    assert "interrupted: 2 job(s) not started (rl, semexp)" in out and "Run the same command again to resume" in out
+    assert "KeyboardInterrupt" in first.read_text() and "stage train_il     done" not in first.read_text()
+    for job in ("rl", "semexp"):  # their logs hold the ablation's reuse check only, not a job's run
         assert not (tmp_path / "logs" / f"{job}.log").read_text().startswith("$ ")
 
 
