@@ -208,7 +208,7 @@ def run_job(command: list[str], log_path: Path, cwd: Path | None = None) -> tupl
     """Run one job with its output in `log_path`; returns (exit code, minutes). Called here by
     the local runner, or inside a submitit job (then `cwd` is the launch directory). The job's
     process is forked from a server that imported its heavy dependencies once
-    (navllm.processes.run_module_as_job): ~0.1 s to start instead of ~4 s of imports."""
+    (navllm.processes.run_module_as_job): a cached job's whole run ~1.1 s instead of ~4.8 s."""
     started = time.time()
     log_path.write_text("$ " + " ".join(command[1:]) + "\n")
     code = run_module_as_job(command, log_path, cwd)
