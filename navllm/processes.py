@@ -21,8 +21,9 @@ An ablation's jobs (`python -m navllm.run ...`, navllm.ablate) each spent ~4 s i
 transformers, mlflow, Hydra and the pipeline before their first stage. `run_module_as_job` forks
 them from multiprocessing's forkserver, a server process that imported JOB_PRELOAD once and
 has run nothing since (no torch op, no pybullet client, no tracking store open): a cached job's
-whole run takes ~1.1 s instead of ~4.8 s as a subprocess, with the ablation's working directory and environment as they are when it starts, and
-runs the module as `python -m` would (`runpy`, as `__main__`), its output in its log file.
+whole run takes ~1.1 s instead of ~4.8 s as a subprocess. The job gets the ablation's working
+directory and environment as they are when it starts, and runs the module as `python -m` would
+(`runpy`, as `__main__`), its output in its log file.
 """
 from __future__ import annotations
 
