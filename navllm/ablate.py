@@ -24,13 +24,13 @@ is 1 already), so the jobs share the cores instead of fighting over them.
 
 Where the jobs run: by default each is a local process, forked from a job server that imported
 torch, transformers, MLflow, Hydra and the pipeline once (navllm.processes.run_module_as_job: it
-runs `navllm.run` as `python -m` would, without ~4 s of imports per job).
-`hydra/launcher=slurm` (conf/hydra/launcher/slurm.yaml, as for sweeps) or
-`hydra/launcher=submitit_local` submits each job through submitit instead: the submitted function is `run_job` itself, so a SLURM job (or a submitit
-local job) runs the very same `navllm.run` command and writes the same log. `ablate.jobs` still
-caps how many are queued at once (on a cluster: as many as you like). The jobs then share the
-stage cache on a shared filesystem and one tracking store (tracking.uri=http://... or
-postgresql+psycopg2://...), see the README.
+runs `navllm.run` as `python -m` would, without ~4 s of imports per job). `hydra/launcher=slurm`
+(conf/hydra/launcher/slurm.yaml, as for sweeps) or `hydra/launcher=submitit_local` submits each
+job through submitit instead: the submitted function is `run_job` itself, so a SLURM job (or a
+submitit local job) runs the very same `navllm.run` command and writes the same log.
+`ablate.jobs` still caps how many are queued at once (on a cluster: as many as you like). The
+jobs then share the stage cache on a shared filesystem and one tracking store
+(tracking.uri=http://... or postgresql+psycopg2://...), see the README.
 """
 from __future__ import annotations
 
