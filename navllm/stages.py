@@ -483,18 +483,11 @@ def env_factory(cfg: DictConfig, split: str) -> Callable:
     return functools.partial(ObjectNavEnv, sim_cfg=sim_cfg, split=split, semantic_sensor=False)
 
 
-# Each method's own paper's evaluation mode (`eval.mode: default`): habitat-baselines (PIRLNav)
-# samples the IL / RL policies' actions; the NavLLM paper takes the most likely action; SemExp
-# plans deterministically.
-DEFAULT_EVAL_MODE = {"il": "sampled", "rl": "sampled", "rl_ft": "sampled", "navllm": "argmax", "semexp": "argmax"}
-EVAL_MODES = ("default", "sampled", "argmax")
-
-
 def eval_mode(cfg: DictConfig, kind: str) -> str:
-    """`sampled` or `argmax`: the mode an agent of `kind` is evaluated in (navllm/validate.py
-    refuses a mode the agent cannot play)."""
-    mode = str(cfg.eval.mode)
-    return DEFAULT_EVAL_MODE[kind] if mode == "default" else mode
+    """The resolved evaluation mode of an agent of `kind` (navllm.eval.modes)."""
+    from navllm.eval.modes import eval_mode as resolve
+
+    return resolve(cfg.eval.mode, kind)
 
 
 def eval_identity(cfg: DictConfig, world: StageOutput, mode: str) -> dict:

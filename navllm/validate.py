@@ -118,9 +118,10 @@ def check_eval(cfg: DictConfig) -> None:
                           f"must be a whole number from 1 to the {available} episodes split {split!r} holds",
                           f"set eval.episodes between 1 and {available}, or raise "
                           f"sim.splits.{split}.episodes")
-    modes = ("default", "sampled", "argmax")
-    if str(cfg.eval.mode) not in modes:
-        raise bad_value("eval.mode", cfg.eval.mode, f"not one of {', '.join(modes)}",
+    from navllm.eval.modes import EVAL_MODES
+
+    if str(cfg.eval.mode) not in EVAL_MODES:
+        raise bad_value("eval.mode", cfg.eval.mode, f"not one of {', '.join(EVAL_MODES)}",
                         "set eval.mode=default (each method's own), sampled or argmax")
     kind = cfg.variant.kind if cfg.get("variant") is not None else None
     if kind == "semexp" and str(cfg.eval.mode) == "sampled":

@@ -1,4 +1,4 @@
-"""`python -m navllm.eval.teacher_forced`: a fine-tuned NavLLM scored on its own fine-tuning
+"""`python -m navllm.teacher_forced`: a fine-tuned NavLLM scored on its own fine-tuning
 examples (the tiny store's direct_action model, built by the end-to-end tests or here)."""
 import json
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from navllm.config import load_config
-from navllm.eval.teacher_forced import entropy, main, teacher_forced
+from navllm.teacher_forced import entropy, main, teacher_forced
 from navllm.sim.actions import STOP
 from conftest import store_overrides
 

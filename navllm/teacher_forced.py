@@ -1,4 +1,4 @@
-"""`python -m navllm.eval.teacher_forced +variant=NAME [profile=...] [overrides] [--steps N] [--out FILE] [--cfg job]`
+"""`python -m navllm.teacher_forced +variant=NAME [profile=...] [overrides] [--steps N] [--out FILE] [--cfg job]`
 
 What a NavLLM variant answers on its fine-tuning examples, teacher-forced: each example's
 observation, history tokens and prompt are the demonstrator's, not the agent's own rollout, so
@@ -133,7 +133,7 @@ def main(argv=None) -> int:
     from navllm.config import load_config
     from navllm.run import check_or_exit
 
-    parser = argparse.ArgumentParser(prog="python -m navllm.eval.teacher_forced", description=__doc__.split("\n\n")[1])
+    parser = argparse.ArgumentParser(prog="python -m navllm.teacher_forced", description=__doc__.split("\n\n")[1])
     parser.add_argument("--steps", type=int, default=240, help="random pool steps to score (and at most as many stop steps)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the draw of random steps")
     parser.add_argument("--out", type=Path, default=None, help="also write the JSON here")
