@@ -26,7 +26,7 @@ from navllm.stages import (
     navllm_agent_factory, obs_encoder_stage, policy_agent, segmenter_scores_stage, segmenter_stage, semexp_agent_factory, setup_run,
     train_rl_ft_stage, train_rl_stage, train_semexp_stage, world_stage,
 )
-from navllm.tracking.stage_cache import StageOutput
+from navllm.tracking.types import StageOutput
 
 
 def run_il(cfg: DictConfig) -> dict:

@@ -34,7 +34,8 @@ from omegaconf import DictConfig, OmegaConf
 from navllm.config_values import to_plain
 from navllm.devices import resolve_device
 from navllm.tracking import mlflow_store
-from navllm.tracking.stage_cache import RunContext, StageOutput, run_stage
+from navllm.tracking.stage_cache import run_stage
+from navllm.tracking.types import RunContext, StageOutput
 
 log = logging.getLogger(__name__)
 

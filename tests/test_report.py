@@ -35,7 +35,7 @@ from navllm.report.findings import HOLDS, INCONCLUSIVE, NOT_RUN, REVERSED, verdi
 from navllm.report.stats import (Estimate, HierarchicalBootstrap, bootstrap_mean, hierarchical_mean,
                                  paired_difference)
 from navllm.report.store import Expected, expected_identity, find_mix_weight, mix_weight_of, select_runs
-from navllm.tracking.stage_cache import RunContext
+from navllm.tracking.types import RunContext
 
 EPISODES = 6
 MAX_STEPS = 40

@@ -6,7 +6,8 @@ import pytest
 from mlflow.tracking import MlflowClient
 from omegaconf import OmegaConf
 
-from navllm.tracking.stage_cache import NotCached, RunContext, reuse_only, run_stage
+from navllm.tracking.stage_cache import NotCached, reuse_only, run_stage
+from navllm.tracking.types import RunContext
 
 
 @pytest.fixture

@@ -16,7 +16,7 @@ import subprocess
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import mlflow
 from mlflow.entities import Param
@@ -24,9 +24,7 @@ from mlflow.tracking import MlflowClient
 from omegaconf import OmegaConf
 
 from navllm.sweep import TrialPruned
-
-if TYPE_CHECKING:
-    from navllm.tracking.stage_cache import RunContext, StageOutput
+from navllm.tracking.types import RunContext, StageOutput
 
 log = logging.getLogger(__name__)
 
@@ -95,7 +93,7 @@ def setup(tracking_uri: str, experiment: str) -> str:
     return experiment_id
 
 
-def stage_tags(ctx: "RunContext", name: str, key: str, upstream: dict[str, "StageOutput"]) -> dict:
+def stage_tags(ctx: RunContext, name: str, key: str, upstream: dict[str, StageOutput]) -> dict:
     cfg = ctx.cfg
     tags = {
         "navllm.stage": name,
@@ -143,7 +141,7 @@ def flush_metrics() -> None:
 
 
 @contextmanager
-def start_stage_run(ctx: "RunContext", name: str, tags: dict, previous_run_id: str | None):
+def start_stage_run(ctx: RunContext, name: str, tags: dict, previous_run_id: str | None):
     """Start (or, for an interrupted stage, resume) the stage's run."""
     flush_metrics()  # held-back metrics belong to the run that was active, not to this one
     setup(ctx.cfg.tracking.uri, ctx.cfg.tracking.experiment)
@@ -177,7 +175,7 @@ def start_stage_run(ctx: "RunContext", name: str, tags: dict, previous_run_id: s
 REUSED_TAG = "navllm.reused"  # a run that records a stage another run computed (it computed nothing)
 
 
-def log_reused_stage(ctx: "RunContext", out: "StageOutput", stage_config: Any, tags: dict,
+def log_reused_stage(ctx: RunContext, out: StageOutput, stage_config: Any, tags: dict,
                      files: tuple[str, ...], metrics: dict) -> str:
     """A run of its own for a stage this job reused from the cache: a sweep trial's eval that
     another run computed (the w = 0.8 trial after `+variant=full eval.split=val`) would otherwise
@@ -204,7 +202,7 @@ def flatten(config: Any, prefix: str = "") -> dict[str, str]:
     return out
 
 
-def log_stage_config(ctx: "RunContext", stage_config: Any) -> None:
+def log_stage_config(ctx: RunContext, stage_config: Any) -> None:
     """The full resolved config as an artifact; the stage's own config as params."""
     from navllm.config_values import to_plain
 

@@ -20,16 +20,15 @@ import json
 import logging
 import shutil
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
 import mlflow
-from omegaconf import DictConfig
 
 from navllm.config_values import to_plain
 from navllm.locks import announced_lock
 from navllm.tracking import mlflow_store
+from navllm.tracking.types import RunContext, StageOutput
 
 log = logging.getLogger(__name__)
 
@@ -57,39 +56,6 @@ def reuse_only() -> Iterator[None]:
         yield
     finally:
         _REUSE_ONLY.reset(token)
-
-
-@dataclass
-class StageOutput:
-    """A finished stage: where its files are and which MLflow run made them."""
-
-    name: str
-    key: str
-    dir: Path
-    run_id: str
-    reused: bool
-    record: dict = field(default_factory=dict)
-
-    def path(self, *parts: str) -> Path:
-        return self.dir.joinpath(*parts)
-
-
-@dataclass
-class RunContext:
-    """What every stage of one `navllm.run` invocation shares."""
-
-    cfg: DictConfig
-    cache_dir: Path
-    variant: str
-    profile: str
-
-    @classmethod
-    def from_config(cls, cfg: DictConfig) -> "RunContext":
-        variant = cfg.variant.name if cfg.get("variant") else "none"
-        cache_dir = Path(cfg.cache_dir).expanduser()
-        if not cache_dir.is_absolute():
-            cache_dir = Path.cwd() / cache_dir
-        return cls(cfg=cfg, cache_dir=cache_dir, variant=variant, profile=cfg.profile.name)
 
 
 def stage_key(name: str, version: int, config: Any, upstream: dict[str, StageOutput]) -> str:
