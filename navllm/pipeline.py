@@ -1,4 +1,5 @@
-"""One pipeline per variant kind: which stages (navllm/stages.py) it chains, in which order.
+"""One pipeline per variant kind: which stages (navllm/stages.py) it chains, in which order, and
+which agent (navllm/agents.py) its eval stage runs.
 
     il       world_train -> demos -> segmenter -> train_il -> eval
     rl       world_train -> demos -> segmenter -> train_rl -> eval     (DD-PPO from scratch)
@@ -18,15 +19,25 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Callable
 
+import numpy as np
+import torch
 from omegaconf import DictConfig
 
-from navllm.config_values import to_plain
+from navllm.agents import navllm_agent, policy_agent, semexp_agent
 from navllm.stages import (
-    align_stage, demos_stage, eval_metrics, eval_mode, eval_stage, examples_stage, finetune_stage, il_stage, llm_stage,
-    navllm_agent_factory, obs_encoder_stage, policy_agent, segmenter_scores_stage, segmenter_stage, semexp_agent_factory, setup_run,
-    train_rl_ft_stage, train_rl_stage, train_semexp_stage, world_stage,
+    align_stage, demos_stage, eval_metrics, eval_stage, examples_stage, finetune_stage, il_stage, llm_stage,
+    obs_encoder_stage, segmenter_scores_stage, segmenter_stage, train_rl_ft_stage, train_rl_stage,
+    train_semexp_stage, world_stage,
 )
-from navllm.tracking.types import StageOutput
+from navllm.tracking.types import RunContext, StageOutput
+
+
+def setup_run(cfg: DictConfig) -> RunContext:
+    """Threads and seeds from the config, and the run context (cache, MLflow) every stage takes."""
+    torch.set_num_threads(int(cfg.threads))
+    torch.manual_seed(int(cfg.seed))
+    np.random.seed(int(cfg.seed))
+    return RunContext.from_config(cfg)
 
 
 def run_il(cfg: DictConfig) -> dict:
@@ -62,11 +73,8 @@ def run_semexp(cfg: DictConfig) -> dict:
     goal_policy = None
     if cfg.semexp.goal_policy == "learned":  # SemExp's global policy, trained with PPO on train homes
         goal_policy = train_semexp_stage(ctx, world_stage(ctx, "train"), segmenter)
-    agent_config = {"kind": "semexp", "agent": to_plain(cfg.semexp), "mode": eval_mode(cfg, "semexp"),
-                    "checkpoint": goal_policy.key if goal_policy is not None else None,
-                    "segmenter": segmenter.key}
-    factory = semexp_agent_factory(cfg, goal_policy, segmenter)
-    return eval_metrics(eval_stage(ctx, eval_world(ctx), goal_policy or segmenter, factory, agent_config))
+    make, agent_config = semexp_agent(cfg, goal_policy, segmenter)
+    return eval_metrics(eval_stage(ctx, eval_world(ctx), goal_policy or segmenter, make, agent_config))
 
 
 @dataclass
@@ -105,19 +113,10 @@ def navllm_chain(ctx, need_examples: bool = False) -> NavLLMChain:
 def run_navllm(cfg: DictConfig) -> dict:
     ctx = setup_run(cfg)
     chain = navllm_chain(ctx)
-    il, finetuned, align = chain.il, chain.finetuned, chain.align
-    agent_config = {
-        "kind": "navllm", "history": cfg.model.history, "output": cfg.model.output,
-        "mix_weight": cfg.model.mix_weight, "collision_check": cfg.model.collision_check,
-        "finetune": cfg.model.finetune, "llm": cfg.llm.name, "trainable": cfg.llm.trainable,
-        "decode": cfg.model.decode, "mode": eval_mode(cfg, "navllm"), "seed": int(cfg.seed),
-        "checkpoint": finetuned.key if finetuned is not None else None, "align": align.key,
-        "history_collector": il.key if il is not None else None,
-    }
-    agent_stage = finetuned or il
-    factory = navllm_agent_factory(cfg, chain.llm, chain.obs_enc, il, finetuned, align)
-    return eval_metrics(eval_stage(ctx, eval_world(ctx), agent_stage, factory, agent_config,
-                                   also_upstream=(align,)))
+    make, agent_config = navllm_agent(cfg, chain.llm, chain.obs_enc, chain.il, chain.finetuned, chain.align)
+    agent_stage = chain.finetuned or chain.il
+    return eval_metrics(eval_stage(ctx, eval_world(ctx), agent_stage, make, agent_config,
+                                   also_upstream=(chain.align,)))
 
 
 def segmenter_of(ctx, train_world, demos=None) -> "StageOutput":

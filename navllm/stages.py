@@ -15,7 +15,8 @@ A stage function takes the run context and the upstream stages it reads, and ret
 `StageOutput` later stages consume. `run_stage` (navllm/tracking/stage_cache.py) caches it by
 the hash of its config and upstream keys and tracks it as one MLflow run. File names come
 from the module that writes the file, so a stage and its reader cannot drift apart.
-`navllm/pipeline.py` chains these stages into one pipeline per variant kind.
+`navllm/agents.py` makes the agents an eval stage runs from the stages that trained them;
+`navllm/pipeline.py` chains the stages into one pipeline per variant kind.
 """
 from __future__ import annotations
 
@@ -34,26 +35,13 @@ from omegaconf import DictConfig, OmegaConf
 from navllm.config_values import to_plain
 from navllm.devices import resolve_device
 from navllm.tracking import mlflow_store
+from navllm.tracking.mlflow_store import log_metric
 from navllm.tracking.stage_cache import run_stage
 from navllm.tracking.types import RunContext, StageOutput
 
 log = logging.getLogger(__name__)
 
 EPISODES_FILE = "{split}_episodes.json"
-
-
-def log_metric(name: str, value: float, step: int | None = None) -> None:
-    """What trainers call to log a metric of the active stage's run (a step's metrics are
-    written together: navllm.tracking.mlflow_store.log_metric)."""
-    mlflow_store.log_metric(name, value, step)
-
-
-def setup_run(cfg: DictConfig) -> RunContext:
-    """Threads and seeds from the config, and the run context (cache, MLflow) every stage takes."""
-    torch.set_num_threads(int(cfg.threads))
-    torch.manual_seed(int(cfg.seed))
-    np.random.seed(int(cfg.seed))
-    return RunContext.from_config(cfg)
 
 
 # --- world ----------------------------------------------------------------------------
@@ -219,6 +207,20 @@ def il_stage(ctx: RunContext, world: StageOutput, demos: StageOutput, segmenter:
     config = {"policy": cfg.policy, "il": cfg.training.il, "seed": cfg.seed}
     upstream = {"world": world, "demos": demos, "segmenter": segmenter}
     return run_stage(ctx, "train_il", config, upstream, compute)
+
+
+def policy_checkpoint(stage: StageOutput) -> Path:
+    """The final ILPolicy-format checkpoint of a train_il, train_rl or train_rl_ft stage (IL, RL
+    and RL_Ft share the network), under the name its trainer writes."""
+    if stage.name == "train_il":
+        from navllm.training.il import FINAL_CHECKPOINT
+    elif stage.name == "train_rl":
+        from navllm.training.ddppo import RL_CHECKPOINT as FINAL_CHECKPOINT
+    elif stage.name == "train_rl_ft":
+        from navllm.training.rl_ft import RL_FT_CHECKPOINT as FINAL_CHECKPOINT
+    else:
+        raise ValueError(f"stage {stage.name!r} holds no policy checkpoint")
+    return stage.path(FINAL_CHECKPOINT)
 
 
 # --- RL: DD-PPO from scratch, and PIRLNav's RL fine-tuning of the IL checkpoint ---------
@@ -438,18 +440,6 @@ def build_navllm_of(cfg: DictConfig, llm: StageOutput | None, obs_enc: StageOutp
     return model.to(resolve_device(cfg.device))
 
 
-def finetuned_navllm_of(cfg: DictConfig, llm, obs_enc, il, finetuned: StageOutput | None,
-                        align: StageOutput | None = None):
-    """build_navllm_of, then the finetune stage's weights (none: the aligned model, no_ft's)."""
-    from navllm.models.navllm_model import load_trainable
-    from navllm.training.finetune import FINAL
-
-    model = build_navllm_of(cfg, llm, obs_enc, il, align)
-    if finetuned is not None:
-        load_trainable(model, finetuned.path(FINAL))
-    return model
-
-
 def finetune_stage(ctx: RunContext, examples: StageOutput, llm: StageOutput | None,
                    obs_enc: StageOutput | None, il: StageOutput, align: StageOutput | None = None) -> StageOutput:
     from navllm.training.finetune import finetune, load_examples
@@ -482,13 +472,6 @@ def env_factory(cfg: DictConfig, split: str) -> Callable:
     sim_cfg = OmegaConf.to_container(cfg.sim, resolve=True)
     sim_cfg["max_steps"] = int(cfg.eval.max_steps)
     return functools.partial(ObjectNavEnv, sim_cfg=sim_cfg, split=split, semantic_sensor=False)
-
-
-def eval_mode(cfg: DictConfig, kind: str) -> str:
-    """The resolved evaluation mode of an agent of `kind` (navllm.eval.modes)."""
-    from navllm.eval.modes import eval_mode as resolve
-
-    return resolve(cfg.eval.mode, kind)
 
 
 def eval_identity(cfg: DictConfig, world: StageOutput, mode: str) -> dict:
@@ -570,80 +553,3 @@ def eval_metrics(out: StageOutput) -> dict:
     for r in records:
         r.setdefault("parse_failures", 0)
     return summarize(records)
-
-
-# --- the agents an eval stage runs -------------------------------------------------------
-
-
-def policy_checkpoint(stage: StageOutput) -> Path:
-    """The final ILPolicy-format checkpoint of a train_il, train_rl or train_rl_ft stage (IL, RL
-    and RL_Ft share the network), under the name its trainer writes."""
-    if stage.name == "train_il":
-        from navllm.training.il import FINAL_CHECKPOINT
-    elif stage.name == "train_rl":
-        from navllm.training.ddppo import RL_CHECKPOINT as FINAL_CHECKPOINT
-    elif stage.name == "train_rl_ft":
-        from navllm.training.rl_ft import RL_FT_CHECKPOINT as FINAL_CHECKPOINT
-    else:
-        raise ValueError(f"stage {stage.name!r} holds no policy checkpoint")
-    return stage.path(FINAL_CHECKPOINT)
-
-
-def policy_agent(cfg: DictConfig, stage: StageOutput, kind: str) -> tuple[Callable, dict]:
-    """(factory, agent config) of an ILAgent on a trained policy stage; the agent config keys the
-    eval stage. In `sampled` mode each episode draws from its own generator, seeded by (`seed`,
-    episode id)."""
-    mode, seed = eval_mode(cfg, kind), int(cfg.seed)
-    agent_config = {"kind": kind, "checkpoint": stage.key, "mode": mode, "seed": seed}
-    checkpoint = policy_checkpoint(stage)
-
-    def make():
-        from navllm.models.il_policy import ILAgent, load_policy
-
-        return ILAgent(load_policy(checkpoint), deterministic=mode == "argmax", seed=seed,
-                       device=resolve_device(cfg.device))
-
-    return make, agent_config
-
-
-def navllm_agent_factory(cfg: DictConfig, llm, obs_enc, il, finetuned: StageOutput | None,
-                         align: StageOutput | None = None) -> Callable:
-    def make():
-        from navllm.models.il_policy import load_policy
-        from navllm.models.navllm_agent import NavLLMAgent
-
-        model = finetuned_navllm_of(cfg, llm, obs_enc, il, finetuned, align)
-        collector = load_policy(policy_checkpoint(il)).to(model.device) if model.history == "collector" else None
-        # sampled mode draws from the decoded distribution with each episode's own generator
-        return NavLLMAgent(model, collector, sample=eval_mode(cfg, "navllm") == "sampled", seed=int(cfg.seed))
-
-    return make
-
-
-def semexp_agent_factory(cfg: DictConfig, goal_policy: StageOutput | None, segmenter: StageOutput) -> Callable:
-    """SemExp with its learned global policy (the train_semexp stage) or, with
-    `semexp.goal_policy=frontier` (goal_policy None), the frontier rule; its map's semantic
-    channels are the segmenter stage's labels."""
-    agent_cfg = OmegaConf.to_container(cfg.semexp, resolve=True)
-    sim_cfg = OmegaConf.to_container(cfg.sim, resolve=True)
-    checkpoint = segmenter_checkpoint(segmenter)
-    net_file = None
-    if goal_policy is not None:
-        from navllm.models.semexp_goal import GOAL_NET_FILE
-
-        net_file = goal_policy.path(GOAL_NET_FILE)
-
-    def make():
-        from navllm.models.segmenter import load_segmenter
-        from navllm.models.semexp import SemExpAgent, SemExpConfig
-        from navllm.config_values import to_dataclass
-        from navllm.models.semexp_goal import LearnedGoalPolicy, load_goal_net
-
-        typed = to_dataclass(SemExpConfig, agent_cfg)
-        policy = None
-        if net_file is not None:
-            policy = LearnedGoalPolicy(load_goal_net(net_file, typed.goal_net), typed.goal_net,
-                                       frontier_reached_m=typed.frontier_reached_m)
-        return SemExpAgent(typed, sim_cfg, load_segmenter(checkpoint), goal_policy=policy)
-
-    return make

@@ -72,8 +72,9 @@ def answer_stats(model, batch: dict, output: str) -> dict:
 
 def teacher_forced(cfg, steps: int = 240, seed: int = 0) -> dict:
     """Build the variant's model as navllm.run does and score it on its fine-tuning examples."""
-    from navllm.pipeline import navllm_chain
-    from navllm.stages import EXAMPLES_FILE, finetuned_navllm_of, setup_run
+    from navllm.agents import finetuned_navllm_of
+    from navllm.pipeline import navllm_chain, setup_run
+    from navllm.stages import EXAMPLES_FILE
     from navllm.training.finetune import load_examples, make_batch
 
     if "variant" not in cfg:

@@ -43,7 +43,8 @@ def test_tiny_il_pipeline_beats_random(tiny_store):
     from navllm.eval.agent import RandomAgent
     from navllm.eval.evaluate import evaluate, summarize
     from navllm.models.il_policy import ILAgent, ILPolicy, load_policy
-    from navllm.stages import demos_stage, env_factory, il_stage, policy_checkpoint, setup_run, world_stage
+    from navllm.pipeline import setup_run
+    from navllm.stages import demos_stage, env_factory, il_stage, policy_checkpoint, world_stage
     from navllm.pipeline import segmenter_of
     from navllm.run import run
     from navllm.sim.episodes import make_episodes

@@ -1,7 +1,9 @@
-"""navllm's modules import each other without circles, lazy (in-function) imports included.
+"""navllm's modules import each other without circles, and each floor of the house imports only
+its own and lower floors.
 
-A circle means two modules each need the other: neither reads on its own, and moving either
-breaks the other. `if TYPE_CHECKING:` blocks are left out: they never run."""
+Every import counts: lazy (in-function) ones, and type-only ones under `if TYPE_CHECKING:` too
+(two modules that need each other's types are a circle all the same: neither reads on its own,
+and moving either breaks the other)."""
 import ast
 from pathlib import Path
 
@@ -19,12 +21,6 @@ def modules() -> dict[str, Path]:
     return {module_name(p): p for p in PACKAGE_DIR.rglob("*.py")}
 
 
-def _is_type_checking(node: ast.If) -> bool:
-    test = node.test
-    return (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or (
-        isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING")
-
-
 def imports_of(name: str, path: Path, known: set[str]) -> set[str]:
     """The navllm modules `name` imports anywhere in its body. `from pkg import sub` counts as
     importing the submodule `pkg.sub` when there is one, else `pkg` itself."""
@@ -32,10 +28,6 @@ def imports_of(name: str, path: Path, known: set[str]) -> set[str]:
     found: set[str] = set()
 
     def visit(node: ast.AST) -> None:
-        if isinstance(node, ast.If) and _is_type_checking(node):
-            for child in node.orelse:
-                visit(child)
-            return
         if isinstance(node, ast.Import):
             found.update(a.name for a in node.names if a.name in known)
         elif isinstance(node, ast.ImportFrom):
@@ -110,18 +102,58 @@ def test_no_import_cycles():
         " <-> ".join(c) for c in found)
 
 
-# The floors data flows through (README, "How it is built"); a floor may import its own and
-# lower floors only. The rest of navllm (config, stages, pipeline, run, ablate, sweep, bench)
-# sits outside the floors and wires them together.
-FLOORS = ("sim", "demos", "models", "training", "eval", "tracking", "report")
+# The floors, lowest first: those data flows through (sim -> ... -> report), then the wiring that
+# drives them (stages -> agents -> pipeline -> run -> the tools that run whole pipelines). The
+# helpers sit on no floor: any floor may import them.
+FLOORS = (("sim",), ("demos",), ("models",), ("training",), ("eval",), ("tracking",), ("report",),
+          ("stages",), ("agents",), ("pipeline",), ("run",), ("ablate", "teacher_forced", "bench"))
+HELPERS = ("config", "config_values", "devices", "locks", "checkpoints", "processes", "sweep", "validate")
+
+
+def top_level(module: str) -> str | None:
+    """The file or folder of navllm a module is in (`navllm.sim.env` -> `sim`; None: navllm itself)."""
+    parts = module.split(".")
+    return parts[1] if len(parts) > 1 else None
 
 
 def floor_of(module: str) -> int | None:
-    parts = module.split(".")
-    return FLOORS.index(parts[1]) if len(parts) > 1 and parts[1] in FLOORS else None
+    top = top_level(module)
+    return next((i for i, names in enumerate(FLOORS) if top in names), None)
+
+
+def arrows_up(graph: dict[str, set[str]]) -> list[str]:
+    """Each import path from a floor to a higher floor, directly or through helpers only (a
+    path through another floor shows as that floor's own arrow)."""
+    found = []
+    for start in sorted(m for m in graph if floor_of(m) is not None):
+        seen, queue = {start}, [[start]]
+        while queue:
+            path = queue.pop(0)
+            for target in sorted(graph.get(path[-1], ())):
+                if target in seen:
+                    continue
+                seen.add(target)
+                if floor_of(target) is None:
+                    queue.append(path + [target])
+                elif floor_of(target) > floor_of(start):
+                    found.append(" -> ".join(path + [target]))
+    return found
+
+
+def test_every_module_is_on_a_floor_or_a_helper():
+    homeless = [m for m in import_graph() if top_level(m) is not None and floor_of(m) is None
+                and top_level(m) not in HELPERS]
+    assert not homeless, ("modules on no floor (add each to FLOORS, or to HELPERS if every floor "
+                          "may import it):\n" + "\n".join(homeless))
+
+
+def test_the_floor_check_finds_an_arrow_up_through_a_helper():
+    graph = {"navllm.sim.env": {"navllm.config"}, "navllm.config": {"navllm.stages"},
+             "navllm.stages": {"navllm.sim.env", "navllm.eval.evaluate"}, "navllm.eval.evaluate": set()}
+    assert arrows_up(graph) == ["navllm.sim.env -> navllm.config -> navllm.stages"]
 
 
 def test_data_flows_one_way():
-    upward = [f"{a} -> {b}" for a, targets in import_graph().items() for b in sorted(targets)
-              if floor_of(a) is not None and floor_of(b) is not None and floor_of(b) > floor_of(a)]
-    assert not upward, "imports against the data flow (" + " -> ".join(FLOORS) + "):\n" + "\n".join(upward)
+    upward = arrows_up(import_graph())
+    floors = " -> ".join("/".join(names) for names in FLOORS)
+    assert not upward, f"imports against the flow ({floors}):\n" + "\n".join(upward)

@@ -184,7 +184,7 @@ def test_a_stage_another_process_holds_is_waited_for_and_the_wait_is_logged(ctx,
 
 
 def test_a_steps_metrics_are_written_together_and_none_is_lost(ctx):
-    from navllm.stages import log_metric
+    from navllm.tracking.mlflow_store import log_metric
 
     def train(workdir):
         for step in (1, 2, 3):

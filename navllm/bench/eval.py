@@ -99,17 +99,17 @@ def main(argv=None) -> int:
 def run(args) -> dict:
     import mlflow
 
-    from navllm import stages
+    from navllm import agents, stages
     from navllm.config import load_config
     from navllm.eval.evaluate import evaluate
-    from navllm.pipeline import segmenter_of
+    from navllm.pipeline import segmenter_of, setup_run
     from navllm.sim import vector
     from navllm.validate import check_config
 
     cfg = load_config(_overrides(args))
     check_config(cfg)
     t0 = time.perf_counter()
-    ctx = stages.setup_run(cfg)
+    ctx = setup_run(cfg)
     mlflow.set_tracking_uri(cfg.tracking.uri)
     # the stages of navllm.pipeline.run_navllm, in its order
     world = stages.world_stage(ctx, "train")
@@ -125,7 +125,7 @@ def run(args) -> dict:
     episodes = stages.load_episodes_of(eval_world, cfg.eval.split)[: int(cfg.eval.episodes)]
     make_env = stages.env_factory(cfg, cfg.eval.split)
     num_envs = int(cfg.eval.num_envs)
-    make_navllm = stages.navllm_agent_factory(cfg, llm, obs_enc, il, finetuned, align)
+    make_navllm, _ = agents.navllm_agent(cfg, llm, obs_enc, il, finetuned, align)
 
     # --- NavLLM full, timed by part; every act call's inputs recorded for the replay
     timers, calls = Timers(), []
@@ -179,7 +179,7 @@ def run(args) -> dict:
             alone_s += time.perf_counter() - t
 
     # --- IL, sampled as eval.deterministic=false
-    make_il, _ = stages.policy_agent(cfg, il, "il")
+    make_il, _ = agents.policy_agent(cfg, il, "il")
     t = time.perf_counter()
     il_records = evaluate(make_il(), episodes, make_env, num_envs=num_envs, progress=False)
     il_s = time.perf_counter() - t
