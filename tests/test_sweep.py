@@ -447,8 +447,6 @@ def test_sweep_definitions_parse(path):
 
 
 def test_mixing_weight_sweep_composes_from_any_directory(work, monkeypatch):
-    if not (REPO / "conf" / "variant" / "full.yaml").exists():
-        pytest.skip("conf/variant/full.yaml (the variant the sweep picks) does not exist yet")
     monkeypatch.chdir(work)
     cfg = _compose(["+sweep=mixing_weight", "profile=tiny", "hydra.sweeper.n_trials=3",
                     "hydra.sweeper.params.model.mix_weight='float(0.2, 0.9)'"])
@@ -461,13 +459,8 @@ def test_mixing_weight_sweep_composes_from_any_directory(work, monkeypatch):
 
 
 def test_launcher_configs_compose():
-    try:
-        parallel = _compose(["hydra/launcher=local_parallel"]).hydra.launcher
-        slurm = _compose(["hydra/launcher=slurm"]).hydra.launcher
-    except Exception as e:  # the root config's other groups are not all written yet
-        if "Could not find" in str(e) and "launcher" not in str(e):
-            pytest.skip(f"the root config does not compose yet: {e}")
-        raise
+    parallel = _compose(["hydra/launcher=local_parallel"]).hydra.launcher
+    slurm = _compose(["hydra/launcher=slurm"]).hydra.launcher
     assert parallel._target_.endswith("JoblibLauncher") and parallel.n_jobs == 2
     assert slurm._target_.endswith("SlurmLauncher")
     assert slurm.partition and slurm.timeout_min and slurm.gpus_per_node == 1
