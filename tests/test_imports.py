@@ -104,7 +104,7 @@ def test_no_import_cycles():
 
 # The floors, lowest first: those data flows through (sim -> ... -> report), then the wiring that
 # drives them (stages -> agents -> pipeline -> run -> the tools that run whole pipelines). The
-# helpers sit on no floor: any floor may import them.
+# helpers sit on no floor: any floor may import them, but reach no higher floor through them.
 FLOORS = (("sim",), ("demos",), ("models",), ("training",), ("eval",), ("tracking",), ("report",),
           ("stages",), ("agents",), ("pipeline",), ("run",), ("ablate", "teacher_forced", "bench"))
 HELPERS = ("config", "config_values", "devices", "locks", "checkpoints", "processes", "sweep", "validate")
