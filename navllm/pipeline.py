@@ -15,6 +15,7 @@ Every pipeline returns the eval metrics (`run.py` logs them; a sweep optimises o
 """
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from typing import Callable
 
@@ -23,6 +24,7 @@ from omegaconf import DictConfig
 from navllm.config_values import to_plain
 from navllm.stages import (
     align_stage, demos_stage, eval_metrics, eval_mode, eval_stage, examples_stage, finetune_stage, il_stage, llm_stage,
+    heldout_examples_stage,
     navllm_agent_factory, obs_encoder_stage, policy_agent, segmenter_scores_stage, segmenter_stage, semexp_agent_factory, setup_run,
     train_rl_ft_stage, train_rl_stage, train_semexp_stage, world_stage,
 )
@@ -81,6 +83,7 @@ class NavLLMChain:
     il: StageOutput | None
     examples: StageOutput | None
     finetuned: StageOutput | None
+    heldout: StageOutput | None = None  # the val homes' demonstration features (heldout_examples)
 
 
 def navllm_chain(ctx, need_examples: bool = False) -> NavLLMChain:
@@ -98,8 +101,11 @@ def navllm_chain(ctx, need_examples: bool = False) -> NavLLMChain:
     needs_il = cfg.model.history == "collector" or needs_examples
     il = il_stage(ctx, world, demos, segmenter_of(ctx, world, demos)) if needs_il else None
     examples = examples_stage(ctx, world, demos, il, obs_enc) if needs_examples else None
-    finetuned = finetune_stage(ctx, examples, llm, obs_enc, il, align) if cfg.model.finetune else None
-    return NavLLMChain(world, demos, llm, obs_enc, align, il, examples, finetuned)
+    # the val demos the learning curve is scored on (also teacher_forced's held-out figures)
+    needs_heldout = needs_examples and int(cfg.training.finetune.heldout_every) > 0
+    heldout = heldout_examples_stage(ctx, world_stage(ctx, "val"), il, obs_enc) if needs_heldout else None
+    finetuned = finetune_stage(ctx, examples, llm, obs_enc, il, align, heldout) if cfg.model.finetune else None
+    return NavLLMChain(world, demos, llm, obs_enc, align, il, examples, finetuned, heldout)
 
 
 def run_navllm(cfg: DictConfig) -> dict:
@@ -116,8 +122,20 @@ def run_navllm(cfg: DictConfig) -> dict:
     }
     agent_stage = finetuned or il
     factory = navllm_agent_factory(cfg, chain.llm, chain.obs_enc, il, finetuned, align)
-    return eval_metrics(eval_stage(ctx, eval_world(ctx), agent_stage, factory, agent_config,
-                                   also_upstream=(align,)))
+    metrics = eval_metrics(eval_stage(ctx, eval_world(ctx), agent_stage, factory, agent_config,
+                                      also_upstream=(align,)))
+    return {**metrics, **heldout_figures(finetuned)}
+
+
+def heldout_figures(finetuned) -> dict[str, float]:
+    """The fine-tuned model's final held-out teacher-forced scores and soft-token shuffle
+    (heldout/*, shuffle/*; none without a held-out curve): a sweep keeps them as user attrs."""
+    from navllm.training.finetune import HELDOUT_FILE
+
+    if finetuned is None or not finetuned.path(HELDOUT_FILE).exists():
+        return {}
+    saved = json.loads(finetuned.path(HELDOUT_FILE).read_text())
+    return {f"{part}/{k}": float(v) for part in ("heldout", "shuffle") for k, v in saved[part].items()}
 
 
 def segmenter_of(ctx, train_world, demos=None) -> "StageOutput":

@@ -393,28 +393,60 @@ def align_stage(ctx: RunContext, world: StageOutput, demos: StageOutput, llm: St
 
 def examples_stage(ctx: RunContext, world: StageOutput, demos: StageOutput, il: StageOutput,
                    obs_enc: StageOutput | None) -> StageOutput:
-    """Per-step features (frozen encoder + frozen history collector) shared by every variant."""
-    from navllm.demos import replay
+    """Per-step features (frozen encoder + frozen history collector) shared by every variant:
+    the first `training.finetune.episodes` train demonstrations (null: every one)."""
+    from navllm.demos import load_demos, replay
+    from navllm.models.il_policy import load_policy
+    from navllm.training.finetune import collect_examples, save_examples
+
+    cfg = ctx.cfg
+    episodes = cfg.training.finetune.episodes
+
+    def compute(workdir: Path) -> dict:
+        demo_list = load_demos(demos.path(DEMOS_FILE))
+        subset = demo_list if episodes is None else demo_list[: max(1, int(episodes))]
+        arrays = replay(subset, cfg.sim, num_workers=int(cfg.workers), progress=True)
+        device = resolve_device(cfg.device)
+        examples = collect_examples(arrays, load_policy(policy_checkpoint(il)).to(device),
+                                    load_obs_encoder_of(cfg, obs_enc).to(device))
+        save_examples(workdir / EXAMPLES_FILE, examples)
+        return {"examples": len(examples["actions"]), "pairs": int(examples["train_mask"].sum()),
+                "episodes": len(arrays)}
+
+    upstream = {"world": world, "demos": demos, "train_il": il}
+    if obs_enc is not None:
+        upstream["obs_encoder"] = obs_enc
+    config = {"episodes": episodes, "obs_encoder": cfg.obs_encoder}
+    # version 2: examples carry the demos' train_mask (finetune draws only its True steps)
+    return run_stage(ctx, "examples", config, upstream, compute, version=2)
+
+
+def heldout_examples_stage(ctx: RunContext, val_world: StageOutput, il: StageOutput,
+                           obs_enc: StageOutput | None) -> StageOutput:
+    """examples_stage's features of demonstrations in the VAL homes (the same demonstrator,
+    its successful demos), for fine-tuning's held-out learning curve (navllm.training.heldout)."""
+    from navllm.demos import generate_demos, replay, training_demos
     from navllm.models.il_policy import load_policy
     from navllm.training.finetune import collect_examples, save_examples
 
     cfg = ctx.cfg
 
     def compute(workdir: Path) -> dict:
-        subset = demo_subset(demos, cfg.training.finetune.episodes)
-        arrays = replay(subset, cfg.sim, num_workers=int(cfg.workers), progress=True)
+        demo_list = training_demos(generate_demos(load_episodes_of(val_world, "val"), cfg.sim, cfg.demos,
+                                                  progress=True), cfg.demos)
+        arrays = replay(demo_list, cfg.sim, num_workers=int(cfg.workers), progress=True)
         device = resolve_device(cfg.device)
         examples = collect_examples(arrays, load_policy(policy_checkpoint(il)).to(device),
                                     load_obs_encoder_of(cfg, obs_enc).to(device))
         save_examples(workdir / EXAMPLES_FILE, examples)
-        return {"examples": len(examples["actions"]), "episodes": len(arrays)}
+        return {"examples": len(examples["actions"]), "pairs": int(examples["train_mask"].sum()),
+                "episodes": len(arrays)}
 
-    upstream = {"world": world, "demos": demos, "train_il": il}
+    upstream = {"world_val": val_world, "train_il": il}
     if obs_enc is not None:
         upstream["obs_encoder"] = obs_enc
-    config = {"episodes": cfg.training.finetune.episodes, "obs_encoder": cfg.obs_encoder}
-    # version 2: examples carry the demos' train_mask (finetune draws only its True steps)
-    return run_stage(ctx, "examples", config, upstream, compute, version=2)
+    config = {"demos": cfg.demos, "sim": split_sim_config(cfg.sim, "val"), "obs_encoder": cfg.obs_encoder}
+    return run_stage(ctx, "heldout_examples", config, upstream, compute)
 
 
 def build_navllm_of(cfg: DictConfig, llm: StageOutput | None, obs_enc: StageOutput | None,
@@ -450,8 +482,12 @@ def finetuned_navllm_of(cfg: DictConfig, llm, obs_enc, il, finetuned: StageOutpu
 
 
 def finetune_stage(ctx: RunContext, examples: StageOutput, llm: StageOutput | None,
-                   obs_enc: StageOutput | None, il: StageOutput, align: StageOutput | None = None) -> StageOutput:
-    from navllm.training.finetune import finetune, load_examples
+                   obs_enc: StageOutput | None, il: StageOutput, align: StageOutput | None = None,
+                   heldout: StageOutput | None = None) -> StageOutput:
+    """Fine-tunes NavLLM on `examples`; `heldout` (heldout_examples_stage): the val demos its
+    learning curve and soft-token shuffle are scored on (metrics heldout/*, shuffle/*)."""
+    from navllm.training.finetune import FinetuneConfig, finetune, finetune_budget, load_examples, training_pool
+    from navllm.config_values import to_dataclass
 
     cfg = ctx.cfg
 
@@ -459,12 +495,19 @@ def finetune_stage(ctx: RunContext, examples: StageOutput, llm: StageOutput | No
         model = build_navllm_of(cfg, llm, obs_enc, il, align)
         trainable = sum(p.numel() for p in model.trainable_parameters())
         mlflow.log_param("trainable_parameters", trainable)
-        finetune(model, load_examples(examples.path(EXAMPLES_FILE)), cfg.training.finetune, cfg.model,
-                 workdir, log_metric=log_metric, progress=True)
-        return {"trainable_parameters": trainable}
+        train = load_examples(examples.path(EXAMPLES_FILE))
+        budget = finetune_budget(to_dataclass(FinetuneConfig, cfg.training.finetune), len(training_pool(train)))
+        mlflow.log_params({"pairs_per_epoch": budget.pairs_per_epoch, "epochs": round(budget.epochs, 4),
+                           "iterations": budget.iterations})
+        log.info("finetune: %d pairs per epoch x %.3f epochs = %d iterations of %d", budget.pairs_per_epoch,
+                 budget.epochs, budget.iterations, budget.batch_size)
+        finetune(model, train, cfg.training.finetune, cfg.model, workdir, log_metric=log_metric, progress=True,
+                 heldout=load_examples(heldout.path(EXAMPLES_FILE)) if heldout is not None else None)
+        return {"trainable_parameters": trainable, "pairs_per_epoch": budget.pairs_per_epoch,
+                "iterations": budget.iterations}
 
     upstream = {"examples": examples, "train_il": il}
-    upstream.update({s.name: s for s in (llm, obs_enc, align) if s is not None})
+    upstream.update({s.name: s for s in (llm, obs_enc, align, heldout) if s is not None})
     config = {"model": cfg.model, "llm": llm_config(cfg, None), "finetune": cfg.training.finetune,
               "prompt": cfg.get("prompt")}
     return run_stage(ctx, "finetune", config, upstream, compute)

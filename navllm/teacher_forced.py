@@ -16,7 +16,12 @@ Printed as a summary and one JSON line (`--out FILE` also writes the JSON):
 - direct-action form: `target_nll`, the mean -log p(target phrase) among the six phrases, and
   `marginal_entropy`, the entropy of the targets' shares: `target_nll` close to
   `marginal_entropy` means the answer does not depend on its inputs (fine-tuning taught the
-  targets' marginal, nothing conditional).
+  targets' marginal, nothing conditional);
+- `heldout` (when `training.finetune.heldout_every` > 0 builds the val homes' demonstration
+  features): navllm.training.heldout's scores on them under `greedy` (constrained) and
+  `expected` decoding, the soft-token `shuffle`, and `stop_decoding` (distribution form: at
+  the val stop steps, how often greedy digits write STOP as "0.0x" while the model's tenths
+  digit says >= 3 with probability > 0.5, and STOP recall under either decoding).
 """
 from __future__ import annotations
 
@@ -30,9 +35,9 @@ import numpy as np
 import torch
 
 from navllm.sim.actions import ACTION_NAMES, NUM_ACTIONS, STOP
+from navllm.training.heldout import ROWS, HeldOut, stop_decoding
 
 log = logging.getLogger("navllm.teacher_forced")
-ROWS = 4  # fixed-batch rows, as the evaluation agent decodes
 
 
 def action_shares(actions: np.ndarray) -> list[float]:
@@ -107,6 +112,15 @@ def teacher_forced(cfg, steps: int = 240, seed: int = 0) -> dict:
               "random": answer_stats(model, batch_of(random_idx), model.output)}
     if len(stop_idx):
         result["stop_steps"] = answer_stats(model, batch_of(stop_idx), model.output)
+    if chain.heldout is not None:
+        held = load_examples(chain.heldout.path(EXAMPLES_FILE))
+        scorer = HeldOut(held, m, cfg.training.finetune.heldout_pairs, seed=int(seed))
+        log.info("teacher-forced: %d held-out steps of the val homes' demonstrations", len(scorer.index))
+        result["heldout"] = {"pairs": int(len(scorer.index)), "greedy": scorer.score(model, "constrained"),
+                             "shuffle": scorer.shuffle(model, seed=int(seed)),
+                             "stop_decoding": stop_decoding(model, held, m)}
+        if model.output == "distribution":
+            result["heldout"]["expected"] = scorer.score(model, "expected")
     return result
 
 
@@ -126,6 +140,19 @@ def summary(result: dict) -> str:
         lines.append(line)
         lines.append("    shares " + "  ".join(f"{n}: {t:.2f}->{c:.2f}" for n, t, c in
                                               zip(names, s["target_shares"], s["chosen_shares"])) + "  (target->chosen)")
+    held = result.get("heldout")
+    if held is not None:
+        for decode in ("greedy", "expected"):
+            if decode in held:
+                lines.append(f"  held-out   n={held['pairs']:4d}  {decode:8s} " + "  ".join(
+                    f"{k} {v:.3f}" for k, v in held[decode].items()))
+        if held["shuffle"]:
+            lines.append("  shuffle    " + "  ".join(f"{k} {v:+.3f}" for k, v in held["shuffle"].items()))
+        if held["stop_decoding"]:
+            sd = held["stop_decoding"]
+            lines.append(f"  val STOP steps {sd['stop_steps']}: greedy writes 0.0x {sd['greedy_writes_0_0x']:.3f}, "
+                         f"of which tenths>=3 has p>0.5: {sd['greedy_0_0x_tenths_ge3_over_half']:.3f} of all; "
+                         f"STOP recall greedy {sd['greedy_stop_recall']:.3f} expected {sd['expected_stop_recall']:.3f}")
     return "\n".join(lines)
 
 

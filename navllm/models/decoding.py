@@ -30,6 +30,13 @@ Position ids follow generate's rule (cumsum(attention_mask) - 1). Floating-point
 between one-token and many-token forwards in the last bits, so an exact tie could in
 principle break differently.
 
+`decode=expected` reads what the model means rather than its greedy digits: two decimals
+written greedily digit by digit can say "0.0x" for STOP while most of the model's mass on the
+tenths digit lies on 3 and above (spread over several digits, none beating 0). After the
+greedy digits, one more forward (`digit_distributions`) gives every digit position's
+distribution, and each number becomes its expected value (`expected_hundredths`), renormalised
+as parsing normalises the six printed numbers.
+
 `score_actions` (direct-action form) scores the six phrases exactly: log p(phrase + eos |
 prompt) summed over tokens, from one prefill and one forward over all 6 candidates per env
 (the cache repeated 6x); the answer is the best-scoring phrase (ties: answers.choose_action).
@@ -316,6 +323,36 @@ def decode_distribution(model, inputs_embeds, attention_mask, template: AnswerTe
     total = cents.sum(dim=1, keepdim=True)
     return {"cents": cents, "probs": cents.float() / total.clamp(min=1), "valid": total[:, 0] > 0,
             "digits": final, "ids": [template.encode_cents(c.tolist()) for c in cents], "forwards": forwards}
+
+
+@torch.no_grad()
+def digit_distributions(model, inputs_embeds, attention_mask, template: AnswerTemplate,
+                        digits: torch.Tensor) -> torch.Tensor:
+    """(B, 18, 10): at each digit position of the answer written with `digits` (B, 18), the
+    model's distribution over the ten digits (its logits restricted to them), teacher-forced on
+    `digits` before it. One forward over the left-padded prompt and the answer."""
+    embed = model.get_input_embeddings()
+    B, L, device = inputs_embeds.shape[0], inputs_embeds.shape[1], inputs_embeds.device
+    digit_ids = torch.tensor(template.digit_ids, device=device)
+    dpos = torch.tensor(template.digit_positions, device=device)
+    ids = torch.tensor(template.encode_cents([0] * NUM_ACTIONS)[:-1], device=device).expand(B, -1).clone()
+    ids[:, dpos] = digit_ids[digits.to(device)]
+    end = int(dpos[-1])
+    chunk = torch.cat([inputs_embeds, embed(ids[:, :end]).to(inputs_embeds.dtype)], dim=1)
+    mask = torch.cat([attention_mask, attention_mask.new_ones(B, end)], dim=1)
+    pos = torch.cat([_positions(attention_mask),
+                     attention_mask.sum(1)[:, None] + torch.arange(end, device=device)[None]], dim=1)
+    logits = model(inputs_embeds=chunk, attention_mask=mask, position_ids=pos, logits_to_keep=dpos - 1 + L).logits
+    return logits[..., digit_ids].float().softmax(-1)
+
+
+def expected_hundredths(digit_probs: torch.Tensor) -> torch.Tensor:
+    """(B, 18, 10) digit distributions -> (B, 6) each number's expected value in hundredths
+    (d.dd: 100 x E[units] + 10 x E[tenths] + E[hundredths]), each digit's expectation taken
+    given the greedy digits before it (`digit_distributions`)."""
+    mean = (digit_probs * torch.arange(10, dtype=digit_probs.dtype, device=digit_probs.device)).sum(-1)
+    place = torch.tensor([100.0, 10.0, 1.0], dtype=mean.dtype, device=mean.device)
+    return (mean.view(-1, NUM_ACTIONS, DIGITS_PER_NUMBER) * place).sum(-1)
 
 
 @torch.no_grad()

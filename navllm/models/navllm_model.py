@@ -35,7 +35,9 @@ API:
   NavLLM(cfg_model, llm, tokenizer, obs_encoder=None, obs_dim=None, history_dim=None, prompt_cfg=None)
   .forward(batch) -> scalar loss (cross-entropy on the answer tokens only)
   .act(batch, decode=None) -> NavLLMOutput(actions (B,), probs (B, 6), parse_failures, failed, texts)
-       decode: `constrained` (default; forced template + greedy digits, or exact phrase scoring)
+       decode: `constrained` (default; forced template + greedy digits, or exact phrase scoring),
+       `expected` (the distribution form: each number's expected value under the model's digit
+       distributions, navllm.models.decoding; the action form scores phrases as constrained)
        or `generate` (transformers' generate + the text parser)
   .soft_tokens(batch), .prompts(batch, training), .splice(batch, answers, padding_side)  building blocks
   .trainable_state_dict() / .load_trainable(state); save_trainable(model, path) / load_trainable(model, path)
@@ -50,9 +52,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from navllm.models.answers import choose_actions, format_action, parse_answers, round_hundredths
+from navllm.models.answers import (choose_actions, format_action, format_distribution, parse_answers,
+                                   round_hundredths)
 from navllm.models.decoding import (AnswerTemplate, FixedBatch, PrefixCache, answer_length, decode_distribution,
-                                    fixed_batches, generate_answers, score_actions)
+                                    digit_distributions, expected_hundredths, fixed_batches, generate_answers,
+                                    score_actions)
 from navllm.models.prompt import HISTORY_BLOCKS, Prompter, splice
 from navllm.models.targets import DIRECT_TARGETS
 from navllm.sim.actions import NUM_ACTIONS
@@ -60,7 +64,7 @@ from navllm.checkpoints import load_weights, save_weights
 from navllm.devices import autocast
 
 OUTPUTS = ("distribution", "action")
-DECODES = ("constrained", "generate")
+DECODES = ("constrained", "expected", "generate")
 STEP_EXTRA = 2 + 2 + NUM_ACTIONS + 1  # gps, compass cos/sin, previous action one-hot (0 = start)
 
 
@@ -108,7 +112,8 @@ class NavLLMOutput:
     failed: np.ndarray       # (B,) bool: malformed answer, fallback used
     texts: list              # the answers as text
     parse_failures: int = 0
-    cents: np.ndarray | None = None  # (B, 6) the decoded hundredths (constrained distribution decoding only)
+    cents: np.ndarray | None = None  # (B, 6) the greedy digits' hundredths (distribution form, constrained/expected)
+    digit_probs: np.ndarray | None = None  # (B, 18, 10) each digit position's distribution (decode=expected)
 
 
 def _llm_autocast(method):
@@ -254,9 +259,15 @@ class NavLLM(nn.Module):
     # ------------------------------------------------------------------ training / acting
     @_llm_autocast
     def forward(self, batch) -> torch.Tensor:
+        """The mean cross-entropy of the answer tokens (the LLM's own causal-LM loss). The output
+        head runs on the answer positions only: the prompt's 2/3 of the positions need no logits."""
         sp = self.splice(batch, self.answer_ids(batch), "right", training=True)
-        return self.llm(inputs_embeds=sp.inputs_embeds, attention_mask=sp.attention_mask,
-                        position_ids=sp.position_ids, labels=sp.labels).loss
+        hidden = self.llm.get_decoder()(inputs_embeds=sp.inputs_embeds, attention_mask=sp.attention_mask,
+                                        position_ids=sp.position_ids).last_hidden_state
+        labels = sp.labels[:, 1:]                  # position t predicts token t + 1
+        answer = labels != -100
+        logits = self.llm.get_output_embeddings()(hidden[:, :-1][answer])
+        return nn.functional.cross_entropy(logits.float(), labels[answer])
 
     @torch.no_grad()
     @_llm_autocast
@@ -289,17 +300,27 @@ class NavLLM(nn.Module):
             if proposal is None and fallback is not None:
                 proposal = np.stack([round_hundredths(p) for p in fallback])
             texts, cents = [""] * B, np.zeros((B, NUM_ACTIONS), np.int64)
+            digit_probs = np.zeros((B, self.template.n_digits, 10)) if decode == "expected" else None
             for part in parts:
                 pad = part.inputs_embeds.shape[0] - len(part.index)
                 rows_of = np.concatenate([part.index, np.repeat(part.index[:1], pad)])  # as FixedBatch pads
                 res = decode_distribution(self.llm, part.inputs_embeds, part.attention_mask, self.template,
                                           None if proposal is None else proposal[rows_of], self.prefix_cache,
                                           part.text_prefixes, part.prefix_end, fixed_shape=rows is not None)
-                for j, b in enumerate(part.index):
-                    texts[b] = tok.decode(res["ids"][j], skip_special_tokens=True)
-                cents[part.index] = res["cents"][:len(part.index)].cpu().numpy()
+                n = len(part.index)
+                if decode == "expected":
+                    probs = digit_distributions(self.llm, part.inputs_embeds, part.attention_mask, self.template,
+                                                res["digits"])
+                    digit_probs[part.index] = probs[:n].double().cpu().numpy()
+                    for j, b in enumerate(part.index):  # the expected numbers, renormalised, as a sentence
+                        texts[b] = format_distribution(expected_hundredths(probs[j:j + 1])[0].double().cpu().numpy())
+                else:
+                    for j, b in enumerate(part.index):
+                        texts[b] = tok.decode(res["ids"][j], skip_special_tokens=True)
+                cents[part.index] = res["cents"][:n].cpu().numpy()
             parsed = parse_answers(texts, "distribution", fallback)  # same numbers, same fallback rule
-            return NavLLMOutput(parsed.actions, parsed.probs, parsed.failed, texts, parsed.failures, cents)
+            return NavLLMOutput(parsed.actions, parsed.probs, parsed.failed, texts, parsed.failures, cents,
+                                digit_probs)
         scores = torch.zeros(B, NUM_ACTIONS)
         for part in parts:
             scores[torch.as_tensor(part.index)] = score_actions(

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Mapping, Sequence
@@ -41,15 +42,21 @@ from navllm import checkpoints
 log = logging.getLogger(__name__)
 
 
-SAMPLINGS = ("uniform", "inflection")
+SAMPLINGS = ("uniform", "inflection", "stop_oversample")
 
 
 @dataclass
 class FinetuneConfig:
-    """The schema of conf/training/finetune.yaml (cfg.training.finetune); defaults are its values."""
+    """The schema of conf/training/finetune.yaml (cfg.training.finetune); defaults are its values.
 
-    episodes: int = 9600          # demonstrations whose steps form the training set
-    iterations: int = 80_000      # the paper: 80k iterations ...
+    The budget is stated in one of two ways: `epochs` over the training pairs (every target step
+    of the demonstrations used; how many that is, `pairs_per_epoch`, comes from the data and is
+    logged), iterations = ceil(epochs * pairs_per_epoch / batch_size); or a fixed `iterations`
+    count, as the paper states its budget (80k iterations of 6 pairs). Set the other to null."""
+
+    episodes: int | None = 9600   # demonstrations whose steps form the training set (null: every train demo)
+    epochs: float | None = None   # passes over the training pairs (null: `iterations` sets the budget)
+    iterations: int | None = 80_000  # the paper: 80k iterations ...
     batch_size: int = 6           # ... of 6 observation-action pairs
     lr: float = 1e-4              # AdamW, linear warm-up then linear decay to 0
     warmup: int = 100
@@ -58,24 +65,72 @@ class FinetuneConfig:
     checkpoint_every: int = 500
     log_every: int = 50
     seed: int = 0
-    # How a minibatch draws its pairs: `uniform` (the paper: every pair alike) or `inflection`
-    # (the collector's own BC weighting, PIRLNav's: a step whose action differs from the
-    # previous one, every STOP among them, is drawn 1 / inflection-rate times as often)
+    # How minibatches draw their pairs: `uniform` (the paper: every pair alike; here each epoch
+    # is one seeded shuffle of the pairs, so an epoch draws every pair once), `inflection` (the
+    # collector's own BC weighting, PIRLNav's: a step whose action differs from the previous
+    # one, every STOP among them, is drawn 1 / inflection-rate times as often) or
+    # `stop_oversample` (a STOP step is drawn `stop_weight` times as often as any other step)
     sampling: str = "uniform"
+    stop_weight: float = 10.0
+    # The held-out learning curve (navllm.training.heldout): every `heldout_every` iterations
+    # (0: never) the model is scored teacher-forced on `heldout_pairs` steps (a fixed sample;
+    # null: all) of demonstrations in the VAL homes; at the end also the soft-token shuffle.
+    heldout_every: int = 2000
+    heldout_pairs: int | None = 1000
 
     def __post_init__(self) -> None:
         if self.sampling not in SAMPLINGS:
             raise ValueError(f"training.finetune.sampling={self.sampling!r}; expected one of {SAMPLINGS} "
-                             "(uniform: the paper's; inflection: PIRLNav's inflection weighting)")
-        for key in ("episodes", "iterations", "batch_size", "checkpoint_every", "log_every"):
+                             "(uniform: the paper's; inflection: PIRLNav's inflection weighting; "
+                             "stop_oversample: STOP steps stop_weight times as often)")
+        if (self.epochs is None) == (self.iterations is None):
+            raise ValueError(f"training.finetune.epochs={self.epochs} and iterations={self.iterations}: set exactly "
+                             "one budget (e.g. training.finetune.epochs=2 training.finetune.iterations=null)")
+        if self.epochs is not None and not self.epochs > 0:
+            raise ValueError(f"training.finetune.epochs={self.epochs}: must be > 0")
+        for key in ("episodes", "iterations", "heldout_pairs"):
+            if getattr(self, key) is not None and getattr(self, key) < 1:
+                raise ValueError(f"training.finetune.{key}={getattr(self, key)}: must be a positive integer "
+                                 f"or null")
+        for key in ("batch_size", "checkpoint_every", "log_every"):
             if getattr(self, key) < 1:
                 raise ValueError(f"training.finetune.{key}={getattr(self, key)}: must be a positive integer; "
                                  f"set training.finetune.{key}=1 or more")
-        if self.warmup < 0:
-            raise ValueError(f"training.finetune.warmup={self.warmup}: must be >= 0 (0: no warm-up)")
-        for key in ("lr", "max_grad_norm"):
+        for key in ("warmup", "heldout_every"):
+            if getattr(self, key) < 0:
+                raise ValueError(f"training.finetune.{key}={getattr(self, key)}: must be >= 0 (0: none)")
+        for key in ("lr", "max_grad_norm", "stop_weight"):
             if not getattr(self, key) > 0:
                 raise ValueError(f"training.finetune.{key}={getattr(self, key)}: must be > 0")
+
+
+@dataclass(frozen=True)
+class Budget:
+    """What a fine-tuning run draws: `iterations` minibatches of `batch_size` pairs, `epochs`
+    passes over the `pairs_per_epoch` training pairs."""
+    pairs_per_epoch: int
+    epochs: float
+    iterations: int
+    batch_size: int
+
+    @property
+    def draws(self) -> int:
+        return self.iterations * self.batch_size
+
+
+def finetune_budget(cfg: FinetuneConfig, pairs_per_epoch: int) -> Budget:
+    if cfg.iterations is not None:
+        return Budget(pairs_per_epoch, cfg.iterations * cfg.batch_size / max(pairs_per_epoch, 1), cfg.iterations,
+                      cfg.batch_size)
+    return Budget(pairs_per_epoch, float(cfg.epochs), math.ceil(cfg.epochs * pairs_per_epoch / cfg.batch_size),
+                  cfg.batch_size)
+
+
+def training_pool(examples: dict[str, torch.Tensor]) -> torch.Tensor:
+    """The example indices that are targets (perturbation steps are not; no mask: all)."""
+    if "train_mask" not in examples:
+        return torch.arange(len(examples["actions"]))
+    return torch.nonzero(examples["train_mask"]).squeeze(1)
 
 
 # --- examples ------------------------------------------------------------------------
@@ -169,14 +224,20 @@ def collision_check_changed(ex: dict[str, torch.Tensor], idx: torch.Tensor, mix_
 
 
 FINAL = "navllm_trainable.safetensors"  # what finetune writes into its workdir
+HELDOUT_FILE = "heldout.json"  # ... and, with held-out examples, their final scores and shuffle
 
 
-def draw_weights(examples: dict[str, torch.Tensor], pool: torch.Tensor, sampling: str) -> torch.Tensor | None:
+def draw_weights(examples: dict[str, torch.Tensor], pool: torch.Tensor, sampling: str,
+                 stop_weight: float = 10.0) -> torch.Tensor | None:
     """Per-pool-entry draw weights (None: uniform). `inflection`: w = c at a step whose action
     differs from the step before it in its episode, else 1, c = 1 / the pool's inflection rate
-    (as navllm.training.il weights the collector's BC loss)."""
+    (as navllm.training.il weights the collector's BC loss). `stop_oversample`: w = stop_weight
+    at a STOP step, else 1."""
     if sampling == "uniform":
         return None
+    if sampling == "stop_oversample":
+        stops = examples["actions"][pool] == STOP
+        return torch.where(stops, float(stop_weight), 1.0).double() if stops.any() else None
     prev = examples["prev_actions"][pool]  # 0 at an episode start, else the previous action + 1
     inflection = (prev > 0) & (prev - 1 != examples["actions"][pool])
     if not inflection.any():
@@ -185,22 +246,52 @@ def draw_weights(examples: dict[str, torch.Tensor], pool: torch.Tensor, sampling
     return torch.where(inflection, coef, 1.0).double()
 
 
-def _lr_at(step: int, cfg: FinetuneConfig) -> float:
+class Draws:
+    """Minibatch t's pool entries, a function of (seed, t) alone (a resumed run draws what an
+    uninterrupted one would). Uniform: epoch e is one seeded shuffle of the pool and minibatches
+    read it in order, so every pair is drawn once per epoch; weighted: independent draws with
+    replacement."""
+
+    def __init__(self, pool: torch.Tensor, weights: torch.Tensor | None, batch_size: int, seed: int):
+        self.pool, self.weights, self.batch_size, self.seed = pool, weights, batch_size, seed
+        self._epochs: dict[int, torch.Tensor] = {}
+
+    def _shuffle(self, epoch: int) -> torch.Tensor:
+        if epoch not in self._epochs:
+            self._epochs = {epoch: torch.randperm(len(self.pool), generator=torch.Generator().manual_seed(
+                self.seed * 1_000_003 + epoch))}  # one epoch at a time in memory
+        return self._epochs[epoch]
+
+    def __call__(self, step: int) -> torch.Tensor:
+        if self.weights is not None:
+            g = torch.Generator().manual_seed(self.seed * 1_000_003 + step)
+            return self.pool[torch.multinomial(self.weights, self.batch_size, replacement=True, generator=g)]
+        n = len(self.pool)
+        at = torch.arange(step * self.batch_size, (step + 1) * self.batch_size)
+        order = torch.cat([self._shuffle(int(e))[at[at // n == e] % n] for e in torch.unique(at // n)])
+        return self.pool[order]
+
+
+def _lr_at(step: int, cfg: FinetuneConfig, iterations: int) -> float:
     warm = min(1.0, (step + 1) / max(1, cfg.warmup))
-    decay = max(0.0, 1.0 - step / max(1, cfg.iterations))
+    decay = max(0.0, 1.0 - step / max(1, iterations))
     return cfg.lr * warm * decay
 
 
 def finetune(model, examples: dict[str, torch.Tensor], ft_cfg: Mapping, model_cfg: Mapping,
              workdir: str | Path, log_metric: Callable[[str, float, int], None] | None = None,
-             progress: bool = True) -> Path:
+             progress: bool = True, heldout: dict[str, torch.Tensor] | None = None) -> Path:
     """Train `model.trainable_parameters()`; returns `workdir/FINAL` (the trainable tensors).
     Resumes from the latest checkpoint in `workdir`, which is deleted once FINAL is written.
 
-    Minibatch t is drawn from (seed, t) alone and the checkpoint holds the state of the
-    model's RNG (it draws each training prompt's paraphrase), so a resumed run matches an
-    uninterrupted one.
+    Minibatch t is drawn from (seed, t) alone (`Draws`) and the checkpoint holds the state of
+    the model's RNG (it draws each training prompt's paraphrase), so a resumed run matches an
+    uninterrupted one. `heldout`: examples of the val homes' demonstrations, scored every
+    `heldout_every` iterations (navllm.training.heldout; metric step = pairs seen) and, at the
+    end, with their soft tokens shuffled.
     """
+    from navllm.training import heldout as scoring
+
     cfg = to_dataclass(FinetuneConfig, ft_cfg)
     workdir = Path(workdir)
     final = workdir / FINAL
@@ -223,46 +314,70 @@ def finetune(model, examples: dict[str, torch.Tensor], ft_cfg: Mapping, model_cf
         start = saved.step
         log.info("finetune: resuming at iteration %d", start)
 
-    # the steps that are targets (perturbation steps are not; examples without a mask: all)
-    pool = torch.nonzero(examples["train_mask"]).squeeze(1) if "train_mask" in examples \
-        else torch.arange(len(examples["actions"]))
+    pool = training_pool(examples)
     if len(pool) == 0:
         raise ValueError("finetune: no example is a training target (every train_mask is 0); "
                          "check demos.perturbation (train_on_perturbations or lower prob)")
-    weights = draw_weights(examples, pool, cfg.sampling)
+    budget = finetune_budget(cfg, len(pool))
+    log.info("finetune: %d pairs per epoch, %.3f epochs: %d iterations of %d pairs", budget.pairs_per_epoch,
+             budget.epochs, budget.iterations, budget.batch_size)
+    for name, value in (("pairs_per_epoch", budget.pairs_per_epoch), ("epochs", budget.epochs),
+                        ("iterations", budget.iterations)):
+        log_metric(f"finetune/{name}", float(value), 0)
+    weights = draw_weights(examples, pool, cfg.sampling, cfg.stop_weight)
     if weights is not None:
         stops = examples["actions"][pool] == STOP
         log.info("finetune: %s sampling draws STOP steps %.4f of the time (uniform: %.4f)", cfg.sampling,
                  float(weights[stops].sum() / weights.sum()), float(stops.float().mean()))
+    draws = Draws(pool, weights, cfg.batch_size, cfg.seed)
     changed = collision_check_changed(examples, pool, w, collision_check, output, direct_target)
     log_metric("collision_check_changed", changed, 0)
     log.info("finetune: the collision check changed %.4f of %d training targets", changed, len(pool))
+    scorer = None
+    if heldout is not None and cfg.heldout_every > 0:
+        scorer = scoring.HeldOut(heldout, model_cfg, cfg.heldout_pairs, seed=cfg.seed)
+        log.info("finetune: held-out curve on %d val pairs every %d iterations", len(scorer.index),
+                 cfg.heldout_every)
+
+    def score_heldout(step: int) -> dict[str, float]:
+        scores = scorer.score(model)
+        for name, value in scores.items():
+            log_metric(f"heldout/{name}", value, step * cfg.batch_size)  # x: pairs seen
+        model.train()
+        return scores
+
     model.train()
-    bar = tqdm(range(start, cfg.iterations), desc="finetune", disable=not progress, unit="it",
-               initial=start, total=cfg.iterations)
+    bar = tqdm(range(start, budget.iterations), desc="finetune", disable=not progress, unit="it",
+               initial=start, total=budget.iterations)
     running = None
     for step in bar:
-        g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
-        idx = pool[torch.randint(len(pool), (cfg.batch_size,), generator=g) if weights is None else
-                   torch.multinomial(weights, cfg.batch_size, replacement=True, generator=g)]
-        batch = make_batch(examples, idx, history, window, w, collision_check, output, direct_target)
+        if scorer is not None and step % cfg.heldout_every == 0:
+            score_heldout(step)
+        batch = make_batch(examples, draws(step), history, window, w, collision_check, output, direct_target)
         for group in optimizer.param_groups:
-            group["lr"] = _lr_at(step, cfg)
+            group["lr"] = _lr_at(step, cfg, budget.iterations)
         loss = model(batch)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
         optimizer.step()
         running = loss.item() if running is None else 0.95 * running + 0.05 * loss.item()
-        if step % cfg.log_every == 0 or step == cfg.iterations - 1:
+        if step % cfg.log_every == 0 or step == budget.iterations - 1:
             log_metric("finetune/loss", loss.item(), step)
             log_metric("finetune/loss_smoothed", running, step)
             log_metric("finetune/grad_norm", float(grad_norm), step)
-            log_metric("finetune/lr", _lr_at(step, cfg), step)
+            log_metric("finetune/lr", _lr_at(step, cfg, budget.iterations), step)
             bar.set_postfix(loss=f"{running:.3f}")
-        if (step + 1) % cfg.checkpoint_every == 0 and step + 1 < cfg.iterations:
+        if (step + 1) % cfg.checkpoint_every == 0 and step + 1 < budget.iterations:
             checkpoints.save_checkpoint(workdir, step + 1, model.trainable_state_dict(), optimizer,
                                         {"paraphrase_rng": json.dumps(model.rng.bit_generator.state)})
+    if scorer is not None:
+        scores = score_heldout(budget.iterations)
+        shuffle = scorer.shuffle(model, seed=cfg.seed)
+        for name, value in shuffle.items():
+            log_metric(f"shuffle/{name}", value, budget.iterations * cfg.batch_size)
+        (workdir / HELDOUT_FILE).write_text(json.dumps({"pairs": int(len(scorer.index)), "heldout": scores,
+                                                        "shuffle": shuffle}, indent=2))
     model.eval()
     checkpoints.save_weights(final, model.trainable_state_dict())
     checkpoints.remove_checkpoints(workdir)

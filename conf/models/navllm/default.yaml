@@ -4,7 +4,9 @@
 name: navllm
 history: collector         # collector (IL policy GRU features) | consecutive_obs | none (no_ft)
 output: distribution       # distribution (the paper's sentence) | action (direct_action)
-decode: constrained        # constrained (template + greedy digits / exact phrase scoring) | generate
+decode: constrained        # constrained (template + greedy digits / exact phrase scoring; the greedy reading)
+                           # | expected (each number's expected value under the digit distributions)
+                           # | generate (transformers' generate + the parser)
 mix_weight: 0.8            # P = renorm(zero_colliding(w * P_SOTA + (1 - w) * P_gt)), w in [0, 1]
 collision_check: true      # false: the no_collision_check variant
 direct_target: demo        # output=action learns: demo (the demonstrated action after the collision
