@@ -509,7 +509,7 @@ def test_findings_open_report_md(store):
             assert f.verdict == verdict(f.delta, "Collisions" in f.claim)
         line = next(line for line in md.splitlines() if f.claim in line and f.source in line)
         assert f"**{f.verdict}**" in line and f.paper in line
-    assert len(report.findings) == 8 + 6 + 3 + 6 + 1
+    assert len(report.findings) == 8 + 6 + 4 + 6 + 1  # Table 3: collisions per episode and per step
     ours_il = next(line for line in md.splitlines() if "Ours vs IL, both sampled" in line and "Success" in line)
     assert "IL 0.5980" in ours_il and "Ours 0.6790" in ours_il  # the paper's numbers beside ours
 

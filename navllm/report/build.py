@@ -155,11 +155,14 @@ def render_markdown(sel: Selection, results: dict[str, MethodResult], figures: d
     parts += ["## Tables", tables.markdown_grouped_table(TABLE1, results, profile),
               tables.markdown_grouped_table(TABLE2, results, profile),
               tables.markdown_table3(results, profile),
+              tables.markdown_shuffle_table(sel.chosen, profile),
               tables.markdown_grouped_table(MODE_TABLE, results, profile),
               tables.markdown_category_table(results, profile),
               _figure_md(figures["category"])]
     parts += ["## Figures", _figure_md(figures["mix_weight"]), _figure_md(figures["direct_action"]),
               _figure_md(figures["no_collision_check"]), _figure_md(figures["learning_curves"])]
+    parts += [_figure_md(figures[f"heldout_{v}"]) for v in tables.FINETUNED_VARIANTS]
+    parts += [_figure_md(figures["finetune_data"])]
     parts += ["## Appendix: where every number comes from",
               "Every cell traces to the eval run below (open it with `mlflow ui "
               f"--backend-store-uri {sel.tracking_uri}`).", tables.markdown_appendix(results),
@@ -210,10 +213,12 @@ def render_latex(sel: Selection, results: dict[str, MethodResult], figures: dict
         tables.latex_grouped_table(TABLE1, results, profile, "tbl:sota_bc"),
         tables.latex_grouped_table(TABLE2, results, profile, "tbl:variants"),
         tables.latex_table3(results, profile),
+        tables.latex_shuffle_table(sel.chosen, profile),
         tables.latex_grouped_table(MODE_TABLE, results, profile, "tbl:modes"),
         tables.latex_category_table(results, profile),
     ]
-    for key in ("category", "mix_weight", "direct_action", "no_collision_check", "learning_curves"):
+    for key in ("category", "mix_weight", "direct_action", "no_collision_check", "learning_curves",
+                *(f"heldout_{v}" for v in tables.FINETUNED_VARIANTS), "finetune_data"):
         item = figures[key]
         if isinstance(item, figs.Figure):
             body += [r"\begin{figure}[t!]", r"\centering",
@@ -298,6 +303,14 @@ def build_report(cfg: DictConfig) -> Report:
                                                "no_collision_check", "collisions", out_dir, profile))
         attempt("learning_curves", "Learning curves of the RL baselines",
                 lambda: figs.learning_curve_figure(sel.chosen, out_dir, profile))
+        for variant in tables.FINETUNED_VARIANTS:  # the held-out learning curve of each fine-tuned variant
+            attempt(f"heldout_{variant}", f"Held-out learning curve: {variant}",
+                    lambda v=variant: figs.heldout_curve_figure(sel.chosen.get(v), v, out_dir, profile))
+        attempt("finetune_data", "Does Ours improve with data?",
+                lambda: figs.finetune_data_figure(
+                    *figs.finetune_data_runs(*open_experiment(str(cfg.tracking.uri), str(cfg.tracking.experiment),
+                                                              profile), scratch, profile),
+                    out_dir, profile, boot))
 
         client = run_id = None
         if bool(settings.get("log_to_mlflow", True)):

@@ -330,3 +330,113 @@ def learning_curve_figure(chosen: dict[str, EvalRun | None], out_dir: Path, prof
                f"(sampled actions, training homes). Frames trained: {frames}. The paper's DD-PPO and "
                "RL-FT baselines trained on hundreds of millions of frames.")
     return Figure(name, "Learning curves of the RL baselines", caption)
+
+
+# --- fine-tuning: the held-out learning curve and the data-scale study --------------------
+
+HELDOUT_RATES = ("accuracy", "stop_recall", "stop_precision", "follow_rate", "blocked_forward_rate")
+FINETUNE_STAGE = "finetune"  # the eval run's upstream tag naming its fine-tuning run
+
+
+def heldout_curve_figure(run: EvalRun | None, variant: str, out_dir: Path, profile: str) -> Figure:
+    """The fine-tuning run's held-out teacher-forced scores (heldout/*, navllm.training.heldout)
+    against the pairs seen, for one fine-tuned variant's chosen eval run."""
+    train_id = run.upstream.get(FINETUNE_STAGE) if run is not None else None
+    if train_id is None:
+        raise Skipped(f"no test eval run of {variant} with a fine-tuning run "
+                      f"(`python -m navllm.run +variant={variant} profile={profile}`)")
+    history = {key: sorted((m.step, m.value) for m in run.client.get_metric_history(train_id, f"heldout/{key}"))
+               for key in ("nll",) + HELDOUT_RATES}
+    if not history["nll"]:
+        raise Skipped(f"{variant}'s fine-tuning run {train_id[:8]} logged no heldout/nll (it ran with "
+                      "training.finetune.heldout_every=0, or before the held-out curve existed)")
+    label = METHODS[variant].label if variant in METHODS else variant
+    fig, (left, right) = plt.subplots(1, 2, figsize=(10, 3.8))
+    steps, values = zip(*history["nll"])
+    left.plot(steps, values, marker=".", color="black")
+    left.set_ylabel("answer NLL per token (val demos)")
+    for key in HELDOUT_RATES:
+        if history[key]:
+            s, v = zip(*history[key])
+            right.plot(s, v, marker=".", label=key.replace("_", " "))
+    right.set_ylabel("share of val demo steps")
+    right.set_ylim(-0.02, 1.02)
+    right.legend(fontsize=7)
+    for ax in (left, right):
+        ax.set_xlabel("training pairs seen")
+        ax.grid(alpha=0.3)
+    fig.suptitle(f"{label}: teacher-forced on the val homes' demonstrations", fontsize=10)
+    fig.tight_layout()
+    name = f"figures/heldout_{variant}.png"
+    _save(fig, out_dir / name)
+    final = ", ".join(f"{k.replace('_', ' ')} {history[k][-1][1]:.3f}" for k in ("nll",) + HELDOUT_RATES
+                      if history[k])
+    params = run.client.get_run(train_id).data.params
+    budget = (f"{params['pairs_per_epoch']} pairs per epoch, {params['epochs']} epochs, {params['iterations']} "
+              "iterations" if "pairs_per_epoch" in params else "budget not logged")
+    caption = (f"{label}'s fine-tuning run `{train_id[:8]}` ({budget}), scored every "
+               "`training.finetune.heldout_every` iterations on demonstrations in the val homes, teacher-forced "
+               "(the demonstrator's observations and history; the model acts as in evaluation): accuracy = the "
+               "demonstrated action, follow rate = the collector's most likely action, blocked forward = move "
+               "forward where the collision check zeroes it. Ground truth scores here, it never feeds an "
+               f"evaluated agent. Last point: {final}.")
+    return Figure(name, f"Held-out learning curve: {label}", caption)
+
+
+def finetune_data_figure(points: list[tuple[int, EvalRun]], il_val: EvalRun | None, out_dir: Path,
+                         profile: str, boot: HierarchicalBootstrap) -> Figure:
+    """Val success and SoftSPL of `full` against its fine-tuning pairs (the finetune_data sweep's
+    trials: (pairs per epoch, val eval run)), with intervals; IL's val figure as a reference line."""
+    if len(points) < 2:
+        raise Skipped(f"needs val trials of the finetune_data sweep at two or more data sizes, found "
+                      f"{len(points)}; run `python -m navllm.run -m +sweep=finetune_data profile={profile}`")
+    points = sorted(points, key=lambda p: p[0])
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    numbers = []
+    for ax, metric, label in ((axes[0], "success", "Success"), (axes[1], "soft_spl", "SoftSPL")):
+        est = [boot.estimate([r.episodes], metric, stream=f"data {pairs}") for pairs, r in points]
+        xs = [p[0] for p in points]
+        ax.errorbar(xs, [e.mean for e in est], yerr=_yerr(est), marker="o", capsize=3, label="Ours (full)")
+        if il_val is not None and il_val.episodes is not None and metric in il_val.episodes:
+            ref = boot.estimate([il_val.episodes], metric, stream="il val")
+            ax.axhline(ref.mean, color="gray", ls="--", label=f"IL, val ({ref.mean:.3f})")
+        ax.set_xscale("log")
+        ax.set_xlabel("fine-tuning pairs (per epoch)")
+        ax.set_ylabel(f"val {label}")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        numbers.append(f"{label}: " + ", ".join(f"{x:,} pairs {e.mean:.3f} [{e.low:.3f}, {e.high:.3f}]"
+                                                 for x, e in zip(xs, est)))
+    fig.tight_layout()
+    name = "figures/finetune_data.png"
+    _save(fig, out_dir / name)
+    caption = ("Ours fine-tuned on the first N train demonstrations (the `finetune_data` sweep, "
+               "`training.finetune.episodes`; the budget stays in epochs over those pairs), evaluated on val. "
+               + "; ".join(numbers) + "." + ("" if il_val is not None else " No IL val run for the reference line "
+                                             f"(`python -m navllm.run +variant=il profile={profile} eval.split=val`)."))
+    return Figure(name, "Does Ours improve with data?", caption)
+
+
+def finetune_data_runs(client, experiment_id: str, scratch: Path, profile: str
+                       ) -> tuple[list[tuple[int, EvalRun]], EvalRun | None]:
+    """The finetune_data sweep's FINISHED val trials of `full` as (pairs per epoch, eval run), the
+    latest per size, and the latest FINISHED IL eval run on val (the reference line), if any."""
+    from navllm.report.store import PARENT_TAG, search_eval_runs
+
+    runs = [EvalRun(r, client, scratch) for r in search_eval_runs(client, experiment_id)]
+    runs = [r for r in runs if r.run.info.status == "FINISHED" and r.tags.get("navllm.profile", profile) == profile
+            and r.identity is not None and r.identity["split"] == "val"]
+    studies: dict[str, str] = {}
+    by_pairs: dict[int, EvalRun] = {}
+    for r in sorted((r for r in runs if r.variant == OURS and r.is_sweep_trial), key=lambda r: r.start_time):
+        parent = r.tags[PARENT_TAG]
+        if parent not in studies:
+            studies[parent] = client.get_run(parent).data.tags.get("navllm.sweep", "")
+        train_id = r.upstream.get(FINETUNE_STAGE)
+        if not studies[parent].startswith("finetune_data") or train_id is None or r.episodes is None:
+            continue
+        pairs = client.get_run(train_id).data.params.get("pairs_per_epoch")
+        if pairs is not None:
+            by_pairs[int(pairs)] = r  # the latest trial per size
+    il = [r for r in runs if r.variant == "il" and not r.is_sweep_trial and r.episodes is not None]
+    return sorted(by_pairs.items()), (max(il, key=lambda r: r.start_time) if il else None)

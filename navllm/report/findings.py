@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from navllm.report.paper import METHODS, PAPER, PAPER_MIX_WEIGHT, ROWS
 from navllm.report.stats import Estimate, HierarchicalBootstrap
 from navllm.report.store import Selection, same_weight
-from navllm.report.tables import DIGITS, METRIC_LABELS, MethodResult, fmt_est, row_command
+from navllm.report.tables import COLLISION_RATE, DIGITS, METRIC_LABELS, RATES, MethodResult, fmt_est, row_command
 
 HOLDS, REVERSED, INCONCLUSIVE, NOT_RUN = "holds", "reversed", "inconclusive", "not run"
 VERDICT_RULE = (
@@ -41,12 +41,12 @@ VARIANT_PAIRS = [("no_ft", "consecutive_obs"), ("consecutive_obs", "direct_actio
 CLAIMS = (
     [("Table 1", hi, lo, m) for m in ("success", "soft_spl") for lo, hi in ORDER_PAIRS]
     + [("Table 2", hi, lo, m) for m in ("success", "soft_spl") for lo, hi in VARIANT_PAIRS]
-    + [("Table 3", "full", "no_collision_check", m) for m in ("success", "soft_spl", "collisions")]
+    + [("Table 3", "full", "no_collision_check", m) for m in ("success", "soft_spl", "collisions", COLLISION_RATE)]
     + [("Ours vs IL, default modes", "full", "il", m) for m in ("success", "soft_spl")]
     + [("Ours vs IL, both argmax", "full", "il_argmax", m) for m in ("success", "soft_spl")]
     + [("Ours vs IL, both sampled", "full_sampled", "il", m) for m in ("success", "soft_spl")]
 )
-LOWER_IS_BETTER = {"collisions"}
+LOWER_IS_BETTER = {"collisions", COLLISION_RATE}  # collisions per step: beyond the paper (not reported)
 
 
 @dataclass
@@ -97,7 +97,8 @@ def pair_findings(results: dict[str, MethodResult], boot: HierarchicalBootstrap,
             note = "; ".join(f"`{row_command(r, profile)}`" for r in missing)
             out.append(Finding(source, claim, paper, None, NOT_RUN, note))
             continue
-        delta = boot.difference(b.tables, w.tables, metric, better, worse)
+        column, denominator = RATES.get(metric, (metric, None))
+        delta = boot.difference(b.tables, w.tables, column, better, worse, denominator=denominator)
         out.append(Finding(source, claim, paper, delta, verdict(delta, fewer)))
     return out
 
@@ -147,6 +148,8 @@ def _delta_md(f: Finding, metric_digits: int = 3) -> str:
 
 
 def _digits(f: Finding) -> int:
+    if METRIC_LABELS[COLLISION_RATE] in f.claim:
+        return DIGITS[COLLISION_RATE]
     return DIGITS.get("collisions", 3) if "Collisions" in f.claim else 3
 
 

@@ -17,10 +17,16 @@ PARSE_RATE = "parse_failure_rate"  # parse failures per step (NavLLM rows): a ra
 # steps that took the IL collector's most likely action, per step (NavLLM rows with the
 # collector: full, direct_action, no_collision_check, sweep trials): a ratio of sums
 FOLLOW_RATE = "suggestion_follow_rate"
+# collisions per step (every row; beyond the paper, which counts per episode): a ratio of sums,
+# so that an agent that never stops and plays every step is not charged for its episode length
+COLLISION_RATE = "collisions_per_step"
+RATES = {PARSE_RATE: ("parse_failures", "steps"), FOLLOW_RATE: ("followed_suggestion", "steps"),
+         COLLISION_RATE: ("collisions", "steps")}  # rate -> (numerator, denominator) columns
 METRIC_LABELS = {"success": "Success", "soft_spl": "SoftSPL", "spl": "SPL",
                  "collisions": "Collisions", "distance_to_goal": "Distance to goal",
-                 PARSE_RATE: "Parse-failure rate", FOLLOW_RATE: "Follow rate"}
-DIGITS = {"collisions": 2, "distance_to_goal": 2, PARSE_RATE: 4, FOLLOW_RATE: 3}
+                 PARSE_RATE: "Parse-failure rate", FOLLOW_RATE: "Follow rate",
+                 COLLISION_RATE: "Collisions per step"}
+DIGITS = {"collisions": 2, "distance_to_goal": 2, PARSE_RATE: 4, FOLLOW_RATE: 3, COLLISION_RATE: 4}
 NOT_RUN = "not run"
 
 
@@ -79,6 +85,8 @@ def compute_results(rows: dict[str, list[EvalRun]], boot: HierarchicalBootstrap
             tables = res.tables
             for m in METRICS:
                 res.est[m] = boot.estimate(tables, m, stream=key)
+            if all("steps" in t for t in tables):
+                res.est[COLLISION_RATE] = boot.estimate(tables, "collisions", stream=key, denominator="steps")
             if res.is_navllm:
                 res.est[PARSE_RATE] = boot.estimate(tables, "parse_failures", stream=key,
                                                     denominator="steps")
@@ -101,6 +109,8 @@ def compute_results(rows: dict[str, list[EvalRun]], boot: HierarchicalBootstrap
         if key != OURS and res.ran and ours is not None and ours.ran:
             for m in METRICS:
                 res.diff[m] = boot.difference(res.tables, ours.tables, m, key, OURS)
+            res.diff[COLLISION_RATE] = boot.difference(res.tables, ours.tables, "collisions", key, OURS,
+                                                       denominator="steps")
     return results
 
 
@@ -212,7 +222,8 @@ def markdown_table3(results: dict[str, MethodResult], profile: str) -> str:
               f"{name} (paper)", "Ours (paper)"]
     rows = [["Mode", o.mode, u.mode, "", "", ""]]
     for m, label in (("success", "Success (↑)"), ("soft_spl", "SoftSPL (↑)"),
-                     ("collisions", "Collision count (↓)"), (PARSE_RATE, "Parse-failure rate"),
+                     ("collisions", "Collision count (↓)"),
+                     (COLLISION_RATE, "Collisions per step (↓; beyond the paper)"), (PARSE_RATE, "Parse-failure rate"),
                      (FOLLOW_RATE, "Follow rate")):
         cell_o = fmt_est(o.est.get(m), m) if o.ran else f"{NOT_RUN}: `{row_command(o, profile)}`"
         cell_u = fmt_est(u.est.get(m), m) if u.ran else f"{NOT_RUN}: `{row_command(u, profile)}`"
@@ -367,7 +378,9 @@ def latex_table3(results: dict[str, MethodResult], profile: str) -> str:
         rf"Mode & & & {o.mode} & {u.mode} & \\",
     ]
     for m, label in (("success", r"Success ($\uparrow$)"), ("soft_spl", r"Soft SPL ($\uparrow$)"),
-                     ("collisions", r"Collision Count ($\downarrow$)"), (PARSE_RATE, "Parse-failure rate"),
+                     ("collisions", r"Collision Count ($\downarrow$)"),
+                     (COLLISION_RATE, r"Collisions per step ($\downarrow$; beyond the paper)"),
+                     (PARSE_RATE, "Parse-failure rate"),
                      (FOLLOW_RATE, "Follow rate")):
         cells = [label, paper_value(other, m), paper_value(ours, m)]
         for res in (o, u):
@@ -391,3 +404,65 @@ def latex_category_table(results: dict[str, MethodResult], profile: str) -> str:
         body.append(" & ".join([res.row.latex, res.mode, *cells]) + r" \\")
     return _tex_table(f"Success by goal category on profile {tex_escape(profile)} (not in the paper; "
                       f"{ci_label(results, True)}).", "tbl:categories", "c|c|" + "c" * len(cats), body)
+
+
+# --- the soft-token shuffle (teacher-forced, logged by fine-tuning) ------------------------
+
+FINETUNED_VARIANTS = tuple(v for v in NAVLLM_VARIANTS if v != "no_ft")
+SHUFFLE_COLUMNS = [("obs/changed", "Obs shuffled: action changed"), ("obs/nll_rise", "Obs shuffled: NLL rise"),
+                   ("history/changed", "History shuffled: action changed"),
+                   ("history/nll_rise", "History shuffled: NLL rise")]
+SHUFFLE_NOTE = ("Teacher-forced on the val homes' demonstrations at the end of fine-tuning "
+                "(navllm/training/heldout.py): the observation tokens, then the history tokens, are permuted "
+                "across the scored steps (the text prompt stays); *action changed*: the share of steps whose "
+                "chosen action changes; *NLL rise*: the target answer's NLL per token, shuffled minus not. "
+                "Near 0 for both: the answer does not read those tokens.")
+
+
+def finetune_run_metrics(run: EvalRun | None) -> tuple[str, dict[str, float]] | None:
+    """(run id, metrics) of the fine-tuning run upstream of an eval run, or None."""
+    train_id = run.upstream.get("finetune") if run is not None else None
+    if train_id is None:
+        return None
+    return train_id, run.client.get_run(train_id).data.metrics
+
+
+def shuffle_rows(chosen: dict[str, EvalRun | None]) -> list[tuple[str, str, dict[str, float] | None]]:
+    """(variant, fine-tuning run id or "", its shuffle/* metrics or None) per fine-tuned variant."""
+    rows = []
+    for variant in FINETUNED_VARIANTS:
+        found = finetune_run_metrics(chosen.get(variant))
+        if found is None:
+            rows.append((variant, "", None))
+            continue
+        train_id, metrics = found
+        values = {k: metrics[f"shuffle/{k}"] for k, _ in SHUFFLE_COLUMNS if f"shuffle/{k}" in metrics}
+        rows.append((variant, train_id, values or None))
+    return rows
+
+
+def _shuffle_cell(values: dict[str, float] | None, key: str) -> str:
+    if values is None or key not in values:
+        return "-"
+    return f"{values[key]:+.4f}" if key.endswith("nll_rise") else f"{values[key]:.3f}"
+
+
+def markdown_shuffle_table(chosen: dict[str, EvalRun | None], profile: str) -> str:
+    header = ["Variant"] + [label for _, label in SHUFFLE_COLUMNS] + ["Fine-tuning run"]
+    rows = []
+    for variant, train_id, values in shuffle_rows(chosen):
+        name = METHODS[variant].label
+        if not train_id:
+            rows.append([name] + ["-"] * len(SHUFFLE_COLUMNS) + [f"{NOT_RUN}: `{run_command(variant, profile)}`"])
+            continue
+        rows.append([name] + [_shuffle_cell(values, k) for k, _ in SHUFFLE_COLUMNS]
+                    + [f"`{short(train_id)}`" + ("" if values else " (no shuffle/* logged)")])
+    return "### Soft-token shuffle\n\n" + SHUFFLE_NOTE + "\n\n" + _md_table(header, rows)
+
+
+def latex_shuffle_table(chosen: dict[str, EvalRun | None], profile: str) -> str:
+    body = ["Variant & " + " & ".join(tex_escape(label) for _, label in SHUFFLE_COLUMNS) + r" \\", r"\midrule"]
+    for variant, _train_id, values in shuffle_rows(chosen):
+        body.append(" & ".join([METHODS[variant].latex] + [tex_escape(_shuffle_cell(values, k))
+                                                           for k, _ in SHUFFLE_COLUMNS]) + r" \\")
+    return _tex_table(tex_escape(SHUFFLE_NOTE), "tbl:shuffle", "l" + "c" * len(SHUFFLE_COLUMNS), body)
