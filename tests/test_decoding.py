@@ -7,7 +7,7 @@ from transformers.utils import logging
 
 from navllm.models.answers import format_distribution, parse_answers
 from navllm.models.decoding import (AnswerTemplate, PrefixCache, answer_length, decode_distribution,
-                                    generate_answers, score_actions)
+                                    digit_distributions, expected_hundredths, generate_answers, score_actions)
 from navllm.models.llm import build_tiny_llm, load_llm
 from navllm.models.navllm_model import NavLLM, ObsWindow, load_trainable, save_trainable
 from navllm.models.prompt import splice
@@ -118,6 +118,36 @@ def test_constrained_equals_greedy_generate_on_trained_model(trained):
     assert res["forwards"] < 18
     out_c, out_g = model.act(batch), model.act(batch, "generate")
     assert (out_c.actions == out_g.actions).all() and out_c.texts == out_g.texts and out_c.parse_failures == 0
+
+
+def test_expected_decoding_reads_the_digit_distributions_under_the_greedy_digits(trained):
+    model = trained
+    batch = goal_batch(np.random.default_rng(6), 8)
+    with torch.no_grad():
+        sp = model.splice(batch, None, "left")
+    greedy = decode_distribution(model.llm, sp.inputs_embeds, sp.attention_mask, model.template)
+    probs = digit_distributions(model.llm, sp.inputs_embeds, sp.attention_mask, model.template, greedy["digits"])
+    assert probs.shape == (8, 18, 10) and torch.allclose(probs.sum(-1), torch.ones(8, 18))
+    assert torch.equal(probs.argmax(-1), greedy["digits"])  # greedy = each position's argmax, given the ones before
+    hundredths = expected_hundredths(probs)
+    means = (probs * torch.arange(10.0)).sum(-1).view(8, 6, 3)
+    assert torch.allclose(hundredths, means[..., 0] * 100 + means[..., 1] * 10 + means[..., 2])
+    out, out_greedy = model.act(batch, "expected", rows=4), model.act(batch, rows=4)
+    expected = hundredths.double().numpy()
+    # printed in hundredths summing to 1.00 (largest remainder: each within 0.01 of its share)
+    assert np.allclose(out.probs, expected / expected.sum(1, keepdims=True), atol=0.0101)
+    assert (out.cents == out_greedy.cents).all() and out.digit_probs.shape == (8, 18, 10)
+    assert (out.actions == out.probs.argmax(1)).all()
+
+
+def test_training_loss_is_the_llms_causal_lm_loss_on_the_answer(trained):
+    model = trained
+    batch = {**goal_batch(np.random.default_rng(7), 6), "paraphrase": np.arange(6) % 3}
+    with torch.no_grad():
+        sp = model.splice(batch, model.answer_ids(batch), "right", training=True)
+        reference = model.llm(inputs_embeds=sp.inputs_embeds, attention_mask=sp.attention_mask,
+                              position_ids=sp.position_ids, labels=sp.labels).loss
+        assert float(model(batch)) == pytest.approx(float(reference), rel=1e-5)
 
 
 def test_prefix_cache_gives_the_uncached_answers(llm_dir):

@@ -97,3 +97,52 @@ def test_finetune_sampling_is_checked():
 
     with pytest.raises(ValueError, match="training.finetune.sampling"):
         FinetuneConfig(sampling="balanced")
+
+
+def test_budget_in_epochs_counts_every_pair_and_uniform_draws_each_once_per_epoch():
+    from navllm.training.finetune import Draws, FinetuneConfig, finetune_budget
+
+    cfg = FinetuneConfig(epochs=2.5, iterations=None, batch_size=6)
+    budget = finetune_budget(cfg, 40)
+    assert (budget.pairs_per_epoch, budget.iterations, budget.draws) == (40, 17, 102)  # ceil(2.5 * 40 / 6)
+    paper = finetune_budget(FinetuneConfig(), 960_000)  # the paper states iterations
+    assert paper.iterations == 80_000 and paper.epochs == pytest.approx(0.5)
+    pool = torch.arange(100, 140)
+    draws = Draws(pool, None, 6, seed=3)
+    first = torch.cat([draws(t) for t in range(budget.iterations)])
+    for epoch in (first[:40], first[40:80]):  # every pair exactly once per epoch, in a new order
+        assert sorted(epoch.tolist()) == pool.tolist()
+    assert not torch.equal(first[:40], first[40:80])
+    assert torch.equal(Draws(pool, None, 6, seed=3)(9), draws(9))  # a function of (seed, t) alone
+
+
+def test_budget_and_sampling_options_are_checked():
+    from navllm.training.finetune import FinetuneConfig, draw_weights
+
+    with pytest.raises(ValueError, match="set exactly one budget"):
+        FinetuneConfig(epochs=1.0)  # iterations is the paper's 80k unless set to null
+    with pytest.raises(ValueError, match="set exactly one budget"):
+        FinetuneConfig(epochs=None, iterations=None)
+    with pytest.raises(ValueError, match="training.finetune.epochs=0"):
+        FinetuneConfig(epochs=0, iterations=None)
+    ex = {"actions": torch.tensor([1, 0, 2, 0])}
+    assert draw_weights(ex, torch.arange(4), "stop_oversample", 5.0).tolist() == [1, 5, 1, 5]
+
+
+def test_heldout_curve_is_logged_per_pairs_seen_with_the_shuffle(model, tmp_path):
+    import json
+
+    from navllm.training.finetune import HELDOUT_FILE
+
+    logged = []
+    cfg = {**FT, "iterations": 12, "heldout_every": 5, "heldout_pairs": 8}
+    finetune(model, examples(np.ones(40, bool)), cfg, MODEL, tmp_path, progress=False,
+             heldout=examples(np.ones(16, bool)), log_metric=lambda *a: logged.append(a))
+    steps = sorted({s for name, _, s in logged if name == "heldout/nll"})
+    assert steps == [0, 30, 60, 72]  # iterations 0, 5, 10 and the end, x = pairs seen (6 per iteration)
+    names = {name for name, _, _ in logged}
+    assert {"heldout/accuracy", "heldout/follow_rate", "heldout/blocked_forward_rate",
+            "finetune/pairs_per_epoch", "shuffle/obs/changed", "shuffle/obs/nll_rise"} <= names
+    assert all(0 <= v <= 1 for name, v, _ in logged if name in ("heldout/accuracy", "heldout/follow_rate"))
+    saved = json.loads((tmp_path / HELDOUT_FILE).read_text())
+    assert saved["pairs"] == 8 and set(saved["shuffle"]) == {"obs/changed", "obs/nll_rise"}  # no history tokens
