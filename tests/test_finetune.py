@@ -117,11 +117,10 @@ def test_budget_in_epochs_counts_every_pair_and_uniform_draws_each_once_per_epoc
 
 
 def test_budget_and_sampling_options_are_checked():
-    from navllm.training.finetune import FinetuneConfig, draw_weights
+    from navllm.training.finetune import FinetuneConfig, draw_weights, finetune_budget
 
-    with pytest.raises(ValueError, match="set exactly one budget"):
-        FinetuneConfig(epochs=1.0)  # iterations is the paper's 80k unless set to null
-    with pytest.raises(ValueError, match="set exactly one budget"):
+    assert finetune_budget(FinetuneConfig(epochs=1.0, iterations=12), 40).iterations == 12  # a count wins
+    with pytest.raises(ValueError, match="both null: set a budget"):
         FinetuneConfig(epochs=None, iterations=None)
     with pytest.raises(ValueError, match="training.finetune.epochs=0"):
         FinetuneConfig(epochs=0, iterations=None)

@@ -8,8 +8,8 @@ defaults:
   - _self_
 
 episodes: 9600        # demonstrations whose steps form the training set (null: every train demo)
-epochs: null          # passes over the training pairs; iterations = ceil(epochs * pairs / batch_size)
-iterations: 80000     # or a fixed count (the paper's); set exactly one of epochs / iterations
+epochs: null          # passes over the training pairs; iterations = ceil(epochs * pairs / batch_size) ...
+iterations: 80000     # ... when this is null; a fixed count (the paper's) wins over epochs
 batch_size: 6
 lr: 1.0e-4            # AdamW; linear warm-up, then linear decay to 0
 warmup: 100

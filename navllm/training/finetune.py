@@ -51,12 +51,13 @@ class FinetuneConfig:
 
     The budget is stated in one of two ways: `epochs` over the training pairs (every target step
     of the demonstrations used; how many that is, `pairs_per_epoch`, comes from the data and is
-    logged), iterations = ceil(epochs * pairs_per_epoch / batch_size); or a fixed `iterations`
-    count, as the paper states its budget (80k iterations of 6 pairs). Set the other to null."""
+    logged), iterations = ceil(epochs * pairs_per_epoch / batch_size), when `iterations` is null;
+    or a fixed `iterations` count, as the paper states its budget (80k iterations of 6 pairs),
+    which then sets the budget whatever `epochs` says (a quick run: training.finetune.iterations=6)."""
 
     episodes: int | None = 9600   # demonstrations whose steps form the training set (null: every train demo)
-    epochs: float | None = None   # passes over the training pairs (null: `iterations` sets the budget)
-    iterations: int | None = 80_000  # the paper: 80k iterations ...
+    epochs: float | None = None   # passes over the training pairs, when iterations is null
+    iterations: int | None = 80_000  # a fixed count, which wins over epochs; the paper: 80k iterations ...
     batch_size: int = 6           # ... of 6 observation-action pairs
     lr: float = 1e-4              # AdamW, linear warm-up then linear decay to 0
     warmup: int = 100
@@ -83,9 +84,9 @@ class FinetuneConfig:
             raise ValueError(f"training.finetune.sampling={self.sampling!r}; expected one of {SAMPLINGS} "
                              "(uniform: the paper's; inflection: PIRLNav's inflection weighting; "
                              "stop_oversample: STOP steps stop_weight times as often)")
-        if (self.epochs is None) == (self.iterations is None):
-            raise ValueError(f"training.finetune.epochs={self.epochs} and iterations={self.iterations}: set exactly "
-                             "one budget (e.g. training.finetune.epochs=2 training.finetune.iterations=null)")
+        if self.epochs is None and self.iterations is None:
+            raise ValueError("training.finetune.epochs and iterations are both null: set a budget (e.g. "
+                             "training.finetune.epochs=2, or training.finetune.iterations=800)")
         if self.epochs is not None and not self.epochs > 0:
             raise ValueError(f"training.finetune.epochs={self.epochs}: must be > 0")
         for key in ("episodes", "iterations", "heldout_pairs"):
