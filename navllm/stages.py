@@ -391,13 +391,27 @@ def align_stage(ctx: RunContext, world: StageOutput, demos: StageOutput, llm: St
     return run_stage(ctx, "align", config, upstream, compute)
 
 
+def save_demo_features(cfg: DictConfig, demo_list: list, il: StageOutput, obs_enc: StageOutput | None,
+                       workdir: Path) -> dict:
+    """Replays `demo_list` and writes its per-step features (navllm.training.finetune.collect_examples)."""
+    from navllm.demos import replay
+    from navllm.models.il_policy import load_policy
+    from navllm.training.finetune import collect_examples, save_examples
+
+    arrays = replay(demo_list, cfg.sim, num_workers=int(cfg.workers), progress=True)
+    device = resolve_device(cfg.device)
+    examples = collect_examples(arrays, load_policy(policy_checkpoint(il)).to(device),
+                                load_obs_encoder_of(cfg, obs_enc).to(device))
+    save_examples(workdir / EXAMPLES_FILE, examples)
+    return {"examples": len(examples["actions"]), "pairs": int(examples["train_mask"].sum()),
+            "episodes": len(arrays)}
+
+
 def examples_stage(ctx: RunContext, world: StageOutput, demos: StageOutput, il: StageOutput,
                    obs_enc: StageOutput | None) -> StageOutput:
     """Per-step features (frozen encoder + frozen history collector) shared by every variant:
     the first `training.finetune.episodes` train demonstrations (null: every one)."""
-    from navllm.demos import load_demos, replay
-    from navllm.models.il_policy import load_policy
-    from navllm.training.finetune import collect_examples, save_examples
+    from navllm.demos import load_demos
 
     cfg = ctx.cfg
     episodes = cfg.training.finetune.episodes
@@ -405,13 +419,7 @@ def examples_stage(ctx: RunContext, world: StageOutput, demos: StageOutput, il: 
     def compute(workdir: Path) -> dict:
         demo_list = load_demos(demos.path(DEMOS_FILE))
         subset = demo_list if episodes is None else demo_list[: max(1, int(episodes))]
-        arrays = replay(subset, cfg.sim, num_workers=int(cfg.workers), progress=True)
-        device = resolve_device(cfg.device)
-        examples = collect_examples(arrays, load_policy(policy_checkpoint(il)).to(device),
-                                    load_obs_encoder_of(cfg, obs_enc).to(device))
-        save_examples(workdir / EXAMPLES_FILE, examples)
-        return {"examples": len(examples["actions"]), "pairs": int(examples["train_mask"].sum()),
-                "episodes": len(arrays)}
+        return save_demo_features(cfg, subset, il, obs_enc, workdir)
 
     upstream = {"world": world, "demos": demos, "train_il": il}
     if obs_enc is not None:
@@ -425,22 +433,13 @@ def heldout_examples_stage(ctx: RunContext, val_world: StageOutput, il: StageOut
                            obs_enc: StageOutput | None) -> StageOutput:
     """examples_stage's features of demonstrations in the VAL homes (the same demonstrator,
     its successful demos), for fine-tuning's held-out learning curve (navllm.training.heldout)."""
-    from navllm.demos import generate_demos, replay, training_demos
-    from navllm.models.il_policy import load_policy
-    from navllm.training.finetune import collect_examples, save_examples
+    from navllm.demos import generate_demos, training_demos
 
     cfg = ctx.cfg
 
     def compute(workdir: Path) -> dict:
-        demo_list = training_demos(generate_demos(load_episodes_of(val_world, "val"), cfg.sim, cfg.demos,
-                                                  progress=True), cfg.demos)
-        arrays = replay(demo_list, cfg.sim, num_workers=int(cfg.workers), progress=True)
-        device = resolve_device(cfg.device)
-        examples = collect_examples(arrays, load_policy(policy_checkpoint(il)).to(device),
-                                    load_obs_encoder_of(cfg, obs_enc).to(device))
-        save_examples(workdir / EXAMPLES_FILE, examples)
-        return {"examples": len(examples["actions"]), "pairs": int(examples["train_mask"].sum()),
-                "episodes": len(arrays)}
+        demo_list = generate_demos(load_episodes_of(val_world, "val"), cfg.sim, cfg.demos, progress=True)
+        return save_demo_features(cfg, training_demos(demo_list, cfg.demos), il, obs_enc, workdir)
 
     upstream = {"world_val": val_world, "train_il": il}
     if obs_enc is not None:
@@ -499,8 +498,6 @@ def finetune_stage(ctx: RunContext, examples: StageOutput, llm: StageOutput | No
         budget = finetune_budget(to_dataclass(FinetuneConfig, cfg.training.finetune), len(training_pool(train)))
         mlflow.log_params({"pairs_per_epoch": budget.pairs_per_epoch, "epochs": round(budget.epochs, 4),
                            "iterations": budget.iterations})
-        log.info("finetune: %d pairs per epoch x %.3f epochs = %d iterations of %d", budget.pairs_per_epoch,
-                 budget.epochs, budget.iterations, budget.batch_size)
         finetune(model, train, cfg.training.finetune, cfg.model, workdir, log_metric=log_metric, progress=True,
                  heldout=load_examples(heldout.path(EXAMPLES_FILE)) if heldout is not None else None)
         return {"trainable_parameters": trainable, "pairs_per_epoch": budget.pairs_per_epoch,

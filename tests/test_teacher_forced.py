@@ -31,7 +31,7 @@ def test_direct_action_answers_are_scored_against_their_targets(tiny_store, tmp_
     assert s["target_shares"][STOP] == 1.0
     # the val homes' demonstrations (tiny: heldout_every > 0), scored as the finetune run's curve
     held = result["heldout"]
-    assert held["pairs"] == 96 and 0 <= held["greedy"]["accuracy"] <= 1 and held["greedy"]["nll"] > 0
+    assert held["pairs"] == 48 and 0 <= held["greedy"]["accuracy"] <= 1 and held["greedy"]["nll"] > 0
     assert set(held["shuffle"]) == {"obs/changed", "obs/nll_rise", "history/changed", "history/nll_rise"}
     assert held["stop_decoding"] == {} and "expected" not in held  # the action form writes no digits
 

@@ -29,7 +29,7 @@ training:
   segmenter: {episodes: 24, steps: 300, batch_size: 16, checkpoint_every: 100}
   # every train demo; a fraction of an epoch keeps CI's fine-tuning at its old ~150 iterations
   finetune: {episodes: null, epochs: 0.12, iterations: null, batch_size: 6, lr: 3.0e-3, warmup: 15,
-             checkpoint_every: 30, log_every: 10, heldout_every: 50, heldout_pairs: 96}
+             checkpoint_every: 30, log_every: 10, heldout_every: 60, heldout_pairs: 48}
   align: {episodes: 8, frame_stride: 3, steps: 40, batch_size: 16, warmup: 5, checkpoint_every: 20, log_every: 10}
   il: {updates: 300, batch_episodes: 8}
   ppo: {updates: 3, num_workers: 2, envs_per_worker: 1, rollout_steps: 16, checkpoint_every: 2}
