@@ -485,8 +485,9 @@ def finetune_stage(ctx: RunContext, examples: StageOutput, llm: StageOutput | No
                    heldout: StageOutput | None = None) -> StageOutput:
     """Fine-tunes NavLLM on `examples`; `heldout` (heldout_examples_stage): the val demos its
     learning curve and soft-token shuffle are scored on (metrics heldout/*, shuffle/*)."""
-    from navllm.training.finetune import FinetuneConfig, finetune, finetune_budget, load_examples, training_pool
     from navllm.config_values import to_dataclass
+    from navllm.training.finetune import FinetuneConfig, finetune, finetune_budget, load_examples, training_pool
+    from navllm.training.heldout import HeldOut
 
     cfg = ctx.cfg
 
@@ -495,11 +496,14 @@ def finetune_stage(ctx: RunContext, examples: StageOutput, llm: StageOutput | No
         trainable = sum(p.numel() for p in model.trainable_parameters())
         mlflow.log_param("trainable_parameters", trainable)
         train = load_examples(examples.path(EXAMPLES_FILE))
-        budget = finetune_budget(to_dataclass(FinetuneConfig, cfg.training.finetune), len(training_pool(train)))
+        ft_cfg = to_dataclass(FinetuneConfig, cfg.training.finetune)
+        budget = finetune_budget(ft_cfg, len(training_pool(train)))
         mlflow.log_params({"pairs_per_epoch": budget.pairs_per_epoch, "epochs": round(budget.epochs, 4),
                            "iterations": budget.iterations})
+        scorer = None if heldout is None else HeldOut(load_examples(heldout.path(EXAMPLES_FILE)), cfg.model,
+                                                      ft_cfg.heldout_pairs, seed=ft_cfg.seed)
         finetune(model, train, cfg.training.finetune, cfg.model, workdir, log_metric=log_metric, progress=True,
-                 heldout=load_examples(heldout.path(EXAMPLES_FILE)) if heldout is not None else None)
+                 heldout=scorer)
         return {"trainable_parameters": trainable, "pairs_per_epoch": budget.pairs_per_epoch,
                 "iterations": budget.iterations}
 

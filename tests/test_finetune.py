@@ -132,11 +132,12 @@ def test_heldout_curve_is_logged_per_pairs_seen_with_the_shuffle(model, tmp_path
     import json
 
     from navllm.training.finetune import HELDOUT_FILE
+    from navllm.training.heldout import HeldOut
 
     logged = []
-    cfg = {**FT, "iterations": 12, "heldout_every": 5, "heldout_pairs": 8}
+    cfg = {**FT, "iterations": 12, "heldout_every": 5}
     finetune(model, examples(np.ones(40, bool)), cfg, MODEL, tmp_path, progress=False,
-             heldout=examples(np.ones(16, bool)), log_metric=lambda *a: logged.append(a))
+             heldout=HeldOut(examples(np.ones(16, bool)), MODEL, pairs=8), log_metric=lambda *a: logged.append(a))
     steps = sorted({s for name, _, s in logged if name == "heldout/nll"})
     assert steps == [0, 30, 60, 72]  # iterations 0, 5, 10 and the end, x = pairs seen (6 per iteration)
     names = {name for name, _, _ in logged}

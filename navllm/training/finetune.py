@@ -281,18 +281,16 @@ def _lr_at(step: int, cfg: FinetuneConfig, iterations: int) -> float:
 
 def finetune(model, examples: dict[str, torch.Tensor], ft_cfg: Mapping, model_cfg: Mapping,
              workdir: str | Path, log_metric: Callable[[str, float, int], None] | None = None,
-             progress: bool = True, heldout: dict[str, torch.Tensor] | None = None) -> Path:
+             progress: bool = True, heldout=None) -> Path:
     """Train `model.trainable_parameters()`; returns `workdir/FINAL` (the trainable tensors).
     Resumes from the latest checkpoint in `workdir`, which is deleted once FINAL is written.
 
     Minibatch t is drawn from (seed, t) alone (`Draws`) and the checkpoint holds the state of
     the model's RNG (it draws each training prompt's paraphrase), so a resumed run matches an
-    uninterrupted one. `heldout`: examples of the val homes' demonstrations, scored every
-    `heldout_every` iterations (navllm.training.heldout; metric step = pairs seen) and, at the
-    end, with their soft tokens shuffled.
+    uninterrupted one. `heldout`: a navllm.training.heldout.HeldOut of the val homes'
+    demonstrations, scored every `heldout_every` iterations (metric step = pairs seen) and, at
+    the end, with their soft tokens shuffled.
     """
-    from navllm.training import heldout as scoring
-
     cfg = to_dataclass(FinetuneConfig, ft_cfg)
     workdir = Path(workdir)
     final = workdir / FINAL
@@ -334,9 +332,8 @@ def finetune(model, examples: dict[str, torch.Tensor], ft_cfg: Mapping, model_cf
     changed = collision_check_changed(examples, pool, w, collision_check, output, direct_target)
     log_metric("collision_check_changed", changed, 0)
     log.info("finetune: the collision check changed %.4f of %d training targets", changed, len(pool))
-    scorer = None
-    if heldout is not None and cfg.heldout_every > 0:
-        scorer = scoring.HeldOut(heldout, model_cfg, cfg.heldout_pairs, seed=cfg.seed)
+    scorer = heldout if cfg.heldout_every > 0 else None
+    if scorer is not None:
         log.info("finetune: held-out curve on %d val pairs every %d iterations", len(scorer.index),
                  cfg.heldout_every)
 
