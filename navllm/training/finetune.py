@@ -16,8 +16,12 @@ Before training, the share of training targets the collision check changed is lo
 `collision_check_changed` (the answer the model is taught differs from the unchecked one:
 another printed distribution, or another action); 0 when `collision_check` is off.
 
-Features are computed once per demonstration subset (`collect_examples`) and shared by every
-variant and sweep trial; only the targets depend on the mixing weight and collision check.
+The budget is counted in epochs over the training pairs (`FinetuneConfig`, `finetune_budget`;
+the paper profile keeps the paper's fixed 80k iterations), and every variant fine-tunes under
+the same regime. Features are computed once per demonstration subset (`collect_examples`) and
+shared by every variant and sweep trial; only the targets depend on the mixing weight and
+collision check. The held-out learning curve scores a navllm.training.heldout.HeldOut of the
+val homes' demonstrations as it trains.
 """
 from __future__ import annotations
 
