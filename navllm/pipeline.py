@@ -16,6 +16,7 @@ Every pipeline returns the eval metrics (`run.py` logs them; a sweep optimises o
 """
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from typing import Callable
 
@@ -25,9 +26,9 @@ from omegaconf import DictConfig
 
 from navllm.agents import navllm_agent, policy_agent, semexp_agent
 from navllm.stages import (
-    align_stage, demos_stage, eval_metrics, eval_stage, examples_stage, finetune_stage, il_stage, llm_stage,
-    obs_encoder_stage, segmenter_scores_stage, segmenter_stage, train_rl_ft_stage, train_rl_stage,
-    train_semexp_stage, world_stage,
+    align_stage, demos_stage, eval_metrics, eval_stage, examples_stage, finetune_stage, heldout_examples_stage,
+    il_stage, llm_stage, obs_encoder_stage, segmenter_scores_stage, segmenter_stage, train_rl_ft_stage,
+    train_rl_stage, train_semexp_stage, world_stage,
 )
 from navllm.tracking.types import RunContext, StageOutput
 
@@ -89,6 +90,7 @@ class NavLLMChain:
     il: StageOutput | None
     examples: StageOutput | None
     finetuned: StageOutput | None
+    heldout: StageOutput | None = None  # the val homes' demonstration features (heldout_examples)
 
 
 def navllm_chain(ctx, need_examples: bool = False) -> NavLLMChain:
@@ -106,8 +108,11 @@ def navllm_chain(ctx, need_examples: bool = False) -> NavLLMChain:
     needs_il = cfg.model.history == "collector" or needs_examples
     il = il_stage(ctx, world, demos, segmenter_of(ctx, world, demos)) if needs_il else None
     examples = examples_stage(ctx, world, demos, il, obs_enc) if needs_examples else None
-    finetuned = finetune_stage(ctx, examples, llm, obs_enc, il, align) if cfg.model.finetune else None
-    return NavLLMChain(world, demos, llm, obs_enc, align, il, examples, finetuned)
+    # the val demos the learning curve is scored on (also teacher_forced's held-out figures)
+    needs_heldout = needs_examples and int(cfg.training.finetune.heldout_every) > 0
+    heldout = heldout_examples_stage(ctx, world_stage(ctx, "val"), il, obs_enc) if needs_heldout else None
+    finetuned = finetune_stage(ctx, examples, llm, obs_enc, il, align, heldout) if cfg.model.finetune else None
+    return NavLLMChain(world, demos, llm, obs_enc, align, il, examples, finetuned, heldout)
 
 
 def run_navllm(cfg: DictConfig) -> dict:
@@ -115,8 +120,20 @@ def run_navllm(cfg: DictConfig) -> dict:
     chain = navllm_chain(ctx)
     make, agent_config = navllm_agent(cfg, chain.llm, chain.obs_enc, chain.il, chain.finetuned, chain.align)
     agent_stage = chain.finetuned or chain.il
-    return eval_metrics(eval_stage(ctx, eval_world(ctx), agent_stage, make, agent_config,
-                                   also_upstream=(chain.align,)))
+    metrics = eval_metrics(eval_stage(ctx, eval_world(ctx), agent_stage, make, agent_config,
+                                      also_upstream=(chain.align,)))
+    return {**metrics, **heldout_figures(chain.finetuned)}
+
+
+def heldout_figures(finetuned) -> dict[str, float]:
+    """The fine-tuned model's final held-out teacher-forced scores and soft-token shuffle
+    (heldout/*, shuffle/*; none without a held-out curve): a sweep keeps them as user attrs."""
+    from navllm.training.finetune import HELDOUT_FILE
+
+    if finetuned is None or not finetuned.path(HELDOUT_FILE).exists():
+        return {}
+    saved = json.loads(finetuned.path(HELDOUT_FILE).read_text())
+    return {f"{part}/{k}": float(v) for part in ("heldout", "shuffle") for k, v in saved[part].items()}
 
 
 def segmenter_of(ctx, train_world, demos=None) -> "StageOutput":
