@@ -28,16 +28,18 @@ dataclass's `__post_init__`, which runs when code builds the dataclass (`to_data
 from __future__ import annotations
 
 import dataclasses
+import functools
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
 from hydra import compose, initialize_config_dir
-from hydra.core.config_store import ConfigStore
-from hydra.core.object_type import ObjectType
+from hydra.errors import ConfigCompositionException
 from omegaconf import MISSING, DictConfig, OmegaConf
+from omegaconf.errors import ConfigAttributeError, ConfigKeyError, ValidationError
 
-from navllm.config_values import to_dataclass
+from navllm.config_values import store_schema, to_dataclass
 
 CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
 VARIANT_DIR = CONF_DIR / "variant"
@@ -54,17 +56,45 @@ def available_variants() -> list[str]:
 
 
 def load_config(overrides: Sequence[str] = ()) -> DictConfig:
-    """Compose the root config with Hydra overrides, e.g. ["+variant=il", "profile=tiny"]."""
-    register_schemas()
-    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        return compose(config_name="config", overrides=list(overrides))
+    """Compose the root config with Hydra overrides, e.g. ["+variant=il", "profile=tiny"]. A value
+    of the wrong type or an unknown key raises navllm.validate.ConfigError, naming the key."""
+    return _compose(overrides, return_hydra_config=False)
 
 
 def load_hydra_config(overrides: Sequence[str] = ()) -> DictConfig:
     """`load_config` with the `hydra` node (e.g. hydra.launcher, for navllm.ablate)."""
+    return _compose(overrides, return_hydra_config=True)
+
+
+def _compose(overrides: Sequence[str], return_hydra_config: bool) -> DictConfig:
     register_schemas()
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        return compose(config_name="config", overrides=list(overrides), return_hydra_config=True)
+        try:
+            return compose(config_name="config", overrides=list(overrides), return_hydra_config=return_hydra_config)
+        except ConfigCompositionException as error:
+            raise schema_error(error) or error
+
+
+def schema_error(error: Exception) -> Exception | None:
+    """The ConfigError for a composition that a schema refused (a value of the wrong type, a key it
+    does not have), as one line naming the key and the fix; None for any other failure."""
+    from navllm.validate import ConfigError
+
+    cause = error.__cause__
+    key = getattr(cause, "full_key", None)
+    schema = getattr(getattr(cause, "object_type", None), "__name__", "its schema")
+    if not key:
+        return None
+    if isinstance(cause, ValidationError):
+        problem = str(cause).splitlines()[0]
+        wanted = re.search(r"converted to (\w+)|not a valid (\w+)", problem)
+        kind = (wanted.group(1) or wanted.group(2)).lower() if wanted else "the schema's type"
+        return ConfigError(key, f"{key}={cause.value!r}: {problem} ({schema}). Fix: set {key} to a value of "
+                                f"type {kind}, as in the YAML file that sets it (conf/)")
+    if isinstance(cause, (ConfigAttributeError, ConfigKeyError)):
+        return ConfigError(key, f"{key}: no such key in {schema}. Fix: check its spelling against the "
+                                f"YAML file that sets it (conf/), whose values list every key")
+    return None
 
 
 # --- schemas ---------------------------------------------------------------------------------
@@ -75,19 +105,30 @@ class Schema:
     key: str          # where the component sits in the composed config: cfg.training.ppo
     group: str        # the config group of its YAML files: conf/training/
     dataclass: type   # the dataclass that types it
+    file: str = ""    # the YAML file it types, where a group's files differ in keys (models/llm/tiny.yaml)
+    open: bool = False  # the node takes keys beyond the dataclass's (Blip2EncoderConfig says why)
 
     @property
     def name(self) -> str:
         """Its name in the ConfigStore, which the YAML file's defaults list uses: ppo_schema."""
-        return self.key.rsplit(".", 1)[-1] + "_schema"
+        return (self.file or self.key.rsplit(".", 1)[-1]) + "_schema"
 
 
 def schemas() -> list[Schema]:
-    """Every typed component. The dataclasses are imported here, not at the top of this
+    """Every config group's schema. The dataclasses are imported here, not at the top of this
     module, so that composing a config imports them only when it is asked to."""
+    from navllm.ablate import AblateConfig
+    from navllm.eval.config import EvalConfig
     from navllm.models.il_policy import PolicyConfig
+    from navllm.models.llm import HFLLMConfig, TinyLLMConfig
+    from navllm.models.navllm_model import NavLLMConfig
+    from navllm.models.obs_encoder import Blip2EncoderConfig, SimEncoderConfig
+    from navllm.models.prompt import PromptConfig
     from navllm.models.segmenter import SegmenterConfig
     from navllm.models.semexp import SemExpConfig
+    from navllm.report.config import ReportConfig
+    from navllm.sim.config import SimConfig
+    from navllm.tracking.config import TrackingConfig
     from navllm.training.align import AlignConfig
     from navllm.training.finetune import FinetuneConfig
     from navllm.training.il import ILTrainConfig
@@ -97,7 +138,14 @@ def schemas() -> list[Schema]:
     from navllm.training.segmenter import SegmenterTrainConfig
 
     return [
+        Schema("sim", "sim", SimConfig),                           # conf/sim/default.yaml
         Schema("policy", "models/policy", PolicyConfig),           # conf/models/policy/pirlnav.yaml
+        Schema("model", "models/navllm", NavLLMConfig),            # conf/models/navllm/default.yaml
+        Schema("llm", "models/llm", TinyLLMConfig, file="tiny"),   # conf/models/llm/tiny.yaml
+        Schema("llm", "models/llm", HFLLMConfig, file="hf"),       # conf/models/llm/hf.yaml
+        Schema("obs_encoder", "models/obs_encoder", SimEncoderConfig, file="sim_pretrained"),
+        Schema("obs_encoder", "models/obs_encoder", Blip2EncoderConfig, file="blip2", open=True),
+        Schema("prompt", "models/prompt", PromptConfig),           # conf/models/prompt/default.yaml
         Schema("semexp", "models/semexp", SemExpConfig),           # conf/models/semexp/default.yaml
         Schema("segmenter", "models/segmenter", SegmenterConfig),  # conf/models/segmenter/default.yaml
         Schema("training.il", "training", ILTrainConfig),          # conf/training/il.yaml
@@ -107,32 +155,35 @@ def schemas() -> list[Schema]:
         Schema("training.rl_ft", "training", RLFtConfig),          # conf/training/rl_ft.yaml
         Schema("training.semexp", "training", SemExpTrainConfig),  # conf/training/semexp.yaml
         Schema("training.segmenter", "training", SegmenterTrainConfig),  # conf/training/segmenter.yaml
+        Schema("eval", "eval", EvalConfig),                        # conf/eval/default.yaml
+        Schema("tracking", "tracking", TrackingConfig),            # conf/tracking/default.yaml
+        Schema("report", "report", ReportConfig),                  # conf/report/default.yaml
+        Schema("ablate", "ablate", AblateConfig),                  # conf/ablate/default.yaml
     ]
 
 
 def register_schemas() -> None:
     """Store every schema in Hydra's ConfigStore; call before composing. `load_config` does; so do
-    the `@hydra.main` entry points (navllm.run, navllm.report). A schema already stored is kept:
-    building the nodes again cost ~0.2 s of every compose (the ablation's check composes 14)."""
-    store = ConfigStore.instance()
+    the `@hydra.main` entry points (navllm.run, navllm.report)."""
     for schema in schemas():
-        if store.get_type(f"{schema.group}/{schema.name}.yaml") != ObjectType.CONFIG:
-            store.store(group=schema.group, name=schema.name, node=_schema_node(schema.dataclass))
+        store_schema(schema.group, schema.name, functools.partial(_schema_node, schema))
 
 
-def _schema_node(schema: type) -> DictConfig:
-    """The node a YAML file merges in before its values: the dataclass's keys, types and defaults.
+def _schema_node(schema: Schema) -> DictConfig:
+    """The node a YAML file merges in before its values: the dataclass's keys and types.
 
     A schema that subclasses another (RLFtConfig of PPOConfig) types a YAML file that extends
     the other's file (rl_ft.yaml: `defaults: [ppo@_here_, rl_ft_schema, _self_]`). It must come
     after ppo.yaml there, as OmegaConf refuses to merge a PPOConfig onto an RLFtConfig; so the
     keys it inherits are left MISSING, which a merge never writes over a value: it adds its own
     keys and its type and keeps the values ppo.yaml set."""
-    node = OmegaConf.structured(schema)
-    for base in schema.__mro__[1:]:
+    node = OmegaConf.structured(schema.dataclass)
+    for base in schema.dataclass.__mro__[1:]:
         if dataclasses.is_dataclass(base):
             for inherited in dataclasses.fields(base):
                 node[inherited.name] = MISSING
+    if schema.open:
+        OmegaConf.set_struct(node, False)
     return node
 
 
@@ -147,12 +198,16 @@ def check_model_groups(cfg: DictConfig) -> None:
 
 
 def typed_configs(cfg: DictConfig) -> dict[str, Any]:
-    """Every typed component of the composed `cfg`, built (so range-checked): key -> dataclass."""
+    """Every config group of the composed `cfg`, built (so range-checked): key -> dataclass. A key
+    whose files have several schemas (cfg.llm) is built as the one its file merged."""
     typed = {}
     for schema in schemas():
         node = OmegaConf.select(cfg, schema.key)
         if node is None:
             raise KeyError(f"cfg.{schema.key} is missing: conf/config.yaml's defaults list composes it "
                            f"from conf/{schema.group}/")
-        typed[schema.key] = to_dataclass(schema.dataclass, node)
+        if OmegaConf.get_type(node) is schema.dataclass:
+            if schema.open:  # the keys it takes beyond the dataclass's are not its to check
+                node = {f.name: node[f.name] for f in dataclasses.fields(schema.dataclass)}
+            typed[schema.key] = to_dataclass(schema.dataclass, node)
     return typed

@@ -5,7 +5,7 @@ registers can use it without importing `navllm.config` back.
 """
 from __future__ import annotations
 
-from typing import Any, TypeVar
+from typing import Any, Callable, TypeVar
 
 from omegaconf import OmegaConf
 
@@ -33,3 +33,17 @@ def to_dataclass(schema: type[T], config: Any) -> T:
         return config
     node = OmegaConf.merge(OmegaConf.structured(schema), to_plain(config) or {})
     return OmegaConf.to_object(node)
+
+
+def store_schema(group: str, name: str, schema: type | Callable[[], Any]) -> None:
+    """Store `schema` (a dataclass, or what builds its node) in Hydra's ConfigStore as
+    `<group>/<name>`, for a YAML file's defaults list to merge first (navllm/config.py). A schema
+    already stored is kept: building the nodes again cost ~0.2 s of every compose (the
+    ablation's check composes 14)."""
+    from hydra.core.config_store import ConfigStore
+    from hydra.core.object_type import ObjectType
+
+    store = ConfigStore.instance()
+    if store.get_type(f"{group}/{name}.yaml") != ObjectType.CONFIG:
+        node = OmegaConf.structured(schema) if isinstance(schema, type) else schema()
+        store.store(group=group, name=name, node=node)

@@ -6,10 +6,11 @@ entry behind. So `navllm.run`, `navllm.ablate` and the sweeper call `check_confi
 it raises `ConfigError`, whose one-line message names the key, the value and the fix, and
 the entry points print that line and exit 2 (HYDRA_FULL_ERROR=1 adds the traceback).
 
-What is checked here is what composition cannot see: values against each other (episode
-counts against what a split holds), the file system (checkpoint paths) and the machine (the
-device). Types, unknown keys and each component's own ranges are the structured configs'
-(`navllm/config.py` registers them; their `__post_init__` raises ConfigError too).
+What is checked here is what a schema cannot express: values against each other (episode
+counts against what a split holds, splits that share no home, a mode the method can play), the
+file system (checkpoint paths) and the machine (the device). Types and unknown keys are the
+schemas' (`navllm/config.py` registers them; composing refuses a wrong one), each group's own
+ranges their `__post_init__`'s, which `check_schemas` runs.
 """
 from __future__ import annotations
 
@@ -40,9 +41,9 @@ def check_config(cfg: DictConfig) -> None:
 
         raise bad_value("variant", None, "no variant chosen",
                           f"add +variant=NAME with NAME one of {', '.join(available_variants())}")
-    check_schemas(cfg)
-    check_mix_weight(cfg)
     check_splits(cfg)
+    check_eval_split(cfg)  # before the schemas: eval.episodes resolves through eval.split
+    check_schemas(cfg)
     check_eval(cfg)
     check_checkpoint_path(cfg, "llm", "a local causal-LM checkpoint saved with save_pretrained")
     check_checkpoint_path(cfg, "obs_encoder", "a local BLIP-2 checkpoint saved with save_pretrained")
@@ -54,8 +55,8 @@ def check_config(cfg: DictConfig) -> None:
 
 
 def check_schemas(cfg: DictConfig) -> None:
-    """Build every structured component config, so that its `__post_init__` range checks run
-    (their messages name the key, the value and the fix)."""
+    """Build every config group's schema, so that its `__post_init__` range checks run (their
+    messages name the key, the value and the fix)."""
     from navllm.config import check_model_groups, typed_configs
 
     try:
@@ -63,21 +64,6 @@ def check_schemas(cfg: DictConfig) -> None:
         typed_configs(cfg)
     except ValueError as error:
         raise ConfigError(str(error).split("=", 1)[0], str(error)) from None
-
-
-def check_mix_weight(cfg: DictConfig) -> None:
-    from navllm.models.targets import check_mix_weight as check  # the rule the targets apply
-
-    try:
-        check(cfg.model.mix_weight)
-    except ValueError as error:
-        raise bad_value("model.mix_weight", cfg.model.mix_weight, "not a weight in [0, 1]",
-                          str(error).split("; ", 1)[-1]) from None
-    from navllm.models.targets import DIRECT_TARGETS
-
-    if cfg.model.get("direct_target", "demo") not in DIRECT_TARGETS:
-        raise bad_value("model.direct_target", cfg.model.direct_target, f"not one of {DIRECT_TARGETS}",
-                        "set model.direct_target=demo (the demonstrated action, the paper) or mix_argmax")
 
 
 def check_splits(cfg: DictConfig) -> None:
@@ -88,11 +74,6 @@ def check_splits(cfg: DictConfig) -> None:
         if name not in splits:
             raise bad_value(f"sim.splits.{name}", None, "missing: navllm needs train, val and test splits",
                             f"define sim.splits.{name} with scenes, seed_offset and episodes (conf/sim/default.yaml)")
-        for key, low in (("scenes", 1), ("episodes", 1)):
-            value = splits[name][key]
-            if not isinstance(value, int) or isinstance(value, bool) or value < low:
-                raise bad_value(f"sim.splits.{name}.{key}", value, f"must be an integer >= {low}",
-                                f"set sim.splits.{name}.{key}={low} or more")
     ranges = {n: range(int(splits[n].seed_offset), int(splits[n].seed_offset) + int(splits[n].scenes))
               for n in ("train", "val", "test")}
     names = list(ranges)
@@ -105,32 +86,26 @@ def check_splits(cfg: DictConfig) -> None:
                                 f"move sim.splits.{b}.seed_offset past {ranges[a].stop - 1} (splits must not share homes)")
 
 
-def check_eval(cfg: DictConfig) -> None:
-    split = str(cfg.eval.split)
+def check_eval_split(cfg: DictConfig) -> None:
     splits = cfg.sim.splits
-    if split not in splits:
-        raise bad_value("eval.split", split, f"no such split (sim.splits has {', '.join(splits)})",
+    if str(cfg.eval.split) not in splits:
+        raise bad_value("eval.split", str(cfg.eval.split), f"no such split (sim.splits has {', '.join(splits)})",
                           f"set eval.split to one of {', '.join(splits)}")
-    available = int(splits[split].episodes)
-    episodes = cfg.eval.episodes
-    if not isinstance(episodes, int) or isinstance(episodes, bool) or not 1 <= episodes <= available:
-        raise bad_value("eval.episodes", episodes,
+
+
+def check_eval(cfg: DictConfig) -> None:
+    """eval.episodes against what its split holds; eval.mode against the method."""
+    split = str(cfg.eval.split)
+    available = cfg.sim.splits[split].episodes
+    if not 1 <= cfg.eval.episodes <= available:
+        raise bad_value("eval.episodes", cfg.eval.episodes,
                           f"must be a whole number from 1 to the {available} episodes split {split!r} holds",
                           f"set eval.episodes between 1 and {available}, or raise "
                           f"sim.splits.{split}.episodes")
-    from navllm.eval.modes import EVAL_MODES
-
-    if str(cfg.eval.mode) not in EVAL_MODES:
-        raise bad_value("eval.mode", cfg.eval.mode, f"not one of {', '.join(EVAL_MODES)}",
-                        "set eval.mode=default (each method's own), sampled or argmax")
     kind = cfg.variant.kind if cfg.get("variant") is not None else None
     if kind == "semexp" and str(cfg.eval.mode) == "sampled":
         raise bad_value("eval.mode", "sampled", "SemExp plans deterministically: it has no action distribution "
                         "to sample from", "set eval.mode=default or argmax for +variant=semexp")
-    for key, low in (("num_envs", 1), ("block_size", 1), ("max_steps", 1)):
-        value = cfg.eval[key]
-        if not isinstance(value, int) or value < low:
-            raise bad_value(f"eval.{key}", value, f"must be an integer >= {low}", f"set eval.{key}={low} or more")
 
 
 def check_checkpoint_path(cfg: DictConfig, group: str, what: str) -> None:

@@ -3,8 +3,7 @@ files, and bad input is refused clearly."""
 import dataclasses
 
 import pytest
-from hydra.errors import ConfigCompositionException
-from omegaconf import OmegaConf
+from omegaconf import MISSING, OmegaConf
 
 from navllm.config import CONF_DIR, PROFILES, available_variants, load_config, schemas, typed_configs
 from navllm.validate import ConfigError
@@ -29,7 +28,23 @@ def test_every_profile_composes_with_every_variant(profile, variant):
     assert {s.key for s in schemas()} == set(typed)
 
 
-@pytest.mark.parametrize("schema", schemas(), ids=lambda s: s.key)
+def states_values(schema) -> bool:
+    """Whether the dataclass gives its fields values (else each is omegaconf.MISSING: types only)."""
+    return any(f.default is not MISSING for f in dataclasses.fields(schema.dataclass))
+
+
+@pytest.mark.parametrize("schema", [s for s in schemas() if not states_values(s)], ids=lambda s: s.file or s.key)
+def test_schemas_state_types_and_the_yaml_the_values(schema):
+    """Each default is written once, in the YAML file: its schema's fields (and theirs) are MISSING."""
+    def missing_everywhere(cls) -> bool:
+        return all(f.default is MISSING and (not dataclasses.is_dataclass(f.type) or missing_everywhere(f.type))
+                   for f in dataclasses.fields(cls))
+
+    assert missing_everywhere(schema.dataclass)
+
+
+# The schemas that still repeat their YAML file's values (to become types only like the rest).
+@pytest.mark.parametrize("schema", [s for s in schemas() if states_values(s)], ids=lambda s: s.key)
 def test_dataclass_defaults_are_the_base_yaml_values(schema):
     """The dataclass and its YAML file never disagree: no profile, no variant, no override."""
     base = load_config(["~profile"])
@@ -44,15 +59,27 @@ def test_config_groups_mirror_navllm_subpackages():
             assert (package / group.name).is_dir() or (package / f"{group.name}.py").is_file(), group
 
 
-@pytest.mark.parametrize("override, key", [
-    ("training.ppo.updatez=3", "updatez"),                  # unknown key
-    ("training.il.updates=many", "updates"),                # wrong type
-    ("semexp.map_size_m=[40]", "map_size_m"),
-    ("policy.visual.backbone_size=3", "backbone_size"),
+@pytest.mark.parametrize("override, message", [
+    ("training.ppo.updatez=3", r"training.ppo.updatez: no such key in PPOConfig"),    # unknown key
+    ("training.il.updates=many", r"training.il.updates='many': .* Integer"),          # wrong type
+    ("semexp.map_size_m=[40]", r"semexp.map_size_m=\[40\]: .* Float"),
+    ("policy.visual.backbone_size=3", r"policy.visual.backbone_size: no such key"),
+    ("eval.episodes=abc", r"eval.episodes='abc': .* Integer \(EvalConfig\)\. Fix: set eval.episodes"),
+    ("sim.max_steps=1.5", r"sim.max_steps=1.5: .* Integer \(SimConfig\)"),
+    ("sim.splits.val.scenes=true", r"sim.splits.val.scenes=True: .* Integer"),
+    ("report.confidence=high", r"report.confidence='high': .* Float"),
+    ("ablate.jobs_order=il", r"ablate.jobs_order='il'"),
+    ("tracking.urj=x", r"tracking.urj: no such key in TrackingConfig"),
+    ("llm.lora.r=1.5", r"llm.lora.r=1.5"),
+    ("obs_encoder.vision.num_heads=four", r"obs_encoder.vision.num_heads='four'"),
+    ("prompt.wraper=x", r"prompt.wraper: no such key"),
+    ("model.collision_check=maybe", r"model.collision_check='maybe': .* Fix: .* type bool"),
 ])
-def test_unknown_keys_and_wrong_types_fail_at_composition(override, key):
-    with pytest.raises(ConfigCompositionException, match=key):
+def test_unknown_keys_and_wrong_types_fail_at_composition(override, message):
+    """Every group has a schema: composing refuses a wrong key or type, in one line naming the key."""
+    with pytest.raises(ConfigError, match=message) as refused:
         load_config(["+variant=il", "profile=tiny", override])
+    assert len(str(refused.value).splitlines()) == 1 and "Fix: " in str(refused.value)
 
 
 @pytest.mark.parametrize("override, message", [
@@ -63,6 +90,13 @@ def test_unknown_keys_and_wrong_types_fail_at_composition(override, key):
     ("training.finetune.batch_size=0", r"training.finetune.batch_size=0: must be a positive integer"),
     ("semexp.frontier=random", r"semexp.frontier='random'"),
     ("policy.extra_inputs=[sound]", r"policy.extra_inputs=\['sound'\]"),
+    ("sim.splits.val.episodes=0", r"sim.splits.val.episodes=0: must be >= 1"),
+    ("eval.num_envs=0", r"eval.num_envs=0: must be >= 1"),
+    ("eval.mode=greedy", r"eval.mode='greedy': not one of default, sampled, argmax"),
+    ("model.mix_weight=1.5", r"model.mix_weight=1.5: must be a weight in \[0, 1\]"),
+    ("model.history=all", r"model.history='all': not one of collector"),
+    ("llm.trainable=some", r"llm.trainable='some'"),
+    ("report.confidence=1.5", r"report.confidence=1.5: must be in \(0, 1\)"),
 ])
 def test_values_out_of_range_name_the_key_and_value(override, message):
     cfg = load_config(["+variant=il", "profile=tiny", override])  # composes: the types are right

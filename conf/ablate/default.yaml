@@ -9,6 +9,11 @@
 # after full (its w = 0.8 trial is full's stages). A job is a variant with optional overrides
 # ("il eval.mode=argmax": the extra evaluation-mode rows), `sweep:NAME` (a sweep in sweeps/: its
 # trials evaluate on val) or `best:NAME` (waits for that sweep, evaluates its best point on test).
+# The schema, AblateConfig (navllm/ablate.py), gives these values' types.
+defaults:
+  - ablate_schema
+  - _self_
+
 jobs_order: [il, no_ft, rl, semexp, full, direct_action, "sweep:mixing_weight", no_collision_check,
              consecutive_obs, rl_ft, "il eval.mode=argmax", "full eval.mode=sampled", "best:mixing_weight"]
 # Training seeds: every job but the sweep runs once per seed (`seed=S`: every trained stage and the

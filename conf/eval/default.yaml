@@ -1,5 +1,10 @@
 # Evaluation (navllm/eval). `navllm.run` evaluates on `test`; a sweep trial on `val` (its sweep
 # file sets eval.split), so defaults are chosen on val and every table reads test.
+# The schema, EvalConfig (navllm/eval/config.py), gives these values' types and ranges.
+defaults:
+  - eval_schema
+  - _self_
+
 split: test
 episodes: ${sim.splits.${eval.split}.episodes}
 num_envs: 8                 # envs on the vector env (several per process); results do not depend on it

@@ -1,5 +1,10 @@
 # Reports built from the MLflow store alone (navllm/report): `python -m navllm.report profile=...`.
 # Relative paths are resolved against the launch directory.
+# The schema, ReportConfig (navllm/report/config.py), gives these values' types and ranges.
+defaults:
+  - report_schema
+  - _self_
+
 dir: reports/${profile.name}
 # Hierarchical bootstrap (homes, then episodes within a home, then training seeds; paired
 # differences share the home/episode draws): navllm/report/stats.py.

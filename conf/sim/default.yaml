@@ -1,4 +1,9 @@
 # The procedural pybullet world (navllm/sim). Profiles override sizes and counts.
+# SimConfig (navllm/sim/config.py) is the schema: the types and ranges of these values.
+defaults:
+  - sim_schema
+  - _self_
+
 image_size: [64, 64]        # [height, width] of rgb / depth / semantic
 hfov_deg: 79.0
 sensor_height: 0.88

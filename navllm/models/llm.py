@@ -27,12 +27,75 @@ import os
 import shutil
 from pathlib import Path
 
+from dataclasses import dataclass
+from typing import Optional
+
 import numpy as np
 import torch
+from omegaconf import MISSING
 from torch import nn
 
 TRAINABLE = ("projections", "lora", "all")
 SPECIAL_TOKENS = ["<pad>", "<s>", "</s>", "<unk>"]
+
+
+# --------------------------------------------------------------------------- schemas
+# cfg.llm's types and ranges; conf/models/llm/<name>.yaml holds the values.
+
+@dataclass
+class LoRAConfig:
+    r: int = MISSING
+    alpha: float = MISSING
+    dropout: float = MISSING
+    targets: list[str] = MISSING
+
+
+@dataclass
+class LLMConfig:
+    """What every backbone has; each file's schema adds the rest in its own order."""
+
+    KEY = "llm"
+
+    name: str = MISSING
+    path: Optional[str] = MISSING
+    trainable: str = MISSING
+    dtype: str = MISSING
+    autocast: bool = MISSING
+
+    def __post_init__(self) -> None:
+        if self.trainable not in TRAINABLE:
+            raise ValueError(f"llm.trainable={self.trainable!r}: not one of {', '.join(TRAINABLE)}; "
+                             "set llm.trainable=projections (the paper: the LLM frozen)")
+
+
+@dataclass
+class HFLLMConfig(LLMConfig):
+    """conf/models/llm/hf.yaml: a local checkpoint (navllm.validate checks llm.path)."""
+
+    lora: LoRAConfig = MISSING
+
+
+@dataclass
+class TinyPretrainConfig:
+    steps: int = MISSING
+    batch_size: int = MISSING
+    lr: float = MISSING
+
+
+@dataclass
+class TinyLLMConfig(LLMConfig):
+    """conf/models/llm/tiny.yaml: the embedded backbone `build_tiny_llm` builds."""
+
+    seed: int = MISSING
+    vocab_size: int = MISSING
+    hidden_size: int = MISSING
+    intermediate_size: int = MISSING
+    num_layers: int = MISSING
+    num_heads: int = MISSING
+    max_position_embeddings: int = MISSING
+    corpus_size: int = MISSING
+    pretrain: TinyPretrainConfig = MISSING
+    lora: LoRAConfig = MISSING
 
 
 def _get(cfg, key, default=None):

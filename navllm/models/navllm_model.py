@@ -46,6 +46,8 @@ from __future__ import annotations
 import functools
 from dataclasses import dataclass
 
+from omegaconf import MISSING
+
 import numpy as np
 import torch
 from torch import nn
@@ -54,7 +56,7 @@ from navllm.models.answers import choose_actions, format_action, parse_answers, 
 from navllm.models.decoding import (AnswerTemplate, FixedBatch, PrefixCache, answer_length, decode_distribution,
                                     fixed_batches, generate_answers, score_actions)
 from navllm.models.prompt import HISTORY_BLOCKS, Prompter, splice
-from navllm.models.targets import DIRECT_TARGETS
+from navllm.models.targets import DIRECT_TARGETS, check_mix_weight
 from navllm.sim.actions import NUM_ACTIONS
 from navllm.checkpoints import load_weights, save_weights
 from navllm.devices import autocast
@@ -62,6 +64,50 @@ from navllm.devices import autocast
 OUTPUTS = ("distribution", "action")
 DECODES = ("constrained", "generate")
 STEP_EXTRA = 2 + 2 + NUM_ACTIONS + 1  # gps, compass cos/sin, previous action one-hot (0 = start)
+
+
+@dataclass
+class HistoryQFormerConfig:
+    hidden_size: int = MISSING
+    num_layers: int = MISSING
+    num_heads: int = MISSING
+    intermediate_size: int = MISSING
+
+
+@dataclass
+class NavLLMConfig:
+    """cfg.model's types and ranges (conf/models/navllm/default.yaml holds the values)."""
+
+    KEY = "model"
+
+    name: str = MISSING
+    history: str = MISSING
+    output: str = MISSING
+    decode: str = MISSING
+    mix_weight: float = MISSING
+    collision_check: bool = MISSING
+    direct_target: str = MISSING
+    finetune: bool = MISSING
+    num_query_tokens: int = MISSING
+    window: int = MISSING
+    consecutive_tokens_per_frame: int = MISSING
+    seed: int = MISSING
+    history_qformer: HistoryQFormerConfig = MISSING
+
+    def __post_init__(self) -> None:
+        try:
+            check_mix_weight(self.mix_weight)  # the rule the targets apply
+        except ValueError as error:
+            raise ValueError(f"model.mix_weight={self.mix_weight}: must be a weight in [0, 1]. Fix: "
+                             f"{str(error).split('; ', 1)[-1]}") from None
+        for key, allowed in (("history", tuple(HISTORY_BLOCKS)), ("output", OUTPUTS), ("decode", DECODES),
+                             ("direct_target", DIRECT_TARGETS)):
+            if getattr(self, key) not in allowed:
+                raise ValueError(f"model.{key}={getattr(self, key)!r}: not one of {', '.join(allowed)}; "
+                                 f"set model.{key}={allowed[0]}")
+        for key in ("num_query_tokens", "window", "consecutive_tokens_per_frame"):
+            if getattr(self, key) < 1:
+                raise ValueError(f"model.{key}={getattr(self, key)}: must be >= 1")
 
 
 def _get(cfg, key, default=None):

@@ -21,9 +21,13 @@ import json
 import os
 from pathlib import Path
 
+from dataclasses import dataclass
+from typing import Optional
+
 import numpy as np
 import torch
 import torch.nn.functional as F
+from omegaconf import MISSING
 from torch import nn
 
 from navllm import checkpoints
@@ -32,6 +36,72 @@ OBS_ENCODER_DIR = "obs_encoder"  # what pretrain_obs_encoder writes into its wor
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)  # BLIP-2's image normalisation
 CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
 N_SEM = 7  # semantic classes supervised: goals 0..5 and OTHER (6); background is not a class
+
+
+# --- schemas: cfg.obs_encoder's types; conf/models/obs_encoder/<name>.yaml holds the values ---
+
+
+@dataclass
+class Blip2EncoderConfig:
+    """conf/models/obs_encoder/blip2.yaml (navllm.validate checks obs_encoder.path). Its stored
+    node takes extra keys (navllm.config): a profile sizes sim_pretrained's `pretrain`, which a
+    BLIP-2 checkpoint ignores, so `profile=small models/obs_encoder=blip2` still composes."""
+
+    KEY = "obs_encoder"
+
+    name: str = MISSING
+    path: Optional[str] = MISSING
+
+
+@dataclass
+class EncoderSizeConfig:
+    hidden_size: int = MISSING
+    intermediate_size: int = MISSING
+    num_layers: int = MISSING
+    num_heads: int = MISSING
+
+
+@dataclass
+class QFormerSizeConfig(EncoderSizeConfig):
+    cross_attention_frequency: int = MISSING
+
+
+@dataclass
+class EncoderPretrainConfig:
+    episodes: int = MISSING
+    seed: int = MISSING
+    steps: int = MISSING
+    batch_size: int = MISSING
+    lr: float = MISSING
+    weight_decay: float = MISSING
+    grid: int = MISSING
+    depth_weight: float = MISSING
+    val_fraction: float = MISSING
+    checkpoint_every: int = MISSING
+    log_every: int = MISSING
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.val_fraction < 1:
+            raise ValueError(f"obs_encoder.pretrain.val_fraction={self.val_fraction}: must be in [0, 1)")
+        for key in ("steps", "batch_size", "grid", "checkpoint_every", "log_every"):
+            if getattr(self, key) < 1:
+                raise ValueError(f"obs_encoder.pretrain.{key}={getattr(self, key)}: must be >= 1")
+
+
+@dataclass
+class SimEncoderConfig:
+    """conf/models/obs_encoder/sim_pretrained.yaml: the encoder the obs_encoder stage pretrains."""
+
+    KEY = "obs_encoder"
+
+    name: str = MISSING
+    path: Optional[str] = MISSING
+    image_size: int = MISSING
+    patch_size: int = MISSING
+    num_query_tokens: int = MISSING
+    vision: EncoderSizeConfig = MISSING
+    qformer: QFormerSizeConfig = MISSING
+    pretrain: EncoderPretrainConfig = MISSING
 
 
 def _get(cfg, key, default=None):

@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from omegaconf import MISSING
 
 from navllm.models.answers import format_distribution
 from navllm.sim.categories import CATEGORIES
@@ -44,6 +45,25 @@ _TAGS = {"image": ("<Img>", "<ImageHere>", "</Img>"),
 _SPLIT = re.compile("(" + "|".join(re.escape(k) for k in SOFT_PLACEHOLDERS) + ")")
 
 
+@dataclass
+class ParaphraseConfig:
+    text: str = MISSING       # with {goal} and {inputs}
+    image: str = MISSING      # the nouns that introduce each block of {inputs}
+    history: str = MISSING
+    probs: str = MISSING
+
+
+@dataclass
+class PromptConfig:
+    """cfg.prompt's types (conf/models/prompt/default.yaml holds the values); `load_prompt_config`
+    checks the placeholders."""
+
+    KEY = "prompt"
+
+    wrapper: str = MISSING
+    paraphrases: list[ParaphraseConfig] = MISSING
+
+
 def goal_text(category: int) -> str:
     return CATEGORIES[int(category)].replace("_", " ")
 
@@ -55,6 +75,7 @@ def load_prompt_config(cfg=None) -> dict:
     if not OmegaConf.is_config(cfg):
         cfg = OmegaConf.create(cfg)
     cfg = OmegaConf.to_container(cfg, resolve=True)
+    cfg.pop("defaults", None)  # the file's own defaults list (its schema), not a prompt value
     paraphrases = cfg.get("paraphrases") or []
     if not paraphrases:
         raise ValueError("prompt.paraphrases is empty; list at least one paraphrase "

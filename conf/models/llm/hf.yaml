@@ -2,6 +2,11 @@
 # Any local causal-LM checkpoint (a directory written by save_pretrained: config.json,
 # weights, tokenizer files), loaded with AutoModelForCausalLM / AutoTokenizer.from_pretrained.
 # The paper profile points it at LLaMA-13B: models/llm=hf llm.path=/models/llama-13b
+# The schema, HFLLMConfig (navllm/models/llm.py), gives these values' types and ranges.
+defaults:
+  - hf_schema
+  - _self_
+
 name: hf
 path: null                 # required: llm.path=DIR (a missing path is an error naming llm.path)
 trainable: projections     # projections (the paper: LLM frozen) | lora | all

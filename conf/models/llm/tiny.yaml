@@ -2,6 +2,11 @@
 # The embedded default LLM: a small Llama-architecture model + byte-level BPE tokenizer that
 # the project builds itself (navllm.models.llm.build_tiny_llm), saved with save_pretrained and
 # loaded back with AutoModelForCausalLM / AutoTokenizer.from_pretrained like any checkpoint.
+# The schema, TinyLLMConfig (navllm/models/llm.py), gives these values' types and ranges.
+defaults:
+  - tiny_schema
+  - _self_
+
 name: tiny
 path: null                 # null: built once into <cache_dir>/llm_tiny/<hash of the keys below>
 trainable: projections     # projections (the paper: LLM frozen) | lora | all

@@ -1,6 +1,11 @@
 # @package model
 # NavLLM (navllm/models/navllm_model.py), at cfg.model. Variants override history / output /
 # collision_check; the trainer reads mix_weight and collision_check for the targets.
+# The schema, NavLLMConfig (navllm/models/navllm_model.py), gives these values' types and ranges.
+defaults:
+  - model_schema
+  - _self_
+
 name: navllm
 history: collector         # collector (IL policy GRU features) | consecutive_obs | none (no_ft)
 output: distribution       # distribution (the paper's sentence) | action (direct_action)

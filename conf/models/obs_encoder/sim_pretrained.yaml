@@ -4,6 +4,11 @@
 # (navllm.models.obs_encoder.pretrain_obs_encoder), supervised by the semantic image (which
 # categories are in view, and where on a grid x grid map) and depth (mean per grid cell).
 # Frozen during fine-tuning.
+# The schema, SimEncoderConfig (navllm/models/obs_encoder.py), gives these values' types and ranges.
+defaults:
+  - sim_pretrained_schema
+  - _self_
+
 name: sim_pretrained
 path: null                 # null: the obs_encoder stage's output; or a directory from save_obs_encoder
 image_size: 64             # frames are resized to this square before patching

@@ -7,6 +7,11 @@
 #   probs   -> "<noun> <ActionProb>...</ActionProb>"       (the collector's suggestion, as text)
 # Training samples a paraphrase with a seeded RNG; evaluation always uses the first (the paper's).
 # The LLM sees wrapper.format(prompt=...) followed by the answer (MiniGPT-4's chat wrapper).
+# The schema, PromptConfig (navllm/models/prompt.py), gives these values' types and ranges.
+defaults:
+  - prompt_schema
+  - _self_
+
 wrapper: "###Human: {prompt} ###Assistant: "
 paraphrases:
   - text: "Imagine you are a robot, and you are navigating to find {goal}. With {inputs}, please plan out your following action."
