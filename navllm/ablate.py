@@ -42,12 +42,11 @@ import sys
 import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor, as_completed
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
 from hydra.errors import HydraException
-from omegaconf import MISSING, DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 from tqdm import tqdm
 
@@ -58,22 +57,6 @@ from navllm.validate import ConfigError, bad_value, check_config, exit_on_config
 log = logging.getLogger("navllm.ablate")
 SWEEP_PREFIX = "sweep:"
 BEST_PREFIX = "best:"
-
-
-@dataclass
-class AblateConfig:
-    """cfg.ablate's types (conf/ablate/default.yaml holds the values); `check_jobs` checks them."""
-
-    KEY = "ablate"
-
-    jobs_order: list[str] = MISSING
-    seeds: list[int] = MISSING
-    jobs: int = MISSING
-    sweep_trials: int = MISSING
-    log_dir: str = MISSING
-    report: bool = MISSING
-    dry_run: bool = MISSING
-    reuse_check: bool = MISSING
 
 
 def expand_jobs(cfg: DictConfig) -> list[str]:

@@ -32,14 +32,14 @@ import functools
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Optional, Sequence
 
 from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException
 from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import ConfigAttributeError, ConfigKeyError, ValidationError
 
-from navllm.config_values import store_schema, to_dataclass
+from navllm.config_values import ConfigError, store_schema, to_dataclass
 
 CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
 VARIANT_DIR = CONF_DIR / "variant"
@@ -78,8 +78,6 @@ def _compose(overrides: Sequence[str], return_hydra_config: bool) -> DictConfig:
 def schema_error(error: Exception) -> Exception | None:
     """The ConfigError for a composition that a schema refused (a value of the wrong type, a key it
     does not have), as one line naming the key and the fix; None for any other failure."""
-    from navllm.validate import ConfigError
-
     cause = error.__cause__
     key = getattr(cause, "full_key", None)
     schema = getattr(getattr(cause, "object_type", None), "__name__", "its schema")
@@ -117,7 +115,6 @@ class Schema:
 def schemas() -> list[Schema]:
     """Every config group's schema. The dataclasses are imported here, not at the top of this
     module, so that composing a config imports them only when it is asked to."""
-    from navllm.ablate import AblateConfig
     from navllm.eval.config import EvalConfig
     from navllm.models.il_policy import PolicyConfig
     from navllm.models.llm import HFLLMConfig, TinyLLMConfig
@@ -126,7 +123,6 @@ def schemas() -> list[Schema]:
     from navllm.models.prompt import PromptConfig
     from navllm.models.segmenter import SegmenterConfig
     from navllm.models.semexp import SemExpConfig
-    from navllm.report.config import ReportConfig
     from navllm.sim.config import SimConfig
     from navllm.tracking.config import TrackingConfig
     from navllm.training.align import AlignConfig
@@ -185,6 +181,59 @@ def _schema_node(schema: Schema) -> DictConfig:
     if schema.open:
         OmegaConf.set_struct(node, False)
     return node
+
+
+# The schemas of the tools' own groups live here, not in navllm/ablate.py or navllm/report/: those
+# import this module, which must not import them back.
+
+
+@dataclass
+class AblateConfig:
+    """cfg.ablate's types (conf/ablate/default.yaml holds the values); navllm.ablate.check_jobs
+    checks them against each other."""
+
+    KEY = "ablate"
+
+    jobs_order: list[str] = MISSING
+    seeds: list[int] = MISSING
+    jobs: int = MISSING
+    sweep_trials: int = MISSING
+    log_dir: str = MISSING
+    report: bool = MISSING
+    dry_run: bool = MISSING
+    reuse_check: bool = MISSING
+
+
+@dataclass
+class ReportIdentityConfig:
+    episodes: Optional[int] = MISSING
+    max_steps: Optional[int] = MISSING
+    val_episodes: Optional[int] = MISSING
+    val_max_steps: Optional[int] = MISSING
+
+
+@dataclass
+class ReportConfig:
+    """cfg.report's types and ranges (conf/report/default.yaml holds the values; null: taken from
+    the profile's composed config or the MLflow store, navllm/report/store.py)."""
+
+    KEY = "report"
+
+    dir: str = MISSING
+    bootstrap_resamples: int = MISSING
+    bootstrap_seed: int = MISSING
+    confidence: float = MISSING
+    default_mix_weight: Optional[float] = MISSING
+    identity: ReportIdentityConfig = MISSING
+    world: Optional[str] = MISSING
+    log_to_mlflow: bool = MISSING
+
+    def __post_init__(self) -> None:
+        if self.bootstrap_resamples < 1:
+            raise ValueError(f"report.bootstrap_resamples={self.bootstrap_resamples}: must be >= 1; "
+                             "set report.bootstrap_resamples=10000")
+        if not 0 < self.confidence < 1:
+            raise ValueError(f"report.confidence={self.confidence}: must be in (0, 1); set report.confidence=0.95")
 
 
 def check_model_groups(cfg: DictConfig) -> None:

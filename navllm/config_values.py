@@ -12,6 +12,15 @@ from omegaconf import OmegaConf
 T = TypeVar("T")
 
 
+class ConfigError(ValueError):
+    """A config value that cannot work, as one line that names the key, the value and the fix
+    (navllm.validate raises it; its entry points print it and exit 2)."""
+
+    def __init__(self, key: str, message: str):
+        self.key = key
+        super().__init__(message)
+
+
 def to_plain(config: Any) -> Any:
     """OmegaConf nodes -> plain Python containers with every interpolation resolved, also where
     they sit inside plain dicts and lists (a stage key must hash values, not `${...}` text)."""

@@ -21,13 +21,7 @@ from typing import Any, Callable
 
 from omegaconf import DictConfig, OmegaConf
 
-
-class ConfigError(ValueError):
-    """A config value that cannot work, as one line that names the key, the value and the fix."""
-
-    def __init__(self, key: str, message: str):
-        self.key = key
-        super().__init__(message)
+from navllm.config_values import ConfigError  # noqa: F401 (raised here; the entry points import it from here)
 
 
 def bad_value(key: str, value: Any, problem: str, fix: str) -> ConfigError:

@@ -50,6 +50,27 @@ def test_bad_input_fails_in_one_line_and_leaves_nothing(overrides, names, tmp_pa
     assert not (tmp_path / "cache").exists() and not (tmp_path / "mlflow.db").exists()
 
 
+# A wrong type fails already at composition (every group has a schema): `load_config`, which
+# navllm.ablate, the tools and the benches compose with, raises the same one-line ConfigError.
+WRONG_TYPES = [
+    (["+variant=il", "eval.episodes=abc"], "eval.episodes='abc'"),
+    (["+variant=il", "sim.max_steps=1.5"], "sim.max_steps=1.5"),
+    (["+variant=il", "training.il.updatez=3"], "training.il.updatez: no such key"),
+]
+
+
+@pytest.mark.parametrize("overrides,names", WRONG_TYPES, ids=lambda x: " ".join(x) if isinstance(x, list) else None)
+def test_a_wrong_type_fails_at_composition_in_one_line(overrides, names, capsys, monkeypatch):
+    from navllm.config import load_config
+    from navllm.validate import exit_on_config_error
+
+    monkeypatch.delenv("HYDRA_FULL_ERROR", raising=False)
+    with pytest.raises(SystemExit) as stopped:
+        exit_on_config_error(lambda: load_config(["profile=tiny", *overrides]))
+    assert stopped.value.code == 2
+    assert_one_line_naming(capsys.readouterr().err, names)
+
+
 def test_the_cli_fails_in_one_line_and_leaves_nothing(tmp_path):
     overrides, names = BAD_INPUTS[0]
     proc = subprocess.run(

@@ -9,7 +9,7 @@
 # after full (its w = 0.8 trial is full's stages). A job is a variant with optional overrides
 # ("il eval.mode=argmax": the extra evaluation-mode rows), `sweep:NAME` (a sweep in sweeps/: its
 # trials evaluate on val) or `best:NAME` (waits for that sweep, evaluates its best point on test).
-# The schema, AblateConfig (navllm/ablate.py), gives these values' types.
+# The schema, AblateConfig (navllm/config.py), gives these values' types.
 defaults:
   - ablate_schema
   - _self_

@@ -1,6 +1,6 @@
 # Reports built from the MLflow store alone (navllm/report): `python -m navllm.report profile=...`.
 # Relative paths are resolved against the launch directory.
-# The schema, ReportConfig (navllm/report/config.py), gives these values' types and ranges.
+# The schema, ReportConfig (navllm/config.py), gives these values' types and ranges.
 defaults:
   - report_schema
   - _self_
