@@ -166,21 +166,37 @@ def register_schemas() -> None:
 
 
 def _schema_node(schema: Schema) -> DictConfig:
-    """The node a YAML file merges in before its values: the dataclass's keys and types.
-
-    A schema that subclasses another (RLFtConfig of PPOConfig) types a YAML file that extends
-    the other's file (rl_ft.yaml: `defaults: [ppo@_here_, rl_ft_schema, _self_]`). It must come
-    after ppo.yaml there, as OmegaConf refuses to merge a PPOConfig onto an RLFtConfig; so the
-    keys it inherits are left MISSING, which a merge never writes over a value: it adds its own
-    keys and its type and keeps the values ppo.yaml set."""
+    """The node a YAML file merges in before its values: the dataclass's keys and types, every
+    value MISSING, which a merge never writes over a value. So a schema that subclasses another
+    (RLFtConfig of PPOConfig) can type a YAML file that extends the other's file (rl_ft.yaml:
+    `defaults: [ppo@_here_, rl_ft_schema, _self_]`): it adds its own keys and its type and keeps
+    the values ppo.yaml set. (It must come after ppo.yaml, as OmegaConf refuses to merge a
+    PPOConfig onto an RLFtConfig.)"""
     node = OmegaConf.structured(schema.dataclass)
-    for base in schema.dataclass.__mro__[1:]:
-        if dataclasses.is_dataclass(base):
-            for inherited in dataclasses.fields(base):
-                node[inherited.name] = MISSING
     if schema.open:
         OmegaConf.set_struct(node, False)
     return node
+
+
+@functools.cache
+def _base_config() -> DictConfig:
+    return load_config(["~profile"])
+
+
+def base_values(key: str, **changes: Any) -> dict:
+    """cfg.<key> as conf/ gives it before any profile or variant (its YAML file's values, the
+    defaults), resolved, with `changes` merged in (nested keys as nested dicts): what code outside
+    a composed config builds a component from, e.g. a test's small policy."""
+    node = OmegaConf.select(_base_config(), key)
+    if node is None:
+        raise KeyError(f"cfg.{key}: no such key in the composed config")
+    return OmegaConf.to_container(OmegaConf.merge(OmegaConf.to_container(node, resolve=True), changes))
+
+
+def base_config(key: str, **changes: Any) -> Any:
+    """`base_values(key, **changes)` as its schema's dataclass (so range-checked): PPOConfig for
+    "training.ppo", RewardConfig for "training.ppo.reward"."""
+    return to_dataclass(OmegaConf.get_type(OmegaConf.select(_base_config(), key)), base_values(key, **changes))
 
 
 # The schemas of the tools' own groups live here, not in navllm/ablate.py or navllm/report/: those

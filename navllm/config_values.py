@@ -34,13 +34,14 @@ def to_plain(config: Any) -> Any:
 
 
 def to_dataclass(schema: type[T], config: Any) -> T:
-    """`config` as a `schema` instance: a config node, a plain mapping (e.g. a config read back
-    from a checkpoint) or None (all defaults); an instance passes through. Unknown keys and wrong
-    types fail as at composition, missing keys take the defaults, and `__post_init__` checks
-    the ranges."""
+    """`config` as a `schema` instance: a config node or a plain mapping (e.g. a config read back
+    from a checkpoint) with every key of the schema (whose fields are MISSING: the YAML files hold
+    the values; navllm.config.base_values gives them outside a composed config); an instance
+    passes through. Unknown keys, wrong types and missing keys fail as at composition, and
+    `__post_init__` checks the ranges."""
     if isinstance(config, schema):
         return config
-    node = OmegaConf.merge(OmegaConf.structured(schema), to_plain(config) or {})
+    node = OmegaConf.merge(OmegaConf.structured(schema), to_plain(config))
     return OmegaConf.to_object(node)
 
 

@@ -3,6 +3,7 @@ and the projection learning them with the LLM frozen."""
 import numpy as np
 import torch
 
+from navllm.config import base_values
 from navllm.models.llm import build_tiny_llm, load_llm
 from navllm.sim.categories import BED, CHAIR, OTHER
 from navllm.sim.home import generate_home
@@ -50,8 +51,8 @@ def test_align_trains_the_projection_only_and_lowers_the_caption_loss(tmp_path):
     g = torch.Generator().manual_seed(0)
     features = torch.randn(6, 32, 8, generator=g)
     captions = [caption("bedroom", ["a bed"]), caption("kitchen", ["a chair", "other furniture"])] * 3
-    cfg = {"episodes": 1, "frame_stride": 1, "min_share": 0.02, "steps": 60, "batch_size": 6, "lr": 5e-2,
-           "warmup": 1, "checkpoint_every": 20, "log_every": 1, "seed": 0}
+    cfg = base_values("training.align", episodes=1, frame_stride=1, min_share=0.02, steps=60, batch_size=6, lr=5e-2,
+                      warmup=1, checkpoint_every=20, log_every=1, seed=0)
     torch.manual_seed(0)                      # the projection align starts from (seeded by cfg.seed)
     start = nn.Linear(8, llm.config.hidden_size)
     logged = []

@@ -1,5 +1,5 @@
-"""Every profile composes with every variant and baseline, the schemas agree with the YAML
-files, and bad input is refused clearly."""
+"""Every profile composes with every variant and baseline, every group has a schema that types
+its YAML file (which alone holds the values), and bad input is refused clearly."""
 import dataclasses
 
 import pytest
@@ -28,12 +28,7 @@ def test_every_profile_composes_with_every_variant(profile, variant):
     assert {s.key for s in schemas()} == set(typed)
 
 
-def states_values(schema) -> bool:
-    """Whether the dataclass gives its fields values (else each is omegaconf.MISSING: types only)."""
-    return any(f.default is not MISSING for f in dataclasses.fields(schema.dataclass))
-
-
-@pytest.mark.parametrize("schema", [s for s in schemas() if not states_values(s)], ids=lambda s: s.file or s.key)
+@pytest.mark.parametrize("schema", schemas(), ids=lambda s: s.file or s.key)
 def test_schemas_state_types_and_the_yaml_the_values(schema):
     """Each default is written once, in the YAML file: its schema's fields (and theirs) are MISSING."""
     def missing_everywhere(cls) -> bool:
@@ -43,13 +38,15 @@ def test_schemas_state_types_and_the_yaml_the_values(schema):
     assert missing_everywhere(schema.dataclass)
 
 
-# The schemas that still repeat their YAML file's values (to become types only like the rest).
-@pytest.mark.parametrize("schema", [s for s in schemas() if states_values(s)], ids=lambda s: s.key)
-def test_dataclass_defaults_are_the_base_yaml_values(schema):
-    """The dataclass and its YAML file never disagree: no profile, no variant, no override."""
-    base = load_config(["~profile"])
-    yaml_values = OmegaConf.to_container(OmegaConf.select(base, schema.key), resolve=True)
-    assert dataclasses.asdict(schema.dataclass()) == yaml_values
+def test_base_config_is_the_yaml_files_values_with_changes():
+    from navllm.config import base_config
+    from navllm.training.ppo import PPOConfig
+
+    ppo = base_config("training.ppo", rollout_steps=8, reward={"kind": "success"})
+    assert isinstance(ppo, PPOConfig) and ppo.rollout_steps == 8 and ppo.updates == 2000  # conf/training/ppo.yaml
+    assert ppo.reward.kind == "success" and ppo.reward.success_reward == 2.5
+    with pytest.raises(ValueError, match="training.ppo.lr=0.0: must be > 0"):
+        base_config("training.ppo", lr=0.0)
 
 
 def test_config_groups_mirror_navllm_subpackages():

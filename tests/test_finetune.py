@@ -5,6 +5,7 @@ import pytest
 import torch
 from transformers.utils import logging
 
+from navllm.config import base_values
 from navllm.models.llm import build_tiny_llm, load_llm
 from navllm.models.navllm_model import NavLLM
 from navllm.checkpoints import latest_checkpoint, load_weights
@@ -14,7 +15,7 @@ logging.disable_progress_bar()
 logging.set_verbosity_error()
 TINY = {"name": "tiny", "seed": 0, "vocab_size": 400, "hidden_size": 64, "intermediate_size": 128, "num_layers": 2,
         "num_heads": 4, "corpus_size": 100, "pretrain": {"steps": 0}}
-FT = {"iterations": 30, "batch_size": 6, "lr": 1e-3, "warmup": 5, "checkpoint_every": 1000, "log_every": 10}
+FT = base_values("training.finetune", iterations=30, batch_size=6, lr=1e-3, warmup=5, checkpoint_every=1000, log_every=10)
 MODEL = {"mix_weight": 0.8, "collision_check": True}
 
 
@@ -93,7 +94,7 @@ def test_inflection_sampling_weights_each_action_change_by_the_inverse_rate():
 
 
 def test_finetune_sampling_is_checked():
-    from navllm.training.finetune import FinetuneConfig
+    from navllm.config import base_config
 
     with pytest.raises(ValueError, match="training.finetune.sampling"):
-        FinetuneConfig(sampling="balanced")
+        base_config("training.finetune", sampling="balanced")

@@ -4,17 +4,16 @@ import pytest
 import torch
 from omegaconf.errors import ConfigKeyError
 
+from navllm.config import base_values
 from navllm.config_values import to_dataclass
 from navllm.models.il_policy import ILAgent, ILPolicy, PolicyConfig, load_policy, save_policy
 from navllm.models.resnet import BACKBONES, ColorJitterShift, GroupNormResNet, ResNetEncoder, RunningMeanAndVar
 
 
-TINY = {
-    "image_size": [16, 16], "hidden_size": 32, "num_layers": 2,
-    "visual": {"backbone": "resnet10", "layers": [1, 1], "base_planes": 8, "groups": 4,
-               "stem_kernel": 3, "stem_stride": 2, "stem_pool": False,
-               "compression_flat_size": 64, "output_size": 32},
-}
+TINY = base_values(  # conf/models/policy/pirlnav.yaml's values, shrunk
+    "policy", image_size=[16, 16], hidden_size=32, num_layers=2,
+    visual={"backbone": "resnet10", "layers": [1, 1], "base_planes": 8, "groups": 4, "stem_kernel": 3,
+            "stem_stride": 2, "stem_pool": False, "compression_flat_size": 64, "output_size": 32})
 
 
 def _obs(T, B, size=16, seed=0):
@@ -204,7 +203,7 @@ def test_a_policy_checkpoint_holds_its_frozen_segmenter(tmp_path):
 
     cfg = {**TINY, "extra_inputs": ["goal_mask"], "extra_grid": 4}
     torch.manual_seed(0)
-    policy = ILPolicy(cfg, Segmenter({"channels": [4, 8], "groups": 2})).eval()
+    policy = ILPolicy(cfg, Segmenter(base_values("segmenter", channels=[4, 8], groups=2))).eval()
     assert not any(p.requires_grad for p in policy.segmenter.parameters())
     policy.train()
     assert not policy.segmenter.training  # frozen, even when the policy trains

@@ -5,6 +5,7 @@ import torch
 from omegaconf.errors import ConfigKeyError
 from safetensors.torch import load_file
 
+from navllm.config import base_values
 from navllm.models.il_policy import load_policy
 from navllm.checkpoints import latest_checkpoint
 from navllm.training.il import EpisodeStreams, inflection_coef, inflection_weights, train_il
@@ -47,15 +48,13 @@ def synthetic_episodes(n=16, size=16, seed=0):
 def config(updates=150, augment=False, **il):
     return {
         "seed": 0,
-        "policy": {
-            "image_size": [16, 16], "hidden_size": 64, "num_layers": 2, "embed_size": 16,
-            "visual": {"backbone": "resnet10", "layers": [1, 1], "base_planes": 8, "groups": 4,
-                       "stem_kernel": 3, "stem_stride": 2, "stem_pool": False,
-                       "compression_flat_size": 64, "output_size": 32},
-            "augment": {"enabled": augment},
-        },
-        "training": {"il": {"updates": updates, "batch_episodes": 4, "rollout_length": 16,
-                            "lr": 1e-2, "checkpoint_every": 50, "seed": 0, **il}},
+        "policy": base_values(
+            "policy", image_size=[16, 16], hidden_size=64, num_layers=2, embed_size=16,
+            visual={"backbone": "resnet10", "layers": [1, 1], "base_planes": 8, "groups": 4, "stem_kernel": 3,
+                    "stem_stride": 2, "stem_pool": False, "compression_flat_size": 64, "output_size": 32},
+            augment={"enabled": augment}),
+        "training": {"il": base_values("training.il", **{"updates": updates, "batch_episodes": 4, "rollout_length": 16,
+                                                         "lr": 1e-2, "checkpoint_every": 50, "seed": 0, **il})},
     }
 
 

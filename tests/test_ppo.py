@@ -6,18 +6,17 @@ import pytest
 import torch
 from omegaconf.errors import ConfigKeyError
 
+from navllm.config import base_config, base_values
 from navllm.config_values import to_dataclass
 from navllm.models.il_policy import ILPolicy
-from navllm.training.ppo import PPOConfig, RolloutStorage, clipped_surrogate, compute_gae, ppo_update
+from navllm.training.ppo import RolloutStorage, clipped_surrogate, compute_gae, ppo_update
 from navllm.training.rl_ft import RLFtConfig, learning_rates, prepare_policy
-from navllm.training.rewards import ObjectNavReward, RewardConfig
+from navllm.training.rewards import ObjectNavReward
 
-TINY_POLICY = {
-    "image_size": [16, 16], "hidden_size": 32, "num_layers": 1, "embed_size": 8,
-    "visual": {"backbone": "resnet10", "base_planes": 8, "groups": 4, "compression_flat_size": 64,
-               "output_size": 32},
-    "augment": {"enabled": False},
-}
+TINY_POLICY = base_values(  # conf/models/policy/pirlnav.yaml's values, shrunk
+    "policy", image_size=[16, 16], hidden_size=32, num_layers=1, embed_size=8,
+    visual={"backbone": "resnet10", "base_planes": 8, "groups": 4, "compression_flat_size": 64, "output_size": 32},
+    augment={"enabled": False})
 
 
 def fixed_rollout(policy: ILPolicy, T: int, N: int, seed: int) -> RolloutStorage:
@@ -71,7 +70,7 @@ def test_gae_matches_hand_computation():
 def test_ppo_update_improves_clipped_surrogate(N):
     torch.manual_seed(0)
     policy = ILPolicy(TINY_POLICY).eval()
-    cfg = PPOConfig(rollout_steps=16, envs_per_worker=N, lr=3e-3, max_grad_norm=1.0, entropy_coef=0.0)
+    cfg = base_config("training.ppo", rollout_steps=16, envs_per_worker=N, lr=3e-3, max_grad_norm=1.0, entropy_coef=0.0)
     s = fixed_rollout(policy, 16, N, seed=1)
     s.compute_returns(cfg.gamma, cfg.gae_lambda)
     before = clipped_surrogate(policy, s, cfg)
@@ -93,7 +92,7 @@ def test_frozen_group_does_not_move():
     critic_before = [p.detach().clone() for p in groups[1]["params"]]
     visual_before = [p.detach().clone() for p in policy.visual_encoder.parameters()]
     s = fixed_rollout(policy, 8, 2, seed=2)
-    cfg = PPOConfig(rollout_steps=8, envs_per_worker=2)
+    cfg = base_config("training.ppo", rollout_steps=8, envs_per_worker=2)
     s.compute_returns(cfg.gamma, cfg.gae_lambda)
     ppo_update(policy, opt, s, cfg, torch.Generator().manual_seed(0), frozen_groups=["actor"])
     assert all(torch.equal(a, p) for a, p in zip(actor_before, groups[0]["params"]))
@@ -103,8 +102,8 @@ def test_frozen_group_does_not_move():
 
 
 def test_rl_ft_learning_rate_schedule():
-    cfg = RLFtConfig(critic_lr=2.5e-4, actor_lr=1.5e-5, critic_warmup_updates=4,
-                     actor_frozen_updates=50, actor_warmup_updates=10, linear_lr_decay=False)
+    cfg = base_config("training.rl_ft", critic_lr=2.5e-4, actor_lr=1.5e-5, critic_warmup_updates=4,
+                      actor_frozen_updates=50, actor_warmup_updates=10, linear_lr_decay=False)
     lr = [learning_rates(u, cfg) for u in range(70)]
     # critic warm-up: linear over the first 4 updates, then constant
     assert [round(x["critic"] / 2.5e-4, 6) for x in lr[:5]] == [0.25, 0.5, 0.75, 1.0, 1.0]
@@ -119,8 +118,8 @@ def test_rl_ft_learning_rate_schedule():
 
 
 def test_rl_ft_learning_rates_decay_to_zero_after_their_warm_ups():
-    cfg = RLFtConfig(updates=30, critic_lr=2.5e-4, actor_lr=1.5e-5, critic_warmup_updates=0,
-                     actor_frozen_updates=10, actor_warmup_updates=10)
+    cfg = base_config("training.rl_ft", updates=30, critic_lr=2.5e-4, actor_lr=1.5e-5, critic_warmup_updates=0,
+                      actor_frozen_updates=10, actor_warmup_updates=10)
     assert cfg.linear_lr_decay  # PIRLNav's default
     lr = [learning_rates(u, cfg) for u in range(30)]
     assert lr[0]["critic"] == pytest.approx(2.5e-4 * (1 - 1 / 30)) and lr[29]["critic"] == 0.0
@@ -132,7 +131,7 @@ def test_rl_ft_learning_rates_decay_to_zero_after_their_warm_ups():
 
 def test_a_failed_stop_pays_the_slack_it_skips():
     """Stopping at once must not beat walking: a failed stop is charged the skipped steps' slack."""
-    r = ObjectNavReward(RewardConfig(), num_envs=1, max_steps=500)
+    r = ObjectNavReward(base_config("training.ppo.reward"), num_envs=1, max_steps=500)
     r.reset(0, {"distance_to_goal": 3.0})
     assert r(0, {"distance_to_goal": 3.0, "success": 0.0, "steps": 1}, stopped=True) == pytest.approx(-0.01 * 500)
     r.reset(0, {"distance_to_goal": 3.0})
@@ -141,28 +140,28 @@ def test_a_failed_stop_pays_the_slack_it_skips():
     assert walked == pytest.approx(-0.01 * 500)  # every failure costs the same, whenever it ends
     r.reset(0, {"distance_to_goal": 0.05})
     assert r(0, {"distance_to_goal": 0.05, "success": 1.0, "steps": 3}, stopped=True) == pytest.approx(2.5 - 0.01)
-    old = ObjectNavReward(RewardConfig(charge_skipped_slack=False), num_envs=1)
+    old = ObjectNavReward(base_config("training.ppo.reward", charge_skipped_slack=False), num_envs=1)
     old.reset(0, {"distance_to_goal": 3.0})
     assert old(0, {"distance_to_goal": 3.0, "success": 0.0, "steps": 1}, stopped=True) == pytest.approx(-0.01)
 
 
 def test_rl_ft_config_defaults_follow_pirlnav():
-    c = to_dataclass(RLFtConfig, {})
+    c = base_config("training.rl_ft")  # conf/training/rl_ft.yaml over ppo.yaml
     assert (c.clip, c.epochs, c.num_minibatches, c.value_coef, c.entropy_coef, c.max_grad_norm,
             c.rollout_steps, c.gamma, c.gae_lambda) == (0.2, 4, 2, 0.5, 0.01, 0.2, 64, 0.99, 0.95)
     assert c.reward.kind == "success" and c.actor_frozen_updates == 50
     with pytest.raises(ConfigKeyError, match="actor_lr_typo"):
         to_dataclass(RLFtConfig, {"actor_lr_typo": 1.0})
     with pytest.raises(ValueError, match="training.rl_ft.update_obs_norm=true"):
-        RLFtConfig(update_obs_norm=True)
+        base_config("training.rl_ft", update_obs_norm=True)
 
 
 def test_habitat_reward_and_success_reward():
-    r = ObjectNavReward(RewardConfig(), num_envs=1)
+    r = ObjectNavReward(base_config("training.ppo.reward"), num_envs=1)
     r.reset(0, {"distance_to_goal": 3.0})
     assert r(0, {"distance_to_goal": 2.75, "success": 0.0}) == pytest.approx(0.25 - 0.01)
     assert r(0, {"distance_to_goal": 0.0, "success": 1.0}) == pytest.approx(2.75 + 2.5 - 0.01)
-    sparse = ObjectNavReward(RewardConfig(kind="success"), num_envs=1)
+    sparse = ObjectNavReward(base_config("training.ppo.reward", kind="success"), num_envs=1)
     sparse.reset(0, {"distance_to_goal": 3.0})
     assert sparse(0, {"distance_to_goal": 2.0, "success": 0.0}) == 0.0
     assert sparse(0, {"distance_to_goal": 0.0, "success": 1.0}) == 2.5

@@ -10,9 +10,10 @@ from pathlib import Path
 import pytest
 import torch
 
+from navllm.config import base_config
 from navllm.models.il_policy import ILPolicy
 from navllm.training.ddppo import launch
-from navllm.training.ppo import PPOConfig, ppo_update
+from navllm.training.ppo import ppo_update
 
 from test_ppo import TINY_POLICY, fixed_rollout
 
@@ -26,7 +27,7 @@ def _worker(rank, world_size, payload, dist_ctx, log_metric):
     dist_ctx.broadcast_module(policy)
     start = torch.cat([p.detach().reshape(-1) for p in policy.parameters()])
     storage = fixed_rollout(policy, 8, 2, seed=rank)  # each worker its own rollout
-    cfg = PPOConfig(rollout_steps=8, envs_per_worker=2, lr=1e-3)
+    cfg = base_config("training.ppo", rollout_steps=8, envs_per_worker=2, lr=1e-3)
     storage.compute_returns(cfg.gamma, cfg.gae_lambda)
     # the normaliser's statistics differ per rank after its own frames
     policy.visual_encoder.normalize.train()
@@ -51,7 +52,7 @@ def _unsynced(rank, world_size, payload, dist_ctx, log_metric):
     policy = ILPolicy(TINY_POLICY).eval()
     dist_ctx.broadcast_module(policy)
     storage = fixed_rollout(policy, 8, 2, seed=rank)
-    cfg = PPOConfig(rollout_steps=8, envs_per_worker=2, lr=1e-3)
+    cfg = base_config("training.ppo", rollout_steps=8, envs_per_worker=2, lr=1e-3)
     storage.compute_returns(cfg.gamma, cfg.gae_lambda)
     opt = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
     ppo_update(policy, opt, storage, cfg, torch.Generator().manual_seed(rank))

@@ -7,11 +7,11 @@ import pytest
 import torch
 
 from navllm.checkpoints import latest_checkpoint, load_weights
-from navllm.config import load_config
+from navllm.config import base_values, load_config
 from navllm.models.segmenter import CLASS_NAMES, Segmenter, load_segmenter, save_segmenter, segment
 from navllm.training.segmenter import render_views, segmentation_scores, train_segmenter
 
-SMALL = {"channels": [4, 8], "groups": 2}
+SMALL = base_values("segmenter", channels=[4, 8], groups=2)
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +43,7 @@ def test_predictions_are_sensor_ids_at_the_frame_size_and_survive_a_checkpoint(f
     with pytest.raises(FileNotFoundError, match="segmenter stage"):
         load_segmenter(tmp_path / "missing.safetensors")
     with pytest.raises(ValueError, match="groups"):
-        Segmenter({"channels": [6, 8], "groups": 4})
+        Segmenter(base_values("segmenter", channels=[6, 8], groups=4))
 
 
 def test_scores_are_iou_precision_recall_per_class():
@@ -60,7 +60,7 @@ def test_scores_are_iou_precision_recall_per_class():
 
 def test_training_is_deterministic_and_resumes_bit_exactly(frames, tmp_path):
     train, val = frames
-    tcfg = {"steps": 6, "batch_size": 4, "checkpoint_every": 3, "log_every": 1, "seed": 1}
+    tcfg = base_values("training.segmenter", steps=6, batch_size=4, checkpoint_every=3, log_every=1, seed=1)
 
     def run(workdir, stop_after=None):
         logged = {}

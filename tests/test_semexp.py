@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 from omegaconf.errors import ConfigKeyError
 
+from navllm.config import base_config, base_values
 from navllm.config_values import to_dataclass
 from navllm.models.semexp import (
     Camera, LocalPlanner, SemanticMap, SemExpAgent, SemExpConfig, depth_to_points, steer,
@@ -53,7 +54,7 @@ def test_depth_to_points_wall_and_floor():
 
 def test_map_marks_wall_obstacle_free_space_and_semantics():
     cam = Camera.from_sim(SIM)
-    m = SemanticMap(SemExpConfig(initial_spin=False, goal_min_frames=1), cam)  # the first glimpse counts
+    m = SemanticMap(base_config("semexp", initial_spin=False, goal_min_frames=1), cam)  # the first glimpse counts
     semantic = np.full((32, 32, 1), -1, np.int8)
     semantic[10:20, 14:18] = CHAIR
     # heading 90 deg (facing +y) at (1, 0): the wall lies along y = 2
@@ -75,16 +76,16 @@ def test_goal_cells_need_goal_min_frames_frames_of_evidence():
     semantic = np.full((32, 32, 1), -1, np.int8)
     semantic[10:20, 14:18] = CHAIR
     pose, depth = (1.0, 0.0, math.pi / 2), wall_depth(cam, 2.0)
-    first = SemanticMap(SemExpConfig(initial_spin=False, goal_min_frames=1), cam)
+    first = SemanticMap(base_config("semexp", initial_spin=False, goal_min_frames=1), cam)
     first.update(depth, semantic, pose)
-    m = SemanticMap(SemExpConfig(initial_spin=False, goal_min_frames=3), cam)
+    m = SemanticMap(base_config("semexp", initial_spin=False, goal_min_frames=3), cam)
     for frame in range(3):
         assert not m.semantic[CHAIR].any(), f"goal cells after {frame} of 3 frames"
         m.update(depth, semantic, pose)
     assert np.array_equal(m.semantic[CHAIR], first.semantic[CHAIR])  # the same cells, once seen 3 times
     assert m.semantic_frames[CHAIR].max() == 3
     with pytest.raises(ValueError, match="semexp.goal_min_frames=0"):
-        SemExpConfig(goal_min_frames=0)
+        base_config("semexp", goal_min_frames=0)
 
 
 def test_steer_turns_when_off_by_more_than_15_degrees():
@@ -96,7 +97,7 @@ def test_steer_turns_when_off_by_more_than_15_degrees():
 
 def test_planner_goes_around_a_mapped_obstacle():
     cam = Camera.from_sim(SIM)
-    cfg = SemExpConfig()
+    cfg = base_config("semexp")
     m = SemanticMap(cfg, cam)
     # a wall across x = 1, from y = -2 to y = 0.5: the way to (2, 0) passes y > 0.5 + radius
     ys = np.arange(-2.0, 0.5, 0.02)
@@ -118,7 +119,7 @@ def test_blocked_is_the_inflation_inside_each_window_and_follows_every_write():
     from navllm.models.semexp import _disk
 
     cam = Camera.from_sim(SIM)
-    cfg = SemExpConfig()
+    cfg = base_config("semexp")
     m = SemanticMap(cfg, cam)
     rng = np.random.default_rng(0)
 
@@ -138,7 +139,7 @@ def test_blocked_is_the_inflation_inside_each_window_and_follows_every_write():
 
 def test_planner_answers_none_when_the_agent_is_walled_in():
     cam = Camera.from_sim(SIM)
-    cfg = SemExpConfig()
+    cfg = base_config("semexp")
     m = SemanticMap(cfg, cam)
     ring = np.linspace(0, 2 * math.pi, 400)  # a closed wall 0.6 m around the agent
     m._mark(m.obstacle, 0.6 * np.stack([np.cos(ring), np.sin(ring)], 1))
@@ -197,7 +198,7 @@ def play(monkeypatch, home, start, heading, goal_category, max_steps=300, image_
     ep = Episode("hand_0", "val", -1, start, heading, goal_category, 0.0)
     obs, info = env.reset(options={"episode": ep})
     # the planner with the frontier rule; perfect labels need no evidence threshold
-    agent = SemExpAgent({"goal_policy": "frontier", "goal_min_frames": 1}, sim, SensorLabels())
+    agent = SemExpAgent(base_values("semexp", goal_policy="frontier", goal_min_frames=1), sim, SensorLabels())
     agent.reset(1)
     agent.start_episode(0, ep)
     actions, distances = [], []
@@ -249,18 +250,18 @@ def test_never_stops_when_the_goal_is_absent(monkeypatch):
 
 def test_config_errors_name_the_key():
     with pytest.raises(ValueError, match="semexp.goal_policy='random'"):
-        to_dataclass(SemExpConfig, {"goal_policy": "random"})
+        base_config("semexp", goal_policy="random")
     with pytest.raises(ConfigKeyError, match="map_cel_size"):
         to_dataclass(SemExpConfig, {"map_cel_size": 0.1})
     with pytest.raises(ValueError, match="semexp.inflations"):
-        SemExpConfig(inflations=[])
+        base_config("semexp", inflations=[])
     with pytest.raises(KeyError, match="hfov_deg"):
         Camera.from_sim({k: v for k, v in SIM.items() if k != "hfov_deg"})
 
 
 def test_learned_goal_policy_needs_its_network():
     with pytest.raises(ValueError, match="train_semexp"):
-        SemExpAgent({"goal_policy": "learned"}, SIM, SensorLabels())
+        SemExpAgent(base_values("semexp", goal_policy="learned"), SIM, SensorLabels())
 
 
 def test_learned_goal_policy_picks_a_block_with_candidates_never_its_own():
@@ -269,15 +270,15 @@ def test_learned_goal_policy_picks_a_block_with_candidates_never_its_own():
     import torch
 
     from navllm.models.semexp import SemanticMap
-    from navllm.models.semexp_goal import GoalNet, GoalNetConfig, LearnedGoalPolicy
+    from navllm.models.semexp_goal import GoalNet, LearnedGoalPolicy
 
-    cfg = SemExpConfig()
+    cfg = base_config("semexp")
     m = SemanticMap(cfg, Camera.from_sim(SIM))
     m.obstacle[:] = True                     # everything known to be wall ...
     iy, ix = m.cell_of((0.0, 0.0, 0.0))
     m.obstacle[iy - 10: iy + 10, ix - 10: ix + 60] = False  # ... but a corridor towards +x
     m.explored[iy - 10: iy + 10, ix - 10: ix + 30] = True
-    net_cfg = GoalNetConfig()
+    net_cfg = base_config("semexp.goal_net")
     torch.manual_seed(0)
     policy = LearnedGoalPolicy(GoalNet(net_cfg), net_cfg)
     cells = policy.choose(m, (0.0, 0.0, 0.0))

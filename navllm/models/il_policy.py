@@ -34,11 +34,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping, NamedTuple
 
 import numpy as np
+from omegaconf import MISSING
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -61,42 +62,42 @@ SEGMENTATION_KEY = "segmentation"  # optional obs key: the segmenter's labels, p
 
 @dataclass
 class VisualConfig:
-    backbone: str = "resnet50"            # resnet10 | resnet18 | resnet34 | resnet50 | resnet101
-    layers: list[int] | None = None       # blocks per stage; null = the backbone's own
-    base_planes: int = 32
-    groups: int = 16                      # GroupNorm groups (must divide every stage width)
-    stem_kernel: int = 7
-    stem_stride: int = 2
-    stem_pool: bool = True                # 3x3 stride-2 max pool after the stem
-    downsample: int = 1                   # average-pool the frame by this factor first
-    compression_flat_size: int = 2048     # numbers after the 3x3 compression conv (about)
-    output_size: int = 512                # visual feature size
-    normalize_inputs: bool = True         # RunningMeanAndVar on the input
+    backbone: str = MISSING               # resnet10 | resnet18 | resnet34 | resnet50 | resnet101
+    layers: list[int] | None = MISSING    # blocks per stage; null = the backbone's own
+    base_planes: int = MISSING
+    groups: int = MISSING                 # GroupNorm groups (must divide every stage width)
+    stem_kernel: int = MISSING
+    stem_stride: int = MISSING
+    stem_pool: bool = MISSING             # 3x3 stride-2 max pool after the stem
+    downsample: int = MISSING             # average-pool the frame by this factor first
+    compression_flat_size: int = MISSING  # numbers after the 3x3 compression conv (about)
+    output_size: int = MISSING            # visual feature size
+    normalize_inputs: bool = MISSING      # RunningMeanAndVar on the input
 
 
 @dataclass
 class AugmentConfig:
-    enabled: bool = True                  # training only; evaluation sees clean frames
-    brightness: float = 0.4
-    contrast: float = 0.4
-    saturation: float = 0.4
-    hue: float = 0.0                      # PIRLNav 0.4; our categories differ by colour
-    shift_fraction: float = 0.0625        # random shift of up to this fraction of the side
+    enabled: bool = MISSING               # training only; evaluation sees clean frames
+    brightness: float = MISSING
+    contrast: float = MISSING
+    saturation: float = MISSING
+    hue: float = MISSING                  # PIRLNav 0.4; our categories differ by colour
+    shift_fraction: float = MISSING       # random shift of up to this fraction of the side
 
 
 @dataclass
 class PolicyConfig:
-    name: str = "pirlnav"
-    image_size: list[int] = field(default_factory=lambda: [64, 64])  # [H, W] of the rgb frames
-    n_actions: int = 6
-    n_categories: int = 6
-    embed_size: int = 32                  # gps, compass, goal and previous-action embeddings
-    hidden_size: int = 2048               # GRU width
-    num_layers: int = 2                   # GRU layers
-    visual: VisualConfig = field(default_factory=VisualConfig)
-    augment: AugmentConfig = field(default_factory=AugmentConfig)
-    extra_inputs: list[str] = field(default_factory=list)  # goal_mask | depth (see the module doc)
-    extra_grid: int = 8                   # cells per side of the extra inputs' coarse layout
+    name: str = MISSING
+    image_size: list[int] = MISSING       # [H, W] of the rgb frames
+    n_actions: int = MISSING
+    n_categories: int = MISSING
+    embed_size: int = MISSING             # gps, compass, goal and previous-action embeddings
+    hidden_size: int = MISSING            # GRU width
+    num_layers: int = MISSING             # GRU layers
+    visual: VisualConfig = MISSING
+    augment: AugmentConfig = MISSING
+    extra_inputs: list[str] = MISSING     # goal_mask | depth (see the module doc)
+    extra_grid: int = MISSING             # cells per side of the extra inputs' coarse layout
 
     def __post_init__(self):
         unknown = [x for x in self.extra_inputs if x not in EXTRA_INPUTS]

@@ -24,11 +24,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
+from omegaconf import MISSING
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -48,12 +49,12 @@ SEGMENTER_FILE = "segmenter.safetensors"  # what the segmenter stage writes
 
 @dataclass
 class SegmenterConfig:
-    """Defaults are conf/models/segmenter/default.yaml's values."""
+    """The schema of conf/models/segmenter/default.yaml (cfg.segmenter), which holds the values."""
 
-    channels: list[int] = field(default_factory=lambda: [16, 32, 64])  # features per U-Net level
-    groups: int = 4               # GroupNorm groups (must divide every level's channels)
-    use_depth: bool = True        # depth as a 4th input channel beside RGB
-    predict_batch: int = 256      # frames per forward in `predict` (bounds memory, not results)
+    channels: list[int] = MISSING  # features per U-Net level
+    groups: int = MISSING         # GroupNorm groups (must divide every level's channels)
+    use_depth: bool = MISSING     # depth as a 4th input channel beside RGB
+    predict_batch: int = MISSING  # frames per forward in `predict` (bounds memory, not results)
 
     def __post_init__(self) -> None:
         if not self.channels or min(self.channels) < 1:
@@ -82,9 +83,9 @@ def _block(c_in: int, c_out: int, groups: int) -> nn.Sequential:
 
 
 class Segmenter(nn.Module):
-    def __init__(self, cfg: SegmenterConfig | Mapping[str, Any] | None = None):
+    def __init__(self, cfg: SegmenterConfig | Mapping[str, Any]):
         super().__init__()
-        cfg = to_dataclass(SegmenterConfig, cfg or {})
+        cfg = to_dataclass(SegmenterConfig, cfg)
         self.cfg = cfg
         c_in, g = 4 if cfg.use_depth else 3, cfg.groups
         self.down = nn.ModuleList()

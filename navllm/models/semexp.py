@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 import numpy as np
+from omegaconf import MISSING
 from scipy import ndimage
 
 from navllm.config_values import to_dataclass, to_plain
@@ -53,38 +54,38 @@ FRONTIER_MODES = ("nearest", "largest")
 class Inflation:
     """One obstacle inflation the planner and the frontier choice try (see `inflations`)."""
 
-    scale: float = 1.0        # of the inflation radius (sim.agent_radius + inflate_m)
-    collisions: bool = True   # also block the cells marked by forward steps that did not move
+    scale: float = MISSING    # of the inflation radius (sim.agent_radius + inflate_m)
+    collisions: bool = MISSING  # also block the cells marked by forward steps that did not move
 
 
 @dataclass
 class SemExpConfig:
-    """Defaults are conf/models/semexp/default.yaml's values."""
+    """The schema of conf/models/semexp/default.yaml (cfg.semexp), which holds the values."""
 
-    goal_policy: str = "learned"        # learned (SemExp's global policy, PPO: the train_semexp stage) | frontier
-    frontier: str = "nearest"           # nearest (geodesic) | largest cluster
-    goal_interval: int = 25             # steps between long-term goal choices (SemExp: 25)
-    map_cell_size: float = 0.05         # m per map cell (SemExp: 5 cm)
-    map_size_m: float = 40.0            # side of the square map centred on the episode start
-    obstacle_min_height: float = 0.15   # m above the floor: lower points are floor (far floor reads ~0.1 m high)
-    obstacle_max_height: float = 1.5    # m: higher points (ceiling) are ignored
-    explore_range_m: float = 3.0        # free-space rays are trusted up to this range
-    inflate_m: float = 0.0              # obstacle inflation beyond the agent radius
+    goal_policy: str = MISSING          # learned (SemExp's global policy, PPO: the train_semexp stage) | frontier
+    frontier: str = MISSING             # nearest (geodesic) | largest cluster
+    goal_interval: int = MISSING        # steps between long-term goal choices (SemExp: 25)
+    map_cell_size: float = MISSING      # m per map cell (SemExp: 5 cm)
+    map_size_m: float = MISSING         # side of the square map centred on the episode start
+    obstacle_min_height: float = MISSING  # m above the floor: lower points are floor (far floor reads ~0.1 m high)
+    obstacle_max_height: float = MISSING  # m: higher points (ceiling) are ignored
+    explore_range_m: float = MISSING    # free-space rays are trusted up to this range
+    inflate_m: float = MISSING          # obstacle inflation beyond the agent radius
     # Inflations tried in turn when no goal cell is reachable: map noise or a collision mark can
     # close a doorway at full inflation (SemExp does the same).
-    inflations: list[Inflation] = field(default_factory=lambda: [Inflation(1.0, True), Inflation(0.6, True)])
-    stop_distance: float = 0.8          # m to the nearest goal cell to call stop (< view_point_radius)
+    inflations: list[Inflation] = MISSING
+    stop_distance: float = MISSING      # m to the nearest goal cell to call stop (< view_point_radius)
     # Evidence before a cell counts as the goal: the number of frames whose segmenter labels put
     # the category on it (1: the first glimpse). Mask R-CNN's score threshold in SemExp keeps
     # phantom detections off its map; this is the same filter for the segmenter's noise.
-    goal_min_frames: int = 16          # chosen on val (README: what stands in for what)
-    turn_threshold_deg: float = 15.0    # turn if the waypoint is off by more, else forward
-    lookahead_m: float = 0.5            # waypoint distance along the planned path
-    min_frontier_cells: int = 4         # smaller frontier clusters are noise
-    frontier_reached_m: float = 0.5     # a frontier goal this close counts as reached
-    initial_spin: bool = True           # look around (360 deg) at the start of an episode
-    plan_margin_m: float = 1.0          # planning window = known map bbox + this margin
-    goal_net: GoalNetConfig = field(default_factory=GoalNetConfig)  # the learned policy's input and network
+    goal_min_frames: int = MISSING     # chosen on val (README: what stands in for what)
+    turn_threshold_deg: float = MISSING  # turn if the waypoint is off by more, else forward
+    lookahead_m: float = MISSING        # waypoint distance along the planned path
+    min_frontier_cells: int = MISSING   # smaller frontier clusters are noise
+    frontier_reached_m: float = MISSING  # a frontier goal this close counts as reached
+    initial_spin: bool = MISSING        # look around (360 deg) at the start of an episode
+    plan_margin_m: float = MISSING      # planning window = known map bbox + this margin
+    goal_net: GoalNetConfig = MISSING                               # the learned policy's input and network
 
     def __post_init__(self) -> None:
         if self.goal_policy not in GOAL_POLICIES:
@@ -492,7 +493,7 @@ class SemExpAgent:
     policy (navllm.models.semexp_goal.LearnedGoalPolicy, which `goal_policy: learned` needs) or,
     by default with `goal_policy: frontier`, the frontier rule."""
 
-    def __init__(self, cfg: SemExpConfig | Mapping[str, Any] | None, sim_cfg: Mapping[str, Any],
+    def __init__(self, cfg: SemExpConfig | Mapping[str, Any], sim_cfg: Mapping[str, Any],
                  segmenter, goal_policy=None):
         self.cfg = to_dataclass(SemExpConfig, cfg)
         self.segmenter = segmenter

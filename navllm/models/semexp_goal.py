@@ -25,9 +25,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from omegaconf import MISSING
+from scipy import ndimage
 import torch
 import torch.nn as nn
-from scipy import ndimage
 
 from navllm.checkpoints import load_weights, save_weights
 
@@ -39,11 +40,11 @@ GOAL_NET_FILE = "semexp_goal_policy.safetensors"
 class GoalNetConfig:
     """The global policy's input and network (cfg.semexp.goal_net)."""
 
-    crop_m: float = 10.0        # side of the agent-centred map crop the policy sees
-    grid: int = 5               # blocks per side of the crop: the policy's grid^2 choices (odd: the
+    crop_m: float = MISSING     # side of the agent-centred map crop the policy sees
+    grid: int = MISSING         # blocks per side of the crop: the policy's grid^2 choices (odd: the
                                 # agent's own block is the centre one, which is never a goal)
-    pool: int = 5               # map cells max-pooled into one input pixel (5 cm -> 25 cm)
-    channels: int = 32          # conv width
+    pool: int = MISSING         # map cells max-pooled into one input pixel (5 cm -> 25 cm)
+    channels: int = MISSING     # conv width
 
     def __post_init__(self) -> None:
         if self.grid < 3 or self.grid % 2 == 0:

@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
+from omegaconf import MISSING
 import torch
 from torch import nn
 from tqdm import tqdm
@@ -44,18 +45,18 @@ ALIGN_PROMPT = "<Img><ImageHere></Img> Describe what you see."
 
 @dataclass
 class AlignConfig:
-    """The schema of conf/training/align.yaml (cfg.training.align); defaults are its values."""
+    """The schema of conf/training/align.yaml (cfg.training.align), which holds the values."""
 
-    episodes: int = 400           # train demonstrations whose frames are captioned
-    frame_stride: int = 2         # every n-th frame of a demonstration
-    min_share: float = 0.02       # a category is named when it covers this share of the frame
-    steps: int = 2000             # AdamW steps on the projection (the LLM and encoder stay frozen)
-    batch_size: int = 32
-    lr: float = 1e-3              # linear warm-up, then linear decay to 0
-    warmup: int = 50
-    checkpoint_every: int = 500
-    log_every: int = 50
-    seed: int = 0
+    episodes: int = MISSING       # train demonstrations whose frames are captioned
+    frame_stride: int = MISSING   # every n-th frame of a demonstration
+    min_share: float = MISSING    # a category is named when it covers this share of the frame
+    steps: int = MISSING          # AdamW steps on the projection (the LLM and encoder stay frozen)
+    batch_size: int = MISSING
+    lr: float = MISSING           # linear warm-up, then linear decay to 0
+    warmup: int = MISSING
+    checkpoint_every: int = MISSING
+    log_every: int = MISSING
+    seed: int = MISSING
 
     def __post_init__(self) -> None:
         for key in ("episodes", "frame_stride", "steps", "batch_size", "checkpoint_every", "log_every"):

@@ -28,8 +28,9 @@ from pathlib import Path
 from typing import Callable, Mapping, Sequence
 
 import numpy as np
-import torch
+from omegaconf import MISSING
 from safetensors.torch import load_file, save_file
+import torch
 from tqdm import tqdm
 
 from navllm.config_values import to_dataclass
@@ -46,22 +47,22 @@ SAMPLINGS = ("uniform", "inflection")
 
 @dataclass
 class FinetuneConfig:
-    """The schema of conf/training/finetune.yaml (cfg.training.finetune); defaults are its values."""
+    """The schema of conf/training/finetune.yaml (cfg.training.finetune), which holds the values."""
 
-    episodes: int = 9600          # demonstrations whose steps form the training set
-    iterations: int = 80_000      # the paper: 80k iterations ...
-    batch_size: int = 6           # ... of 6 observation-action pairs
-    lr: float = 1e-4              # AdamW, linear warm-up then linear decay to 0
-    warmup: int = 100
-    weight_decay: float = 0.0
-    max_grad_norm: float = 1.0
-    checkpoint_every: int = 500
-    log_every: int = 50
-    seed: int = 0
+    episodes: int = MISSING       # demonstrations whose steps form the training set
+    iterations: int = MISSING     # the paper: 80k iterations ...
+    batch_size: int = MISSING     # ... of 6 observation-action pairs
+    lr: float = MISSING           # AdamW, linear warm-up then linear decay to 0
+    warmup: int = MISSING
+    weight_decay: float = MISSING
+    max_grad_norm: float = MISSING
+    checkpoint_every: int = MISSING
+    log_every: int = MISSING
+    seed: int = MISSING
     # How a minibatch draws its pairs: `uniform` (the paper: every pair alike) or `inflection`
     # (the collector's own BC weighting, PIRLNav's: a step whose action differs from the
     # previous one, every STOP among them, is drawn 1 / inflection-rate times as often)
-    sampling: str = "uniform"
+    sampling: str = MISSING
 
     def __post_init__(self) -> None:
         if self.sampling not in SAMPLINGS:

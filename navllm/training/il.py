@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
+from omegaconf import MISSING
 import torch
 import torch.nn.functional as F
 from tqdm.auto import tqdm
@@ -43,20 +44,20 @@ from navllm.models.segmenter import Segmenter
 
 @dataclass
 class ILTrainConfig:
-    """The schema of conf/training/il.yaml (cfg.training.il); defaults are its values."""
+    """The schema of conf/training/il.yaml (cfg.training.il), which holds the values."""
 
-    updates: int = 20000                 # optimizer updates; each sees rollout_length x batch_episodes steps
-    batch_episodes: int = 8              # episodes played in parallel (streams)
-    rollout_length: int = 64             # truncated-BPTT window (PIRLNav: 64)
-    lr: float = 2.5e-3                   # AdamW learning rate, decayed linearly to 0 (PIRLNav: 1e-3)
-    eps: float = 1e-5                    # AdamW epsilon
-    weight_decay: float = 0.0            # PIRLNav: IL.BehaviorCloning.wd 0.0
-    max_grad_norm: float = 0.2
-    lr_decay: bool = True                # linear decay to 0 over `updates`
-    inflection_coef: float | None = None  # null: 1 / inflection rate of the demos
-    checkpoint_every: int = 100          # updates between resumable checkpoints
-    keep_checkpoints: int = 2            # older checkpoints are deleted
-    seed: int = 0
+    updates: int = MISSING               # optimizer updates; each sees rollout_length x batch_episodes steps
+    batch_episodes: int = MISSING        # episodes played in parallel (streams)
+    rollout_length: int = MISSING        # truncated-BPTT window (PIRLNav: 64)
+    lr: float = MISSING                  # AdamW learning rate, decayed linearly to 0 (PIRLNav: 1e-3)
+    eps: float = MISSING                 # AdamW epsilon
+    weight_decay: float = MISSING        # PIRLNav: IL.BehaviorCloning.wd 0.0
+    max_grad_norm: float = MISSING
+    lr_decay: bool = MISSING             # linear decay to 0 over `updates`
+    inflection_coef: float | None = MISSING  # null: 1 / inflection rate of the demos
+    checkpoint_every: int = MISSING      # updates between resumable checkpoints
+    keep_checkpoints: int = MISSING      # older checkpoints are deleted
+    seed: int = MISSING
 
     # Keys that may change between an interrupted run and its resumption.
     RESUMABLE_CHANGES = ("checkpoint_every", "keep_checkpoints")

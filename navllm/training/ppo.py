@@ -32,14 +32,15 @@ import json
 import math
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
+from omegaconf import MISSING
 import torch
-import torch.nn as nn
 from torch.distributions import Categorical
+import torch.nn as nn
 
 from navllm import checkpoints
 from navllm.models.il_policy import save_policy
@@ -54,33 +55,33 @@ POLICY_KEYS = ("rgb", "depth", "gps", "compass", "objectgoal")  # what ILPolicy 
 
 @dataclass
 class PPOConfig:
-    """Defaults are conf/training/ppo.yaml's values (habitat-baselines' DD-PPO ObjectNav settings)."""
+    """The schema of conf/training/ppo.yaml (cfg.training.ppo), which holds the values."""
 
     KEY = "training.ppo"               # where it sits in the composed config (for error messages)
 
-    updates: int = 2000                # PPO updates (each = one rollout per worker)
-    num_workers: int = 2               # DD-PPO processes (gloo on CPU); 1 = no torch.distributed
-    envs_per_worker: int = 2           # environments each worker steps (in its own process)
-    rollout_steps: int = 64            # T
-    epochs: int = 4
-    num_minibatches: int = 2
-    clip: float = 0.2
-    value_coef: float = 0.5
-    entropy_coef: float = 0.01
-    max_grad_norm: float = 0.2
-    lr: float = 2.5e-4
-    eps: float = 1e-5
-    linear_lr_decay: bool = False      # decay lr linearly to 0 over `updates`
-    gamma: float = 0.99
-    gae_lambda: float = 0.95
-    normalize_advantage: bool = True
-    clip_value_loss: bool = True       # habitat-baselines' use_clipped_value_loss
-    update_obs_norm: bool = True       # accumulate the RunningMeanAndVar input statistics in rollouts
-    checkpoint_every: int = 10         # updates between resumable checkpoints
-    log_every: int = 1                 # updates between MLflow metric points
-    stats_window: int = 50             # finished episodes averaged in the logged return/success
-    seed: int = 0
-    reward: RewardConfig = field(default_factory=RewardConfig)
+    updates: int = MISSING             # PPO updates (each = one rollout per worker)
+    num_workers: int = MISSING         # DD-PPO processes (gloo on CPU); 1 = no torch.distributed
+    envs_per_worker: int = MISSING     # environments each worker steps (in its own process)
+    rollout_steps: int = MISSING       # T
+    epochs: int = MISSING
+    num_minibatches: int = MISSING
+    clip: float = MISSING
+    value_coef: float = MISSING
+    entropy_coef: float = MISSING
+    max_grad_norm: float = MISSING
+    lr: float = MISSING
+    eps: float = MISSING
+    linear_lr_decay: bool = MISSING    # decay lr linearly to 0 over `updates`
+    gamma: float = MISSING
+    gae_lambda: float = MISSING
+    normalize_advantage: bool = MISSING
+    clip_value_loss: bool = MISSING    # habitat-baselines' use_clipped_value_loss
+    update_obs_norm: bool = MISSING    # accumulate the RunningMeanAndVar input statistics in rollouts
+    checkpoint_every: int = MISSING    # updates between resumable checkpoints
+    log_every: int = MISSING           # updates between MLflow metric points
+    stats_window: int = MISSING        # finished episodes averaged in the logged return/success
+    seed: int = MISSING
+    reward: RewardConfig = MISSING
 
     def __post_init__(self) -> None:
         where = self.KEY

@@ -24,6 +24,8 @@ import math
 from dataclasses import dataclass
 from typing import Any, Mapping
 
+from omegaconf import MISSING
+
 from navllm.config_values import to_dataclass
 
 KINDS = ("habitat", "success")
@@ -31,13 +33,13 @@ KINDS = ("habitat", "success")
 
 @dataclass
 class RewardConfig:
-    """`reward` of conf/training/ppo.yaml (Habitat's, the defaults) and rl_ft.yaml (sparse success)."""
+    """`reward` of conf/training/ppo.yaml (Habitat's) and rl_ft.yaml (sparse success), which hold the values."""
 
-    kind: str = "habitat"          # habitat (success + shaping + slack) | success (sparse)
-    success_reward: float = 2.5
-    slack_reward: float = -0.01
-    distance_coef: float = 1.0     # weight of the DistanceToGoal reduction (habitat only)
-    charge_skipped_slack: bool = True  # a failed stop pays slack_reward for each step it skipped
+    kind: str = MISSING            # habitat (success + shaping + slack) | success (sparse)
+    success_reward: float = MISSING
+    slack_reward: float = MISSING
+    distance_coef: float = MISSING  # weight of the DistanceToGoal reduction (habitat only)
+    charge_skipped_slack: bool = MISSING  # a failed stop pays slack_reward for each step it skipped
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -50,7 +52,7 @@ class ObjectNavReward:
     (the env's episode limit, info["steps"] counts the steps taken) prices a failed stop's
     skipped slack."""
 
-    def __init__(self, cfg: RewardConfig | Mapping[str, Any] | None = None, num_envs: int = 1,
+    def __init__(self, cfg: RewardConfig | Mapping[str, Any], num_envs: int = 1,
                  max_steps: int = 500):
         self.cfg = to_dataclass(RewardConfig, cfg)
         self.max_steps = int(max_steps)

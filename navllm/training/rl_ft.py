@@ -21,17 +21,17 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+from omegaconf import MISSING
 import torch
 import torch.nn as nn
 
 from navllm.training.ddppo import PPOJob, launch, ppo_worker
 from navllm.config_values import to_dataclass
 from navllm.training.ppo import PPOConfig
-from navllm.training.rewards import RewardConfig
 
 RL_FT_CHECKPOINT = "rl_ft_policy.safetensors"  # what train_rl_ft writes into its workdir
 FROZEN_MODULES = ("visual_encoder", "gps_embedding", "compass_embedding", "goal_embedding",
@@ -42,22 +42,17 @@ CRITIC_MODULES = ("critic",)
 
 @dataclass
 class RLFtConfig(PPOConfig):
-    """PPOConfig plus the actor/critic schedules; defaults are conf/training/rl_ft.yaml's values
-    (ppo.yaml's, with the differences rl_ft.yaml states). `lr`, PPO's single rate, is unused:
+    """PPOConfig plus the actor/critic schedules: the schema of conf/training/rl_ft.yaml, which
+    holds the values (ppo.yaml's, with the differences it states). `lr`, PPO's single rate, is unused:
     `learning_rates` sets the param groups' rates."""
 
     KEY = "training.rl_ft"
 
-    num_workers: int = 1
-    update_obs_norm: bool = False      # the visual encoder (and its statistics) stay frozen
-    reward: RewardConfig = field(default_factory=lambda: RewardConfig(kind="success", slack_reward=0.0,
-                                                                       distance_coef=0.0))
-    critic_lr: float = 2.5e-4
-    critic_warmup_updates: int = 0     # critic lr ramps 0 -> critic_lr over these updates
-    actor_lr: float = 1.5e-5
-    actor_frozen_updates: int = 50     # critic-only phase (PIRLNav: 50 updates)
-    actor_warmup_updates: int = 50     # then actor lr ramps 0 -> actor_lr over these updates
-    linear_lr_decay: bool = True       # after its warm-up, each rate decays linearly to 0 (PIRLNav)
+    critic_lr: float = MISSING
+    critic_warmup_updates: int = MISSING  # critic lr ramps 0 -> critic_lr over these updates
+    actor_lr: float = MISSING
+    actor_frozen_updates: int = MISSING  # critic-only phase (PIRLNav: 50 updates)
+    actor_warmup_updates: int = MISSING  # then actor lr ramps 0 -> actor_lr over these updates
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
+from omegaconf import MISSING
 import torch
 import torch.nn.functional as F
 
@@ -43,19 +44,19 @@ from navllm.models.segmenter import (
 
 @dataclass
 class SegmenterTrainConfig:
-    """The schema of conf/training/segmenter.yaml (cfg.training.segmenter); defaults are its values."""
+    """The schema of conf/training/segmenter.yaml (cfg.training.segmenter), which holds the values."""
 
-    episodes: int = 64               # train demos whose replayed frames are the training set
-    steps: int = 1500                # optimizer steps
-    batch_size: int = 32             # frames per step
-    lr: float = 3.0e-3               # AdamW, cosine-decayed to 0 over `steps`
-    weight_decay: float = 1.0e-4
-    class_weighting: bool = True     # 1 / sqrt(pixel frequency) class weights (see the module doc)
-    flip: bool = True                # mirror half of each batch left-right
-    val_views: int = 12              # headings per val episode start (12 x 30 deg: a full turn)
-    checkpoint_every: int = 500      # steps between resumable checkpoints
-    log_every: int = 50
-    seed: int = 0
+    episodes: int = MISSING          # train demos whose replayed frames are the training set
+    steps: int = MISSING             # optimizer steps
+    batch_size: int = MISSING        # frames per step
+    lr: float = MISSING              # AdamW, cosine-decayed to 0 over `steps`
+    weight_decay: float = MISSING
+    class_weighting: bool = MISSING  # 1 / sqrt(pixel frequency) class weights (see the module doc)
+    flip: bool = MISSING             # mirror half of each batch left-right
+    val_views: int = MISSING         # headings per val episode start (12 x 30 deg: a full turn)
+    checkpoint_every: int = MISSING  # steps between resumable checkpoints
+    log_every: int = MISSING
+    seed: int = MISSING
 
     RESUMABLE_CHANGES = ("checkpoint_every", "log_every")
 

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+from omegaconf import MISSING
 import torch
 import torch.nn as nn
 from tqdm import tqdm
@@ -36,24 +37,24 @@ CHECKPOINT_DIR = "checkpoints"
 
 @dataclass
 class SemExpTrainConfig:
-    """Defaults are conf/training/semexp.yaml's values (cfg.training.semexp)."""
+    """The schema of conf/training/semexp.yaml (cfg.training.semexp), which holds the values."""
 
-    updates: int = 40               # PPO updates
-    episodes_per_update: int = 4    # whole train episodes played per update
-    max_steps: int = 300            # env steps per training episode (evaluation keeps eval.max_steps)
-    epochs: int = 4                 # PPO epochs per update
-    minibatches: int = 2
-    lr: float = 2.5e-4              # Adam (SemExp: 2.5e-5 over 10M frames; our budget is ~10^3x shorter)
-    gamma: float = 0.99             # per choice
-    gae_lambda: float = 0.95
-    clip: float = 0.2
-    entropy_coef: float = 0.01
-    value_coef: float = 0.5
-    max_grad_norm: float = 0.5
-    distance_reward: float = 1.0    # per metre of geodesic progress
-    success_reward: float = 2.5
-    slack_reward: float = 0.001     # per env step
-    checkpoint_every: int = 10
+    updates: int = MISSING          # PPO updates
+    episodes_per_update: int = MISSING  # whole train episodes played per update
+    max_steps: int = MISSING        # env steps per training episode (evaluation keeps eval.max_steps)
+    epochs: int = MISSING           # PPO epochs per update
+    minibatches: int = MISSING
+    lr: float = MISSING             # Adam (SemExp: 2.5e-5 over 10M frames; our budget is ~10^3x shorter)
+    gamma: float = MISSING          # per choice
+    gae_lambda: float = MISSING
+    clip: float = MISSING
+    entropy_coef: float = MISSING
+    value_coef: float = MISSING
+    max_grad_norm: float = MISSING
+    distance_reward: float = MISSING  # per metre of geodesic progress
+    success_reward: float = MISSING
+    slack_reward: float = MISSING   # per env step
+    checkpoint_every: int = MISSING
 
     def __post_init__(self) -> None:
         for key in ("updates", "episodes_per_update", "max_steps", "epochs", "minibatches", "checkpoint_every"):
