@@ -115,6 +115,7 @@ class Schema:
 def schemas() -> list[Schema]:
     """Every config group's schema. The dataclasses are imported here, not at the top of this
     module, so that composing a config imports them only when it is asked to."""
+    from navllm.demos.config import FrontierDemosConfig, HumanLikeDemosConfig, ShortestPathDemosConfig
     from navllm.eval.config import EvalConfig
     from navllm.models.il_policy import PolicyConfig
     from navllm.models.llm import HFLLMConfig, TinyLLMConfig
@@ -135,6 +136,9 @@ def schemas() -> list[Schema]:
 
     return [
         Schema("sim", "sim", SimConfig),                           # conf/sim/default.yaml
+        Schema("demos", "demos", HumanLikeDemosConfig, file="human_like"),  # conf/demos/human_like.yaml
+        Schema("demos", "demos", FrontierDemosConfig, file="frontier"),
+        Schema("demos", "demos", ShortestPathDemosConfig, file="shortest_path"),
         Schema("policy", "models/policy", PolicyConfig),           # conf/models/policy/pirlnav.yaml
         Schema("model", "models/navllm", NavLLMConfig),            # conf/models/navllm/default.yaml
         Schema("llm", "models/llm", TinyLLMConfig, file="tiny"),   # conf/models/llm/tiny.yaml

@@ -1,5 +1,11 @@
 # PIRLNav's frontier-exploration demonstrations: the same map-keeping explorer as human_like,
 # nearest frontier first until the goal is seen, no initial spin and no imperfection.
+# The schema, FrontierDemosConfig (navllm/demos/config.py), gives these values' types; the demonstrators
+# check their ranges.
+defaults:
+  - frontier_schema
+  - _self_
+
 source: frontier
 seed: 0
 splits: [train]

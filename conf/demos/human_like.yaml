@@ -1,6 +1,12 @@
 # Scripted stand-in for the paper's 77k human demonstrations (navllm.demos): does not know
 # the home, spins first, maps what it sees, explores the most promising frontier, heads for
 # the goal once seen and stops inside the view-point region; seeded human-like imperfection.
+# The schema, HumanLikeDemosConfig (navllm/demos/config.py), gives these values' types; the demonstrators
+# check their ranges.
+defaults:
+  - human_like_schema
+  - _self_
+
 source: human_like
 seed: 0
 splits: [train]             # which episode splits get demonstrations

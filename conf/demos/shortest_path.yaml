@@ -1,5 +1,11 @@
 # PIRLNav's shortest-path demonstrations: the oracle geodesic follower (NavGrid's field) to
 # the nearest view point of the goal category; knows the home, no exploration, no imperfection.
+# The schema, ShortestPathDemosConfig (navllm/demos/config.py), gives these values' types; the demonstrators
+# check their ranges.
+defaults:
+  - shortest_path_schema
+  - _self_
+
 source: shortest_path
 seed: 0
 splits: [train]
