@@ -1,6 +1,6 @@
 # Hydra root config. Components are config groups mirroring navllm/<subpackage>
 # (conf/models/llm configures navllm/models/llm.py); each file's `# @package` line names the
-# key it fills (cfg.llm), and typed components merge their schema first (navllm/config.py).
+# key it fills (cfg.llm), and each merges its schema (types and ranges) first (navllm/config.py).
 # A profile (tiny | small | paper) sizes them all; +variant=NAME picks the method.
 defaults:
   - sim: default

@@ -6,11 +6,11 @@ point works from anywhere. `conf/<group>` mirrors `navllm/<subpackage>` (`conf/m
 configures `navllm/models/llm.py`); `conf/profile` and `conf/variant` are experiment configs
 that set keys anywhere.
 
-Schemas (structured configs, as in habitat-lab): every component that code reads as typed has
-a dataclass beside its code, e.g. `PPOConfig` in navllm/training/ppo.py, whose defaults equal
-its YAML file's values (tests/test_config.py checks it). `register_schemas()` stores each one
-in Hydra's ConfigStore as `<group>/<name>_schema`, and the component's YAML file merges it
-first through its defaults list:
+Schemas (structured configs, as in habitat-lab): every config group has a dataclass beside the
+code that reads it, e.g. `PPOConfig` in navllm/training/ppo.py. Its fields are MISSING: the YAML
+file holds each value, once, with its comment; the dataclass gives the types and, in
+`__post_init__`, the ranges. `register_schemas()` stores each one in Hydra's ConfigStore as
+`<group>/<name>_schema`, and the YAML file merges it first through its defaults list:
 
     # conf/training/ppo.yaml
     # @package training.ppo
@@ -20,10 +20,10 @@ first through its defaults list:
     updates: 2000
     ...
 
-so composing fails on an unknown key or a wrong type, naming the key. Range checks live in each
-dataclass's `__post_init__`, which runs when code builds the dataclass (`to_dataclass`);
-`typed_configs(cfg)` builds all of them (`navllm.config_values.to_dataclass`), which
-`navllm.run` does before any stage runs.
+so composing fails on an unknown key or a wrong type; `load_config` raises that as a one-line
+ConfigError naming the key. `typed_configs(cfg)` builds every dataclass (so the ranges run),
+which `navllm.run` does before any stage runs; `base_values` / `base_config` give a group's
+YAML values to code outside a composed config.
 """
 from __future__ import annotations
 
