@@ -104,7 +104,7 @@ class Schema:
     group: str        # the config group of its YAML files: conf/training/
     dataclass: type   # the dataclass that types it
     file: str = ""    # the YAML file it types, where a group's files differ in keys (models/llm/tiny.yaml)
-    open: bool = False  # the node takes keys beyond the dataclass's (Blip2EncoderConfig says why)
+    open: bool = False  # the node takes keys beyond the dataclass's (Blip2EncoderConfig, TrackingConfig say why)
 
     @property
     def name(self) -> str:
@@ -156,7 +156,7 @@ def schemas() -> list[Schema]:
         Schema("training.semexp", "training", SemExpTrainConfig),  # conf/training/semexp.yaml
         Schema("training.segmenter", "training", SegmenterTrainConfig),  # conf/training/segmenter.yaml
         Schema("eval", "eval", EvalConfig),                        # conf/eval/default.yaml
-        Schema("tracking", "tracking", TrackingConfig),            # conf/tracking/default.yaml
+        Schema("tracking", "tracking", TrackingConfig, open=True),  # conf/tracking/default.yaml
         Schema("report", "report", ReportConfig),                  # conf/report/default.yaml
         Schema("ablate", "ablate", AblateConfig),                  # conf/ablate/default.yaml
     ]

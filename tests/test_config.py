@@ -66,7 +66,7 @@ def test_config_groups_mirror_navllm_subpackages():
     ("sim.splits.val.scenes=true", r"sim.splits.val.scenes=True: .* Integer"),
     ("report.confidence=high", r"report.confidence='high': .* Float"),
     ("ablate.jobs_order=il", r"ablate.jobs_order='il'"),
-    ("tracking.urj=x", r"tracking.urj: no such key in TrackingConfig"),
+    ("tracking.uri=[a]", r"tracking.uri=\['a'\]"),   # (tracking takes extra keys: the sweeper's parent_run_id)
     ("llm.lora.r=1.5", r"llm.lora.r=1.5"),
     ("obs_encoder.vision.num_heads=four", r"obs_encoder.vision.num_heads='four'"),
     ("prompt.wraper=x", r"prompt.wraper: no such key"),

@@ -9,6 +9,9 @@ from omegaconf import MISSING
 
 @dataclass
 class TrackingConfig:
+    """Its stored node takes extra keys (navllm.config): the sweeper adds
+    `++tracking.parent_run_id=RUN_ID` to each trial (navllm/sweep/__init__.py)."""
+
     KEY = "tracking"
 
     uri: str = MISSING         # an MLflow tracking URI: sqlite:///FILE or http://HOST:PORT
