@@ -5,6 +5,7 @@ import pytest
 import torch
 from transformers.utils import logging
 
+from navllm.config import base_config, base_values
 from navllm.models.llm import build_tiny_llm, load_llm
 from navllm.models.navllm_model import NavLLM
 from navllm.checkpoints import latest_checkpoint, load_weights
@@ -14,7 +15,7 @@ logging.disable_progress_bar()
 logging.set_verbosity_error()
 TINY = {"name": "tiny", "seed": 0, "vocab_size": 400, "hidden_size": 64, "intermediate_size": 128, "num_layers": 2,
         "num_heads": 4, "corpus_size": 100, "pretrain": {"steps": 0}}
-FT = {"iterations": 30, "batch_size": 6, "lr": 1e-3, "warmup": 5, "checkpoint_every": 1000, "log_every": 10}
+FT = base_values("training.finetune", iterations=30, batch_size=6, lr=1e-3, warmup=5, checkpoint_every=1000, log_every=10)
 MODEL = {"mix_weight": 0.8, "collision_check": True}
 
 
@@ -93,19 +94,18 @@ def test_inflection_sampling_weights_each_action_change_by_the_inverse_rate():
 
 
 def test_finetune_sampling_is_checked():
-    from navllm.training.finetune import FinetuneConfig
 
     with pytest.raises(ValueError, match="training.finetune.sampling"):
-        FinetuneConfig(sampling="balanced")
+        base_config("training.finetune", sampling="balanced")
 
 
 def test_budget_in_epochs_counts_every_pair_and_uniform_draws_each_once_per_epoch():
-    from navllm.training.finetune import Draws, FinetuneConfig, finetune_budget
+    from navllm.training.finetune import Draws, finetune_budget
 
-    cfg = FinetuneConfig(epochs=2.5, iterations=None, batch_size=6)
+    cfg = base_config("training.finetune", epochs=2.5, iterations=None, batch_size=6)
     budget = finetune_budget(cfg, 40)
     assert (budget.pairs_per_epoch, budget.iterations, budget.draws) == (40, 17, 102)  # ceil(2.5 * 40 / 6)
-    paper = finetune_budget(FinetuneConfig(), 960_000)  # the paper states iterations
+    paper = finetune_budget(base_config("training.finetune"), 960_000)  # the paper states iterations
     assert paper.iterations == 80_000 and paper.epochs == pytest.approx(0.5)
     pool = torch.arange(100, 140)
     draws = Draws(pool, None, 6, seed=3)
@@ -117,13 +117,13 @@ def test_budget_in_epochs_counts_every_pair_and_uniform_draws_each_once_per_epoc
 
 
 def test_budget_and_sampling_options_are_checked():
-    from navllm.training.finetune import FinetuneConfig, draw_weights, finetune_budget
+    from navllm.training.finetune import draw_weights, finetune_budget
 
-    assert finetune_budget(FinetuneConfig(epochs=1.0, iterations=12), 40).iterations == 12  # a count wins
+    assert finetune_budget(base_config("training.finetune", epochs=1.0, iterations=12), 40).iterations == 12  # a count wins
     with pytest.raises(ValueError, match="both null: set a budget"):
-        FinetuneConfig(epochs=None, iterations=None)
+        base_config("training.finetune", epochs=None, iterations=None)
     with pytest.raises(ValueError, match="training.finetune.epochs=0"):
-        FinetuneConfig(epochs=0, iterations=None)
+        base_config("training.finetune", epochs=0, iterations=None)
     ex = {"actions": torch.tensor([1, 0, 2, 0])}
     assert draw_weights(ex, torch.arange(4), "stop_oversample", 5.0).tolist() == [1, 5, 1, 5]
 

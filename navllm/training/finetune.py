@@ -33,8 +33,9 @@ from pathlib import Path
 from typing import Callable, Mapping, Sequence
 
 import numpy as np
-import torch
+from omegaconf import MISSING
 from safetensors.torch import load_file, save_file
+import torch
 from tqdm import tqdm
 
 from navllm.config_values import to_dataclass
@@ -51,7 +52,7 @@ SAMPLINGS = ("uniform", "inflection", "stop_oversample")
 
 @dataclass
 class FinetuneConfig:
-    """The schema of conf/training/finetune.yaml (cfg.training.finetune); defaults are its values.
+    """The schema of conf/training/finetune.yaml (cfg.training.finetune), which holds the values.
 
     The budget is stated in one of two ways: `epochs` over the training pairs (every target step
     of the demonstrations used; how many that is, `pairs_per_epoch`, comes from the data and is
@@ -59,29 +60,26 @@ class FinetuneConfig:
     or a fixed `iterations` count, as the paper states its budget (80k iterations of 6 pairs),
     which then sets the budget whatever `epochs` says (a quick run: training.finetune.iterations=6)."""
 
-    episodes: int | None = 9600   # demonstrations whose steps form the training set (null: every train demo)
-    epochs: float | None = None   # passes over the training pairs, when iterations is null
-    iterations: int | None = 80_000  # a fixed count, which wins over epochs; the paper: 80k iterations ...
-    batch_size: int = 6           # ... of 6 observation-action pairs
-    lr: float = 1e-4              # AdamW, linear warm-up then linear decay to 0
-    warmup: int = 100
-    weight_decay: float = 0.0
-    max_grad_norm: float = 1.0
-    checkpoint_every: int = 500
-    log_every: int = 50
-    seed: int = 0
-    # How minibatches draw their pairs: `uniform` (the paper: every pair alike; here each epoch
-    # is one seeded shuffle of the pairs, so an epoch draws every pair once), `inflection` (the
-    # collector's own BC weighting, PIRLNav's: a step whose action differs from the previous
-    # one, every STOP among them, is drawn 1 / inflection-rate times as often) or
-    # `stop_oversample` (a STOP step is drawn `stop_weight` times as often as any other step)
-    sampling: str = "uniform"
-    stop_weight: float = 10.0
+    episodes: int | None = MISSING   # demonstrations whose steps form the training set (null: every train demo)
+    epochs: float | None = MISSING   # passes over the training pairs, when iterations is null
+    iterations: int | None = MISSING  # a fixed count, which wins over epochs
+    batch_size: int = MISSING
+    lr: float = MISSING           # AdamW, linear warm-up then linear decay to 0
+    warmup: int = MISSING
+    weight_decay: float = MISSING
+    max_grad_norm: float = MISSING
+    checkpoint_every: int = MISSING
+    log_every: int = MISSING
+    seed: int = MISSING
+    # How minibatches draw their pairs: `uniform` (the paper: every pair alike; each epoch is one
+    # seeded shuffle, so an epoch draws every pair once), `inflection` (PIRLNav's inflection
+    # weighting) or `stop_oversample` (a STOP step drawn `stop_weight` times as often)
+    sampling: str = MISSING
+    stop_weight: float = MISSING
     # The held-out learning curve (navllm.training.heldout): every `heldout_every` iterations
-    # (0: never) the model is scored teacher-forced on `heldout_pairs` steps (a fixed sample;
-    # null: all) of demonstrations in the VAL homes; at the end also the soft-token shuffle.
-    heldout_every: int = 2000
-    heldout_pairs: int | None = 1000
+    # (0: never), `heldout_pairs` steps (null: all) of the VAL homes' demonstrations, teacher-forced
+    heldout_every: int = MISSING
+    heldout_pairs: int | None = MISSING
 
     def __post_init__(self) -> None:
         if self.sampling not in SAMPLINGS:
