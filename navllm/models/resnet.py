@@ -200,16 +200,19 @@ class ColorJitterShift(nn.Module):
         return (1.0 + (torch.rand(n, 1, 1, 1) * 2 - 1) * s).to(x)
 
     def jitter(self, x: torch.Tensor) -> torch.Tensor:
+        # x' = clamp(m + (x - m) * f, 0, 1) per step, computed in place on one new tensor (the
+        # same float operations in the same order: a frame batch is tens of MB, and every
+        # fresh tensor of that size costs its page faults)
         n = x.size(0)
         gray_w = self.rgb2yiq[0].view(1, 3, 1, 1)
         if self.brightness > 0:
-            x = (x * self._factor(n, self.brightness, x)).clamp(0, 1)
+            x = x.mul(self._factor(n, self.brightness, x)).clamp_(0, 1)
         if self.contrast > 0:
             mean = (x * gray_w).sum(1, keepdim=True).mean((2, 3), keepdim=True)
-            x = (mean + (x - mean) * self._factor(n, self.contrast, x)).clamp(0, 1)
+            x = x.sub(mean).mul_(self._factor(n, self.contrast, x)).add_(mean).clamp_(0, 1)
         if self.saturation > 0:
             gray = (x * gray_w).sum(1, keepdim=True)
-            x = (gray + (x - gray) * self._factor(n, self.saturation, x)).clamp(0, 1)
+            x = x.sub(gray).mul_(self._factor(n, self.saturation, x)).add_(gray).clamp_(0, 1)
         if self.hue > 0:
             theta = ((torch.rand(n) * 2 - 1) * self.hue * 2 * math.pi).to(x)
             cos, sin = theta.cos(), theta.sin()
@@ -299,7 +302,10 @@ class ResNetEncoder(nn.Module):
         if self.downsample > 1:
             x = F.avg_pool2d(x, self.downsample)
         if self.training and self.augment is not None:
-            x = self.augment(x)
+            # channels-first in memory: the jitter's per-image ops run ~2x faster than on the
+            # permuted (channels-last) view, with the same values (the shift's output is
+            # contiguous either way, so the convolutions see what they saw before)
+            x = self.augment(x.contiguous())
         return x
 
     def forward(self, rgb: torch.Tensor) -> torch.Tensor:

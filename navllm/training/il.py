@@ -21,6 +21,7 @@ from the latest and ends with the same weights as an uninterrupted run.
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
 import hashlib
 import json
@@ -298,6 +299,21 @@ def _check_resumable(path: Path, expected: Mapping[str, str], tcfg: ILTrainConfi
 # --- training ---------------------------------------------------------------------------
 
 
+def _reuse_freed_memory() -> None:
+    """Let glibc's malloc serve and keep every block below 1 GiB on its heap. By default a
+    block over 32 MiB is mmap'd afresh and unmapped when freed, so each of an update's
+    (512, 16, 32, 32) activations (33.5 MB) page-faults in anew: about a fifth of the CPU
+    time of the ResNet's forward and backward at small's sizes. Only the allocator changes
+    (the process keeps its peak memory); no number does. A no-op where libc is not glibc."""
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return
+    m_trim_threshold, m_mmap_threshold = -1, -3  # mallopt parameters, malloc.h
+    libc.mallopt(m_trim_threshold, 1 << 30)
+    libc.mallopt(m_mmap_threshold, 1 << 30)
+
+
 def train_il(episodes: Sequence[Mapping[str, np.ndarray]], cfg: Mapping[str, Any], workdir: str | Path,
              log_metric: Callable[[str, float, int], None] | None = None, progress: bool = True,
              device: torch.device | str = "auto", segmenter: Segmenter | None = None) -> Path:
@@ -339,6 +355,7 @@ def train_il(episodes: Sequence[Mapping[str, np.ndarray]], cfg: Mapping[str, Any
 
     if device.type == "cpu":
         torch.set_flush_denormal(True)  # subnormal grads late in training slow CPU kernels a lot
+        _reuse_freed_memory()
     torch.manual_seed(tcfg.seed)
     policy = ILPolicy(pcfg, segmenter).to(device).train()
     optimizer = torch.optim.AdamW(policy.parameters(), lr=tcfg.lr, eps=tcfg.eps, weight_decay=tcfg.weight_decay)
