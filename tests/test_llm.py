@@ -5,7 +5,8 @@ import torch
 from transformers import AutoModelForCausalLM
 from transformers.utils import logging
 
-from navllm.models.llm import LoRALinear, build_tiny_llm, load_llm, resolve_llm_path, set_trainable
+from navllm.models.llm import (LoRALinear, build_tiny_llm, compute_kept_positions_only, load_llm, resolve_llm_path,
+                               set_trainable)
 
 logging.disable_progress_bar()
 logging.set_verbosity_error()
@@ -119,3 +120,32 @@ def test_pretraining_corpus_is_about_the_train_homes_and_holds_no_answer(tiny_di
     others = {"living room", "bedroom", "bathroom", "kitchen", "dining room", "office"} - kinds
     text = " ".join(home_corpus([home], 50, seed=0))
     assert all(k in text for k in kinds) and not any(f"the {k}" in text for k in others)
+
+
+def test_kept_positions_only_gives_the_same_logits_and_cache(tiny_dir):
+    """compute_kept_positions_only: the last layer on the kept positions alone, bitwise the same."""
+    from transformers import DynamicCache
+    full, _ = load_llm({**TINY, "path": str(tiny_dir)})
+    kept, _ = load_llm({**TINY, "path": str(tiny_dir)})
+    compute_kept_positions_only(kept)
+    g = torch.Generator().manual_seed(0)
+    B, P, L = 4, 5, 40
+    prefix = torch.randint(4, 300, (B, P), generator=g)
+    ids = torch.randint(4, 300, (B, L), generator=g)
+    mask = torch.ones(B, P + L, dtype=torch.long)
+    mask[1, P:P + 7] = 0  # padding columns inside a row, as fixed_batches lays them out
+    pos = (mask.cumsum(-1) - 1).clamp(min=0) * mask
+    for keep in (torch.tensor([3, 17, 30, 38, 39]), 1, torch.tensor([39])):
+        outs = []
+        for model in (full, kept):
+            cache = DynamicCache(config=model.config)
+            with torch.no_grad():
+                model(input_ids=prefix, attention_mask=mask[:, :P], position_ids=pos[:, :P], cache=cache, use_cache=True)
+                logits = model(input_ids=ids, attention_mask=mask, position_ids=pos[:, P:], cache=cache, use_cache=True,
+                               logits_to_keep=keep).logits
+            outs.append((logits, [(layer.keys, layer.values) for layer in cache.layers]))
+        (a, cache_a), (b, cache_b) = outs
+        assert torch.equal(a, b)
+        assert all(torch.equal(ka, kb) and torch.equal(va, vb) for (ka, va), (kb, vb) in zip(cache_a, cache_b))
+    with torch.enable_grad():  # training: the whole layer, gradients as before
+        assert torch.equal(full(input_ids=ids).logits, kept(input_ids=ids).logits)

@@ -331,3 +331,84 @@ def set_trainable(model: nn.Module, mode: str, lora_cfg=None) -> nn.Module:
         for name, p in model.named_parameters():
             p.requires_grad_("lora_" in name)
     return model
+
+
+# --------------------------------------------------------------------------- inference: kept positions only
+
+MIN_QUERIES = 8  # the last layer's fewest query positions (CPU attention over 1-3 queries rounds otherwise)
+
+
+def compute_kept_positions_only(model) -> None:
+    """Make a Llama model's last decoder layer compute only the positions whose logits a call
+    keeps (`logits_to_keep`), in inference on the CPU. The layer's keys and values are still
+    computed at every position (the cache needs them); its queries, attention, output
+    projection and MLP run on the kept positions alone (and at least the last MIN_QUERIES), and
+    the hidden states of the others are left at zero (the call's logits and cache are all that
+    is read; hidden states are not returned). Constrained decoding keeps ~18 of ~220 positions
+    per row: the LLM's forward then costs ~40% less.
+
+    Exact on the CPU: every op of the layer is row-wise but the attention, and a CPU GEMM's row
+    or a query's attention output does not depend on which other rows or queries are computed
+    beside it, except for a single-row GEMM (a matrix-vector kernel) and attention over 1-3
+    queries (another kernel), which MIN_QUERIES rules out (tests/test_llm.py compares logits
+    and cache with the full layer). Not on CUDA, whose kernels may change with the row count;
+    nor with gradients, a causal mask left implicit (no padding), or hidden states asked for.
+    Other architectures are left as they are."""
+    inner = getattr(model, "model", None)
+    layers = getattr(inner, "layers", None)
+    if not layers or type(layers[-1]).__name__ != "LlamaDecoderLayer" or getattr(model, "_kept_positions", False):
+        return
+    from transformers.models.llama.modeling_llama import apply_rotary_pos_emb
+    from transformers.modeling_utils import ALL_ATTENTION_FUNCTIONS
+    last = layers[-1]
+    full_forward = last.forward
+    state = {"keep": None}
+
+    def before(module, args, kwargs):
+        keep = kwargs.get("logits_to_keep", 0)
+        state["keep"] = None
+        if torch.is_grad_enabled() or kwargs.get("output_hidden_states") or module.device.type != "cpu":
+            return
+        if torch.is_tensor(keep) and keep.dim() == 1 or isinstance(keep, int) and keep > 0:
+            state["keep"] = keep
+
+    def after(module, args, kwargs, output):
+        state["keep"] = None
+
+    def forward(hidden_states, attention_mask=None, position_ids=None, cache=None, use_cache=False,
+                position_embeddings=None, **kwargs):
+        keep, B, L = state["keep"], hidden_states.shape[0], hidden_states.shape[1]
+        if keep is not None:  # the kept positions and at least the last MIN_QUERIES, in order
+            keep = torch.arange(max(0, L - keep), L) if isinstance(keep, int) else keep.cpu()
+            keep = torch.unique(torch.cat([keep, torch.arange(max(0, L - MIN_QUERIES), L)]))
+        if keep is None or len(keep) >= L or not torch.is_tensor(attention_mask) or attention_mask.dim() != 4 \
+                or attention_mask.shape[2] != L or position_embeddings is None or kwargs.get("past_key_values"):
+            return full_forward(hidden_states, attention_mask=attention_mask, position_ids=position_ids, cache=cache,
+                                use_cache=use_cache, position_embeddings=position_embeddings, **kwargs)
+        attn = last.self_attn
+        normed = last.input_layernorm(hidden_states)
+        heads = (B, L, -1, attn.head_dim)
+        key = attn.k_proj(normed).view(heads).transpose(1, 2)
+        value = attn.v_proj(normed).view(heads).transpose(1, 2)
+        query = attn.q_proj(normed[:, keep]).view(B, len(keep), -1, attn.head_dim).transpose(1, 2)
+        cos, sin = position_embeddings
+        query, _ = apply_rotary_pos_emb(query, query, cos[:, keep], sin[:, keep])
+        _, key = apply_rotary_pos_emb(key, key, cos, sin)
+        if cache is not None:
+            key, value = cache.update(key, value, attn.layer_idx, kwargs=kwargs)
+        attention = ALL_ATTENTION_FUNCTIONS.get_interface(attn.config._attn_implementation, None)
+        if attention is None:
+            from transformers.models.llama.modeling_llama import eager_attention_forward as attention
+        out, _ = attention(attn, query, key, value, attention_mask[:, :, keep], dropout=0.0, scaling=attn.scaling,
+                           **kwargs)
+        out = attn.o_proj(out.reshape(B, len(keep), -1).contiguous())
+        h = hidden_states[:, keep] + out
+        h = h + last.mlp(last.post_attention_layernorm(h))
+        full = hidden_states.new_zeros(hidden_states.shape)
+        full[:, keep] = h
+        return full
+
+    last.forward = forward
+    model.register_forward_pre_hook(before, with_kwargs=True)
+    model.register_forward_hook(after, with_kwargs=True)
+    model._kept_positions = True

@@ -53,6 +53,7 @@ from torch import nn
 from navllm.models.answers import choose_actions, format_action, parse_answers, round_hundredths
 from navllm.models.decoding import (AnswerTemplate, FixedBatch, PrefixCache, answer_length, decode_distribution,
                                     fixed_batches, generate_answers, score_actions)
+from navllm.models.llm import compute_kept_positions_only
 from navllm.models.prompt import HISTORY_BLOCKS, Prompter, splice
 from navllm.models.targets import DIRECT_TARGETS
 from navllm.sim.actions import NUM_ACTIONS
@@ -135,6 +136,7 @@ class NavLLM(nn.Module):
             if value not in allowed:
                 raise ValueError(f"{key}={value!r}; expected one of {allowed}")
         self.llm, self.tokenizer = llm, tokenizer
+        compute_kept_positions_only(llm)  # decoding reads ~18 positions' logits: exact, ~40% less LLM time
         self.obs_encoder = obs_encoder.freeze() if obs_encoder is not None else None
         obs_dim = obs_encoder.dim if obs_encoder is not None else obs_dim
         if obs_dim is None:
