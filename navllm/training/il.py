@@ -302,8 +302,9 @@ def _check_resumable(path: Path, expected: Mapping[str, str], tcfg: ILTrainConfi
 def _reuse_freed_memory() -> None:
     """Let glibc's malloc serve and keep every block below 1 GiB on its heap. By default a
     block over 32 MiB is mmap'd afresh and unmapped when freed, so each of an update's
-    (512, 16, 32, 32) activations (33.5 MB) page-faults in anew: about a fifth of the CPU
-    time of the ResNet's forward and backward at small's sizes. Only the allocator changes
+    (512, 16, 32, 32) activations (33.5 MB) page-faults in anew: ~15-20% of the CPU time of
+    the ResNet's forward and backward alone at small's sizes (2.7x fewer page faults; ~5% of a
+    whole update in `python -m navllm.bench il`). Only the allocator changes
     (the process keeps its peak memory); no number does. A no-op where libc is not glibc."""
     try:
         libc = ctypes.CDLL("libc.so.6")
