@@ -34,7 +34,7 @@ from omegaconf import DictConfig, OmegaConf
 from navllm.config_values import to_plain
 from navllm.devices import resolve_device
 from navllm.tracking import mlflow_store
-from navllm.tracking.stage_cache import RunContext, StageOutput, run_stage
+from navllm.tracking.stage_cache import RunContext, StageOutput, finished_stage, run_stage
 
 log = logging.getLogger(__name__)
 
@@ -521,17 +521,22 @@ def eval_stage(
 
     def compute(workdir: Path) -> dict:
         episodes = load_episodes_of(world, split)[: int(cfg.eval.episodes)]
+        records = evaluated_prefix(ctx, config, upstream, episodes)  # an earlier round's episodes
         trial = reporter(cfg)
+        first_successes = sum(r["success"] for r in records)
 
-        def on_block(done: int, mean_success: float) -> None:
-            mlflow.log_metric("success_running", mean_success, step=done)
-            trial.report(done, mean_success)
+        def on_block(done: int, mean_success: float) -> None:  # `done` of the episodes after the prefix
+            total = len(records) + done
+            running = (first_successes + mean_success * done) / total
+            mlflow.log_metric("success_running", running, step=total)
+            trial.report(total, running)
 
-        records = evaluate(
-            make_agent(), episodes, env_factory(cfg, split),
-            num_envs=int(cfg.eval.num_envs), on_block=on_block,
-            block_size=int(cfg.eval.block_size), progress=True,
-        )
+        if len(records) < len(episodes):
+            records += evaluate(
+                make_agent(), episodes[len(records):], env_factory(cfg, split),
+                num_envs=int(cfg.eval.num_envs), on_block=on_block,
+                block_size=int(cfg.eval.block_size), progress=True,
+            )
         _save_eval_artifacts(records, workdir)  # first: a failing summary keeps the records
         return summarize(records)
 
@@ -546,6 +551,39 @@ def eval_stage(
                                                metrics=eval_metrics(out))
         log.info("stage %-12s reused for this sweep trial: recorded as run %s", "eval", run_id)
     return out
+
+
+def evaluated_prefix(ctx: RunContext, config: dict, upstream: dict[str, StageOutput], episodes: list) -> list[dict]:
+    """The records of the longest finished eval of the same agent on the first n < len(episodes)
+    of these episodes (`eval.episodes=n`: a round of navllm.ablate), or []. An episode's record
+    does not depend on which episodes are evaluated beside it (navllm.eval.evaluate), so these
+    are the first n records this eval would compute: evaluating the rest and appending them
+    gives the records of one unsplit evaluation, byte for byte (tests/test_eval_rounds.py)."""
+    for n in range(len(episodes) - 1, 0, -1):
+        found = finished_stage(ctx, "eval", {**config, "eval": {**config["eval"], "episodes": n}}, upstream)
+        if found is None:
+            continue
+        records = _load_eval_records(found)
+        if [r["episode_id"] for r in records] != [e.episode_id for e in episodes[:n]]:
+            raise RuntimeError(f"eval entry {found.dir} holds other episodes than the first {n} of this "
+                               f"eval; delete it (it is a cache entry) and run again")
+        log.info("stage %-12s the first %d of %d episodes evaluated already (key %s): evaluating the other %d",
+                 "eval", n, len(episodes), found.key, len(episodes) - n)
+        mlflow.set_tag("navllm.eval.prefix_key", found.key)
+        return records
+    return []
+
+
+def _load_eval_records(out: StageOutput) -> list[dict]:
+    """A finished eval entry's records as `evaluate` returned them (pandas reads floats back exactly)."""
+    table = pd.read_csv(out.path("episodes.csv"), dtype={"episode_id": str})
+    trajectories = json.loads(out.path("trajectories.json").read_text())
+    records = table.to_dict("records")
+    for record in records:
+        if record.get("followed_suggestion") != record.get("followed_suggestion"):  # NaN: written as None
+            record["followed_suggestion"] = None
+        record.update(trajectories[record["episode_id"]])
+    return records
 
 
 TRAJECTORY_KEYS = ("path", "collision_points", "actions")

@@ -125,14 +125,26 @@ def boot_line(boot: HierarchicalBootstrap) -> str:
             "sum), NavLLM rows whose prompt carries the collector's suggestion.")
 
 
+def interim_line(results: dict[str, MethodResult], expected, cfg: DictConfig) -> str | None:
+    """"interim: N of M test episodes, H of S homes" when the rows hold fewer test episodes than
+    the profile's test split (a round of navllm.ablate: every row on the first H test homes),
+    else None."""
+    test = cfg.sim.splits.test
+    if expected.episodes >= int(test.episodes):
+        return None
+    played = max((r.homes for r in results.values() if r.ran), default=0)
+    return f"interim: {expected.episodes} of {int(test.episodes)} test episodes, {played} of {int(test.scenes)} homes"
+
+
 def render_markdown(sel: Selection, results: dict[str, MethodResult], figures: dict[str, Any],
                     profile: str, boot: HierarchicalBootstrap, weight_source: str, run_id: str | None,
-                    found: list, times: StageTimes | None = None) -> str:
+                    found: list, times: StageTimes | None = None, interim: str | None = None) -> str:
     ran = sum(r.ran for r in results.values())
     weight = "unknown" if sel.default_mix_weight is None else f"{sel.default_mix_weight:g}"
     parts = [
+        *([interim] if interim else []),  # an interim report says so in its first line
         f"# navllm report — profile `{profile}`",
-        claims.markdown_findings(found, boot.confidence),
+        claims.markdown_findings(found, boot.confidence, interim),
         f"Built {time.strftime('%Y-%m-%d %H:%M:%S')} from the MLflow store `{sel.tracking_uri}`, "
         f"experiment `{sel.experiment}` ({sel.all_eval_runs} eval runs; {ran} of {len(results)} "
         "rows have a run). Nothing was recomputed."
@@ -190,7 +202,7 @@ def md_to_tex(text: str) -> str:
 
 def render_latex(sel: Selection, results: dict[str, MethodResult], figures: dict[str, Any],
                  profile: str, boot: HierarchicalBootstrap, weight_source: str, run_id: str | None,
-                 found: list) -> str:
+                 found: list, interim: str | None = None) -> str:
     weight = "unknown" if sel.default_mix_weight is None else f"{sel.default_mix_weight:g}"
     body = [
         r"\documentclass{article}",
@@ -198,8 +210,9 @@ def render_latex(sel: Selection, results: dict[str, MethodResult], figures: dict
         r"\usepackage{booktabs,graphicx,amsmath,longtable}",
         r"\usepackage[T1]{fontenc}",
         r"\begin{document}",
+        *([md_to_tex(interim) + "\n"] if interim else []),
         rf"\section*{{navllm report: profile {md_to_tex(profile)}}}",
-        claims.latex_findings(found, boot.confidence, md_to_tex),
+        claims.latex_findings(found, boot.confidence, md_to_tex, interim),
         r"\section*{How runs are chosen}",
         md_to_tex(f"From MLflow store `{sel.tracking_uri}`, experiment `{sel.experiment}`"
                   + (f", report run `{run_id}`" if run_id else "") + ". "),
@@ -269,6 +282,7 @@ def build_report(cfg: DictConfig) -> Report:
                              "test runs at whatever weight they used.")
         results = tables.compute_results(sel.rows, boot)
         found = claims.findings(results, sel, boot, profile)
+        interim = interim_line(results, expected, cfg)
         times = stage_times(*open_experiment(str(cfg.tracking.uri), str(cfg.tracking.experiment), profile),
                             profile=profile)
         if out_dir.exists():
@@ -305,8 +319,9 @@ def build_report(cfg: DictConfig) -> Report:
         try:
             md = out_dir / "report.md"
             tex = out_dir / "report.tex"
-            md.write_text(render_markdown(sel, results, figures, profile, boot, weight_source, run_id, found, times))
-            tex.write_text(render_latex(sel, results, figures, profile, boot, weight_source, run_id, found))
+            md.write_text(render_markdown(sel, results, figures, profile, boot, weight_source, run_id, found, times,
+                                         interim))
+            tex.write_text(render_latex(sel, results, figures, profile, boot, weight_source, run_id, found, interim))
             pngs = sorted((out_dir / "figures").glob("*.png"))
             if client is not None:
                 client.log_artifacts(run_id, str(out_dir))

@@ -150,20 +150,34 @@ def _digits(f: Finding) -> int:
     return DIGITS.get("collisions", 3) if "Collisions" in f.claim else 3
 
 
-def markdown_findings(items: list[Finding], confidence: float) -> str:
+def interim_note(interim: str | None) -> str:
+    """What an interim report's verdicts say of themselves (`interim`: its first line)."""
+    if interim is None:
+        return ""
+    return (f" **Interim verdicts** ({interim[len('interim: '):]}): each may change as the "
+            "ablation's later rounds add homes.")
+
+
+def _verdict_cell(f: Finding, interim: str | None) -> str:
+    return f"**{f.verdict}**" + (" (interim)" if interim is not None else "")
+
+
+def markdown_findings(items: list[Finding], confidence: float, interim: str | None = None) -> str:
+    """The findings table; `interim` (an interim report's first line) marks every verdict interim."""
     counts = {v: sum(f.verdict == v for f in items) for v in (HOLDS, REVERSED, INCONCLUSIVE, NOT_RUN)}
     summary = ", ".join(f"{n} {v}" for v, n in counts.items())
-    lines = ["## Findings: the paper's claims", f"{len(items)} claims: {summary}. {VERDICT_RULE} "
-             f"Intervals: {confidence * 100:g}%.", "",
+    lines = ["## Findings: the paper's claims", f"{len(items)} claims: {summary}.{interim_note(interim)} "
+             f"{VERDICT_RULE} Intervals: {confidence * 100:g}%.", "",
              "| Source | Claim | Paper | Ours: Δ [CI] | Verdict | Note |", "|---|---|---|---|---|---|"]
     for f in items:
         lines.append(f"| {f.source} | {f.claim} | {f.paper} | {_delta_md(f, _digits(f))} | "
-                     f"**{f.verdict}** | {f.note} |")
+                     f"{_verdict_cell(f, interim)} | {f.note} |")
     return "\n".join(lines)
 
 
-def latex_findings(items: list[Finding], confidence: float, md_to_tex) -> str:
-    body = [r"\section*{Findings: the paper's claims}", md_to_tex(VERDICT_RULE)
+def latex_findings(items: list[Finding], confidence: float, md_to_tex, interim: str | None = None) -> str:
+    rule = (interim_note(interim).strip() + " " if interim else "") + VERDICT_RULE
+    body = [r"\section*{Findings: the paper's claims}", md_to_tex(rule)
             + md_to_tex(f" Intervals: {confidence * 100:g}%."), "", r"{\small",
             r"\begin{longtable}{p{0.12\linewidth}p{0.30\linewidth}p{0.17\linewidth}p{0.20\linewidth}l}",
             r"\toprule", r"Source & Claim & Paper & Ours: $\Delta$ [CI] & Verdict \\", r"\midrule"]
@@ -171,7 +185,7 @@ def latex_findings(items: list[Finding], confidence: float, md_to_tex) -> str:
         delta = md_to_tex(_delta_md(f, _digits(f)))
         note = (r"\newline {\scriptsize " + md_to_tex(f.note) + "}") if f.note else ""
         body.append(" & ".join([md_to_tex(f.source), md_to_tex(f.claim) + note, md_to_tex(f.paper),
-                                delta, rf"\textbf{{{f.verdict}}}"]) + r" \\")
+                                delta, md_to_tex(_verdict_cell(f, interim))]) + r" \\")
     body += [r"\bottomrule", r"\end{longtable}}"]
     return "\n".join(body)
 

@@ -158,6 +158,14 @@ def _load_finished(final_dir: Path, name: str, key: str, move_damaged: bool = Tr
     return StageOutput(name, key, final_dir, record["run_id"], reused=True, record=record)
 
 
+def finished_stage(ctx: RunContext, name: str, config: Any, upstream: dict[str, StageOutput],
+                   version: int = 1) -> StageOutput | None:
+    """The finished entry of stage `name` at this config and upstream, or None; it takes no
+    lock and writes nothing (a finished entry is renamed into place whole)."""
+    key = stage_key(name, version, config, upstream)
+    return _load_finished(ctx.cache_dir / name / key, name, key, move_damaged=False)
+
+
 def run_stage(
     ctx: RunContext,
     name: str,
