@@ -37,11 +37,14 @@ from __future__ import annotations
 import contextlib
 import functools
 import logging
+import math
+import re
 import shlex
 import sys
 import threading
 import time
-from concurrent.futures import Future, ThreadPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -82,19 +85,22 @@ def split_job(job: str) -> tuple[str, list[str]]:
 
 
 def job_command(cfg: DictConfig, job: str, overrides: list[str], threads: int | None,
-                best: list[str] | None = None) -> list[str]:
+                best: list[str] | None = None, round_overrides: tuple[str, ...] = ()) -> list[str]:
     """The `python -m navllm.run` command line of one ablation job (`best`: a `best:` job's
-    overrides, read from its sweep's study once it finished)."""
+    overrides, read from its sweep's study once it finished; `round_overrides`: its round's,
+    `eval.episodes=N` or a sweep part's `hydra.sweeper.n_trials=T`)."""
     name, job_overrides = split_job(job)
     extra = [f"threads={threads}"] if threads is not None else []
     if name.startswith(SWEEP_PREFIX):
+        trials = round_overrides or (f"hydra.sweeper.n_trials={int(cfg.ablate.sweep_trials)}",)
         return [sys.executable, "-m", "navllm.run", "-m", f"+sweep={name[len(SWEEP_PREFIX):]}", *overrides,
-                *job_overrides, *extra, f"hydra.sweeper.n_trials={int(cfg.ablate.sweep_trials)}"]
+                *job_overrides, *extra, *trials]
     if name.startswith(BEST_PREFIX):  # the sweep's variant at its best point, on test
         variant = str(sweep_variant(name[len(BEST_PREFIX):], overrides))
         return [sys.executable, "-m", "navllm.run", f"+variant={variant}", *overrides, *job_overrides,
                 *(best or ["<the sweep's best point>"]), *extra]
-    return [sys.executable, "-m", "navllm.run", f"+variant={name}", *overrides, *job_overrides, *extra]
+    return [sys.executable, "-m", "navllm.run", f"+variant={name}", *overrides, *job_overrides, *round_overrides,
+            *extra]
 
 
 def sweep_config(sweep: str, overrides: list[str]) -> DictConfig:
@@ -324,6 +330,160 @@ def check_jobs(cfg: DictConfig, jobs_order: list[str], overrides: list[str]) -> 
                               f"or sweep:NAME for a sweep in sweeps/, and check the overrides") from None
 
 
+# --- rounds: every row on the next test homes, then an interim report -----------------------
+
+
+def job_kind(job: str) -> str:
+    """"sweep" (`sweep:NAME`), "best" (`best:NAME`) or "row" (a variant, a baseline, an extra mode)."""
+    name = split_job(job)[0]
+    return "sweep" if name.startswith(SWEEP_PREFIX) else "best" if name.startswith(BEST_PREFIX) else "row"
+
+
+@dataclass(frozen=True)
+class Task:
+    """One launch of a job of `ablate.jobs_order` in round `round`: `extra` holds the round's
+    overrides (`eval.episodes=N` for a row's interim round, `hydra.sweeper.n_trials=T` for a
+    sweep's part); `episodes` is the evaluation work it adds (its new test episodes, or its
+    trials' val episodes); `label` names it on the console and its log file."""
+
+    job: str
+    round: int
+    extra: tuple[str, ...]
+    episodes: int
+    label: str
+
+    @property
+    def kind(self) -> str:
+        return job_kind(self.job)
+
+    @property
+    def chain(self) -> str:
+        """The launches of one chain run one after the other: a row's rounds; a sweep's parts and
+        then its best point."""
+        if self.kind == "row":
+            return self.job
+        name = split_job(self.job)[0]
+        return SWEEP_PREFIX + name.split(":", 1)[1]
+
+
+def round_episodes(cfg: DictConfig) -> list[int]:
+    """The test episodes every row holds after each round: the episodes of the first
+    `ablate.round_homes[k]` test homes, then all of `eval.episodes` (the last round)."""
+    from navllm.sim.episodes import home_episode_counts
+
+    per_home = home_episode_counts("test", cfg.sim)
+    total = min(int(cfg.eval.episodes), sum(per_home))
+    ends = sorted({min(sum(per_home[:int(h)]), total) for h in cfg.ablate.round_homes})
+    return [n for n in ends if 0 < n < total] + [total]
+
+
+def plan_rounds(jobs_order: list[str], rounds: list[int], sweep_trials: int, val_episodes: int) -> list[Task]:
+    """Every launch, in the order they start. Round k launches every row on the first
+    `rounds[k]` test episodes (`eval.episodes=N`; the last round: all of them), each reusing its
+    earlier rounds' records (navllm.stages.evaluated_prefix). A row's first launch trains it,
+    so every row's training comes before any second round. With several rounds the sweep's
+    trials are spread over the rounds but the last, a part after that round's rows (each part
+    relaunches the sweep with a larger `n_trials`; the study keeps the earlier trials), so the
+    sweep is done before the last round, whose `best:` jobs evaluate its best point on every
+    test episode. One round: the jobs in `jobs_order`'s own order."""
+    last = len(rounds)
+    parts = max(last - 1, 1)
+    trials = sorted({math.ceil(sweep_trials * (p + 1) / parts) for p in range(parts)})
+
+    def row(job: str, k: int) -> Task:
+        extra = (f"eval.episodes={rounds[k - 1]}",) if k < last else ()
+        label = f"{job} round {k}" if last > 1 else job
+        return Task(job, k, extra, rounds[k - 1] - (rounds[k - 2] if k > 1 else 0), label)
+
+    def sweep_part(job: str, p: int) -> Task:
+        done = trials[p - 2] if p > 1 else 0
+        label = f"{job} trials {done + 1}-{trials[p - 1]}" if len(trials) > 1 else job
+        return Task(job, p, (f"hydra.sweeper.n_trials={trials[p - 1]}",), (trials[p - 1] - done) * val_episodes, label)
+
+    def best(job: str) -> Task:
+        return Task(job, last, (), rounds[-1], job)
+
+    if last == 1:
+        make = {"row": lambda job: row(job, 1), "sweep": lambda job: sweep_part(job, 1), "best": best}
+        return [make[job_kind(job)](job) for job in jobs_order]
+    def in_round(job: str, k: int) -> bool:  # a row that sets its own eval.episodes is evaluated whole
+        own = any(o.startswith("eval.episodes=") for o in split_job(job)[1])
+        return job_kind(job) == "row" and (k == last or not own)
+
+    tasks = []
+    for k in range(1, last + 1):
+        tasks += [row(job, k) for job in jobs_order if in_round(job, k)]
+        if k <= len(trials):
+            tasks += [sweep_part(job, k) for job in jobs_order if job_kind(job) == "sweep"]
+    return tasks + [best(job) for job in jobs_order if job_kind(job) == "best"]
+
+
+def check_rounds(cfg: DictConfig) -> list[int]:
+    """`ablate.round_homes` as the test episodes after each round (`round_episodes`)."""
+    homes = list(cfg.ablate.round_homes or [])
+    if any(not isinstance(h, int) or isinstance(h, bool) or h < 1 for h in homes):
+        raise bad_value("ablate.round_homes", homes, "each interim round ends after a number (>= 1) of test homes",
+                        "set ablate.round_homes=[] (one round) or e.g. ablate.round_homes=[2,6,12]")
+    return round_episodes(cfg)
+
+
+def interim_report(cfg: DictConfig, episodes: int):
+    """The report on the first `episodes` test episodes: every row's runs of its interim round."""
+    from navllm.report import build_report
+
+    return build_report(OmegaConf.merge(cfg, {"report": {"identity": {"episodes": episodes}}}))
+
+
+EVAL_PROGRESS = re.compile(r"eval episodes:[^|\r\n]*\|[^|\r\n]*\|\s*(\d+)/(\d+)")
+
+
+def episodes_in_log(log_path: Path) -> int:
+    """Episodes a running job has evaluated so far, from the eval's progress bar in its log (0
+    when it has not begun to evaluate: it trains, or waits for another job's stage)."""
+    try:
+        with open(log_path, "rb") as log_file:
+            log_file.seek(max(0, log_path.stat().st_size - 4096))
+            tail = log_file.read().decode(errors="replace")
+    except OSError:
+        return 0
+    found = EVAL_PROGRESS.findall(tail)
+    return int(found[-1][0]) if found else 0
+
+
+class Progress:
+    """The console's bar: episodes evaluated over every launch (a row's round counts its new test
+    episodes, a sweep's part its trials' val episodes), running jobs' own progress included, an
+    ETA from the rate so far, the round and the jobs running."""
+
+    def __init__(self, tasks: list[Task], done: set[Task], rounds: int):
+        self.rounds = rounds
+        self.finished = sum(t.episodes for t in done)
+        self.running: dict[Task, Path] = {}
+        self.bar = tqdm(total=sum(t.episodes for t in tasks), initial=self.finished, unit="ep",
+                        desc="ablation", dynamic_ncols=True, smoothing=0.0,
+                        bar_format="{desc}: {n_fmt}/{total_fmt} episodes |{bar}| {elapsed}<{remaining}{postfix}")
+
+    def start(self, task: Task, log_path: Path) -> None:
+        self.running[task] = log_path
+
+    def end(self, task: Task) -> None:
+        self.running.pop(task, None)
+        self.finished += task.episodes
+
+    def refresh(self) -> None:
+        live = sum(min(episodes_in_log(path), t.episodes) for t, path in list(self.running.items()) if t.kind != "sweep")
+        self.bar.n = self.finished + live
+        current = min((t.round for t in self.running), default=None)
+        self.bar.set_description_str(f"round {current}/{self.rounds}" if current and self.rounds > 1 else "ablation",
+                                     refresh=False)
+        self.bar.set_postfix_str("running: " + ", ".join(t.label for t in self.running) if self.running else "",
+                                 refresh=False)
+        self.bar.refresh()
+
+    def close(self) -> None:
+        self.bar.close()
+
+
 def main(overrides: list[str]) -> int:
     logging.basicConfig(level=logging.INFO, format="[%(asctime)s][%(name)s] %(message)s")
     composed.cache_clear()  # conf/ may have changed since an earlier call in this process
@@ -333,16 +493,20 @@ def main(overrides: list[str]) -> int:
     overrides = [o for o in overrides if not o.startswith(LAUNCHER_OVERRIDES)]  # not the jobs' launcher
     jobs_order = exit_on_config_error(lambda: expand_jobs(cfg))
     exit_on_config_error(lambda: check_jobs(cfg, jobs_order, overrides))
+    rounds = exit_on_config_error(lambda: check_rounds(cfg))
+    tasks = plan_rounds(jobs_order, rounds, int(cfg.ablate.sweep_trials), int(cfg.sim.splits.val.episodes))
     n_jobs = int(cfg.ablate.jobs)
     if cfg.ablate.dry_run:  # the jobs' commands, each config checked; nothing runs
         job_overrides = [o for o in overrides if not o.startswith("ablate.dry_run")]
-        for job in jobs_order:
-            print("python " + " ".join(shlex.quote(a) for a in job_command(cfg, job, job_overrides, None)[1:]))
+        for task in tasks:
+            print("python " + " ".join(shlex.quote(a) for a in
+                                       job_command(cfg, task.job, job_overrides, None, None, task.extra)[1:]))
         return 0
     threads = max(1, int(cfg.threads) // n_jobs) if n_jobs > 1 and int(cfg.threads) > 1 else None
     log_dir = Path(str(cfg.ablate.log_dir)).expanduser().resolve()
     log_dir.mkdir(parents=True, exist_ok=True)
-    log.info("ablation: %d jobs, %d at a time%s%s; logs in %s", len(jobs_order), n_jobs,
+    log.info("ablation: %d jobs in %d round(s) (test episodes after each: %s), %d at a time%s%s; logs in %s",
+             len(jobs_order), len(rounds), ", ".join(map(str, rounds)), n_jobs,
              f" ({threads} torch thread(s) each)" if threads else "",
              f", each a submitit {cluster} job" if cluster else "", log_dir)
     runner = run_job
@@ -353,84 +517,117 @@ def main(overrides: list[str]) -> int:
         runner = submitit_runner(cluster, launcher, log_dir / ".submitit", tqdm.write)
 
     failed, started = [], time.time()
-    sweep_done: dict[str, Future] = {}  # sweep name -> its job's future, which best: jobs wait on
-    log_paths = {job: log_dir / f"{job.replace(':', '_').replace(' ', '_')}.log" for job in jobs_order}
+    log_paths = {t: log_dir / f"{t.label.replace(':', '_').replace(' ', '_')}.log" for t in tasks}
+    before: dict[Task, Task] = {}  # a task -> the one it waits for: its row's previous round, the sweep's part
+    latest: dict[str, Task] = {}
+    for task in tasks:
+        if task.chain in latest:
+            before[task] = latest[task.chain]
+        if task.kind != "best":  # a second seed's best point waits for the sweep, not for the first's
+            latest[task.chain] = task
 
     def best_overrides(job: str) -> list[str]:
         name, job_overrides = split_job(job)
         return [*overrides, *(o for o in job_overrides if not o.startswith("seed="))]
 
-    # Jobs with nothing to compute: done here, without a process each.
-    cached: dict[str, str] = {}  # job -> what the console says of it
+    def sweep_of(task: Task) -> str:
+        return task.chain[len(SWEEP_PREFIX):]
+
+    def trials_of(task: Task) -> int:
+        return int(task.extra[0].split("=")[1])
+
+    # Launches with nothing to compute: done here, without a process each.
+    cached: dict[Task, str] = {}  # task -> what the console says of it
     if cfg.ablate.reuse_check:
-        for job in jobs_order:
-            name, job_overrides = split_job(job)
-            if name.startswith(SWEEP_PREFIX):
-                sweep = name[len(SWEEP_PREFIX):]
-                if sweep_is_complete(sweep, best_overrides(job), Path.cwd(), int(cfg.ablate.sweep_trials)):
-                    cached[job] = f"its study already holds its {int(cfg.ablate.sweep_trials)} trials"
-                    sweep_done[sweep] = Future()
-                    sweep_done[sweep].set_result((0, 0.0))
+        for task in tasks:
+            if task.kind == "sweep":
+                if sweep_is_complete(sweep_of(task), best_overrides(task.job), Path.cwd(), trials_of(task)):
+                    cached[task] = f"its study already holds its {trials_of(task)} trials"
                 continue
             best = None
-            if name.startswith(BEST_PREFIX):
-                if name[len(BEST_PREFIX):] not in sweep_done:  # its sweep has trials to run first
+            if task.kind == "best":
+                if before.get(task) not in cached:  # its sweep has trials to run first
                     continue
                 try:
-                    best = best_point(name[len(BEST_PREFIX):], best_overrides(job), Path.cwd())
+                    best = best_point(sweep_of(task), best_overrides(task.job), Path.cwd())
                 except RuntimeError:  # no COMPLETE trial: play() reports it as this job's failure
                     continue
-            metrics = cached_metrics(job_command(cfg, job, overrides, threads, best), log_paths[job])
+            metrics = cached_metrics(job_command(cfg, task.job, overrides, threads, best, task.extra), log_paths[task])
             if metrics is not None:
-                cached[job] = f"every stage cached (success {metrics['success']:.3f})"
+                cached[task] = f"every stage cached (success {metrics['success']:.3f})"
 
-    interrupted = threading.Event()  # set on Ctrl-C: a best: job waiting for its sweep then starts nothing
+    interrupted = threading.Event()  # set on Ctrl-C: a task waiting for another then starts nothing
+    futures: dict[Task, Future] = {}
+    progress = Progress(tasks, set(cached), len(rounds))
 
-    def play(job: str, log_path: Path) -> tuple[int, float]:
-        name, job_overrides = split_job(job)
+    def play(task: Task) -> tuple[int, float]:
+        log_path = log_paths[task]
+        if task in before and before[task] in futures:
+            futures[before[task]].result()  # its row's previous round / the sweep's previous part: started earlier
+        if interrupted.is_set():
+            return 130, 0.0
         best = None
-        if name.startswith(BEST_PREFIX):
-            sweep = name[len(BEST_PREFIX):]
-            code, _ = sweep_done[sweep].result()  # the sweep before it in jobs_order has been submitted
-            if interrupted.is_set():
-                return 130, 0.0
+        if task.kind == "best":
+            code = futures[before[task]].result()[0] if before[task] in futures else 0
             try:
-                best = best_point(sweep, best_overrides(job), Path.cwd())
+                best = best_point(sweep_of(task), best_overrides(task.job), Path.cwd())
             except Exception as error:  # noqa: BLE001 - reported as this job's failure, the rest go on
-                log_path.write_text(f"sweep {sweep} (exit {code}) gave no best point: {error}\n")
+                log_path.write_text(f"sweep {sweep_of(task)} (exit {code}) gave no best point: {error}\n")
                 return 1, 0.0
-            log.info("%s: the sweep's best point is %s", job, " ".join(best))
-        return runner(job_command(cfg, job, overrides, threads, best), log_path)
-
-    with ThreadPoolExecutor(max_workers=n_jobs) as pool, tqdm(total=len(jobs_order), desc="ablation",
-                                                                unit="job") as bar:
-        for job, what in cached.items():
-            tqdm.write(f"{job}: nothing to run, {what}")
-            bar.update(1)
-        futures = {}
-        for job in (j for j in jobs_order if j not in cached):  # started in this order as workers free up
-            log_path = log_paths[job]
-            future = pool.submit(play, job, log_path)
-            futures[future] = (job, log_path)
-            if job.startswith(SWEEP_PREFIX):
-                sweep_done[split_job(job)[0][len(SWEEP_PREFIX):]] = future
+            log.info("%s: the sweep's best point is %s", task.label, " ".join(best))
+        progress.start(task, log_path)
         try:
-            for future in as_completed(futures):
-                job, log_path = futures[future]
-                code, minutes = future.result()
-                if code == 0:
-                    tqdm.write(f"{job}: done in {minutes:.1f} min ({log_path})")
-                else:
-                    failed.append(job)
-                    tqdm.write(f"{job}: FAILED (exit {code}) after {minutes:.1f} min; the end of {log_path}:\n"
-                               f"{_tail(log_path)}")
-                bar.update(1)
+            return runner(job_command(cfg, task.job, overrides, threads, best, task.extra), log_path)
+        finally:
+            progress.end(task)
+
+    left = {k: sum(1 for t in tasks if t.round == k and t.kind == "row" and t not in cached)
+            for k in range(1, len(rounds) + 1)}
+    reports_due = [k for k in range(1, len(rounds)) if cfg.ablate.report]
+
+    def report_round(k: int) -> None:
+        """Round k's interim report, once every row's round-k launch is done."""
+        try:
+            report = interim_report(cfg, rounds[k - 1])
+            first = report.markdown.read_text().splitlines()[0]
+            tqdm.write(f"round {k} of {len(rounds)} done after {(time.time() - started) / 60:.1f} min: "
+                       f"{report.markdown} ({first})")
+        except Exception as error:  # noqa: BLE001 - an interim report never stops the ablation
+            tqdm.write(f"round {k} of {len(rounds)}: no interim report ({type(error).__name__}: {error})")
+
+    with ThreadPoolExecutor(max_workers=n_jobs) as pool:
+        for task, what in cached.items():
+            tqdm.write(f"{task.label}: nothing to run, {what}")
+        for task in (t for t in tasks if t not in cached):  # started in this order as workers free up
+            futures[task] = pool.submit(play, task)
+        tasks_of = {future: task for task, future in futures.items()}
+        pending = set(tasks_of)
+        try:
+            while pending:
+                finished, pending = wait(pending, timeout=2.0, return_when=FIRST_COMPLETED)
+                for future in finished:
+                    task = tasks_of[future]
+                    code, minutes = future.result()
+                    log_path = log_paths[task]
+                    if code == 0:
+                        tqdm.write(f"{task.label}: done in {minutes:.1f} min ({log_path})")
+                    else:
+                        failed.append(task.label)
+                        tqdm.write(f"{task.label}: FAILED (exit {code}) after {minutes:.1f} min; the end of "
+                                   f"{log_path}:\n{_tail(log_path)}")
+                    if task.kind == "row":
+                        left[task.round] -= 1
+                while reports_due and all(left[k] == 0 for k in range(1, reports_due[0] + 1)):
+                    report_round(reports_due.pop(0))
+                progress.refresh()
         except KeyboardInterrupt:  # Ctrl-C: no job starts after it; the running ones get it too (one process group)
             interrupted.set()
-            unstarted = [job for future, (job, _) in futures.items() if future.cancel()]
+            unstarted = [task.label for task, future in futures.items() if future.cancel()]
             tqdm.write(f"interrupted: {len(unstarted)} job(s) not started"
                        f"{' (' + ', '.join(unstarted) + ')' if unstarted else ''}; waiting for the running ones to "
                        f"stop. Run the same command again to resume: every finished stage is reused")
+        finally:
+            progress.close()
     if interrupted.is_set():
         log.info("ablation interrupted after %.1f min; no report", (time.time() - started) / 60)
         return 130

@@ -209,3 +209,30 @@ def test_launcher_configs_map_to_submitit_parameters_it_accepts(tmp_path, capsys
         err = capsys.readouterr().err
         assert stopped.value.code == 2 and "hydra/launcher" in err and "Fix:" in err
         assert not (tmp_path / "logs" / "semexp.log").exists()
+
+
+def test_rounds_put_every_rows_training_first_and_the_sweep_before_the_last_round():
+    """small's plan: round 1 (every row on the first 2 test homes, 20 episodes, so every row trains
+    first), a part of the sweep after each round but the last, then best: on all test episodes."""
+    from navllm.config import load_config
+
+    cfg = load_config(["profile=small", "ablate.round_homes=[2,6]"])
+    rounds = ablate.check_rounds(cfg)
+    assert rounds == [20, 60, 200]
+    tasks = ablate.plan_rounds(ablate.expand_jobs(cfg), rounds, 6, 60)
+    rows = [j for j in cfg.ablate.jobs_order if ablate.job_kind(j) == "row"]
+    assert [t.label for t in tasks[:len(rows)]] == [f"{j} round 1" for j in rows]
+    assert [t.extra for t in tasks[:len(rows)]] == [("eval.episodes=20",)] * len(rows)
+    sweeps = [(i, t.label, t.extra) for i, t in enumerate(tasks) if t.kind == "sweep"]
+    assert sweeps == [(len(rows), "sweep:mixing_weight trials 1-3", ("hydra.sweeper.n_trials=3",)),
+                      (2 * len(rows) + 1, "sweep:mixing_weight trials 4-6", ("hydra.sweeper.n_trials=6",))]
+    assert [(t.label, t.extra) for t in tasks[-len(rows) - 1:-1]] == [(f"{j} round 3", ()) for j in rows]
+    assert tasks[-1].label == "best:mixing_weight" and tasks[-1].extra == ()
+    # the work the progress bar counts: every row's 200 test episodes once, 6 trials' val episodes, best's
+    assert sum(t.episodes for t in tasks) == 200 * len(rows) + 6 * 60 + 200
+    # one round (tiny's default): the jobs as jobs_order has them, unsplit
+    tiny = load_config(["profile=tiny"])
+    assert [t.label for t in ablate.plan_rounds(ablate.expand_jobs(tiny), ablate.check_rounds(tiny), 3, 8)] == \
+        list(tiny.ablate.jobs_order)
+    with pytest.raises(ablate.ConfigError, match="ablate.round_homes"):
+        ablate.check_rounds(load_config(["profile=small", "ablate.round_homes=[0]"]))

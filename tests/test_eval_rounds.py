@@ -2,10 +2,12 @@
 metrics and the report of one unsplit evaluation, and an interim round's report says it is one."""
 import re
 import shutil
+from pathlib import Path
 
 import pytest
 from mlflow.tracking import MlflowClient
 
+from navllm import ablate
 from navllm.config import load_config
 from navllm.report import build_report
 from navllm.run import run
@@ -13,17 +15,17 @@ from navllm.run import run
 pytestmark = pytest.mark.slow
 # SemExp's frontier rule: the cheapest row on real stages (no trained policy); tiny's test split
 # has 2 homes of 4 episodes, so the first round is the first home.
-FAST = ["+variant=semexp", "semexp.goal_policy=frontier", "sim.max_steps=40", "sim.splits.train.scenes=2",
+FAST = ["semexp.goal_policy=frontier", "sim.max_steps=40", "sim.splits.train.scenes=2",
         "sim.splits.train.episodes=4", "training.segmenter.episodes=2", "training.segmenter.steps=4",
         "training.segmenter.val_views=1", "report.bootstrap_resamples=200", "report.log_to_mlflow=false",
-        # the report's defaults, given: it composes no config of its own
-        "report.default_mix_weight=0.8", "report.identity.max_steps=40", "report.identity.val_episodes=8",
-        "report.identity.val_max_steps=40"]
+        # the report's defaults at these settings, given: it composes no config of its own
+        "report.default_mix_weight=0.8", "report.identity.episodes=8", "report.identity.max_steps=40",
+        "report.identity.val_episodes=8", "report.identity.val_max_steps=40"]
 
 
-def _eval_entry(cache, episodes: int):
-    client_dirs = [d for d in (cache / "eval").iterdir() if d.is_dir() and (d / "stage.json").exists()]
-    found = [d for d in client_dirs if f'"episodes": {episodes},' in (d / "stage.json").read_text()]
+def _eval_entry(cache, episodes: int, stage_dir: str = "eval"):
+    entries = [d for d in (cache / stage_dir).iterdir() if d.is_dir() and (d / "stage.json").exists()]
+    found = [d for d in entries if f'"episodes": {episodes},' in (d / "stage.json").read_text()]
     assert len(found) == 1, found
     return found[0]
 
@@ -34,33 +36,38 @@ def _numbers(report_md: str) -> str:
     return re.sub(r"`[0-9a-f]{8,32}`", "`<id>`", body)
 
 
-def test_an_eval_in_rounds_gives_the_unsplit_records_and_report(tmp_path):
-    split, whole = tmp_path / "split", tmp_path / "whole"
+def test_an_ablation_in_rounds_gives_the_unsplit_records_and_report(tmp_path, monkeypatch, capsys):
+    """Two rounds of the ablation (SemExp on tiny's first home, then on both) and one unsplit eval:
+    the same records byte for byte, the same metrics and the same report tables; the first
+    round's interim report says so in its first line and in its verdicts."""
+    monkeypatch.chdir(tmp_path)  # the jobs' Hydra output dirs land here
     cache = tmp_path / "cache"  # shared: the stages above the eval are computed once
-    over = lambda store, *more: ["profile=tiny", f"cache_dir={cache}", f"tracking.uri=sqlite:///{store}/mlflow.db",  # noqa: E731
-                                 f"report.dir={store}/report", *FAST, *more]
-    first = run(load_config(over(split, "eval.episodes=4")))  # round 1: the first home
-    interim_md = build_report(load_config(over(split, "report.identity.episodes=4"))).markdown.read_text()
-    last = run(load_config(over(split)))  # round 2: the second home, the first one's records reused
-    final = build_report(load_config(over(split, "report.identity.episodes=8")))
-    assert first["episodes"] == 4 and last["episodes"] == 8
-    log = MlflowClient(f"sqlite:///{split}/mlflow.db")
-    prefix_tags = [r.data.tags.get("navllm.eval.prefix_key") for r in log.search_runs(
-        [log.get_experiment_by_name("navllm-tiny").experiment_id], "tags.`navllm.stage` = 'eval'")]
-    assert sorted(prefix_tags, key=str) == [None, _eval_entry(cache, 4).name]
-
-    in_rounds = _eval_entry(cache, 8)
-    shutil.move(cache / "eval", tmp_path / "eval_in_rounds")  # the unsplit eval finds no earlier round
-    unsplit = run(load_config(over(whole)))
-    unsplit_report = build_report(load_config(over(whole, "report.identity.episodes=8")))
-    for name in ("episodes.csv", "trajectories.json"):
-        assert (tmp_path / "eval_in_rounds" / in_rounds.name / name).read_bytes() == \
-            (_eval_entry(cache, 8) / name).read_bytes()
-    assert {k: v for k, v in last.items() if k != "wall_time_s"} == \
-        {k: v for k, v in unsplit.items() if k != "wall_time_s"}
-    assert _numbers(final.markdown.read_text()) == _numbers(unsplit_report.markdown.read_text())
-    assert final.markdown.read_text().splitlines()[0] == unsplit_report.markdown.read_text().splitlines()[0]
-    assert "interim" not in final.markdown.read_text().splitlines()[0]
-
+    over = lambda store: ["profile=tiny", f"cache_dir={cache}", f"tracking.uri=sqlite:///{store}/mlflow.db",  # noqa: E731
+                          f"report.dir={store}/report", *FAST]
+    split, whole = tmp_path / "split", tmp_path / "whole"
+    assert ablate.main([*over(split), f"ablate.log_dir={split}/logs", "ablate.jobs_order=[semexp]",
+                        "ablate.round_homes=[1]", "report.log_to_mlflow=true"]) == 0
+    out = capsys.readouterr().out
+    assert "semexp round 1: done" in out and "semexp round 2: done" in out
+    assert "round 1 of 2 done" in out and "(interim: 4 of 8 test episodes, 1 of 2 homes)" in out
+    client = MlflowClient(f"sqlite:///{split}/mlflow.db")
+    experiment = client.get_experiment_by_name("navllm-tiny").experiment_id
+    evals = client.search_runs([experiment], "tags.`navllm.stage` = 'eval'", order_by=["attributes.start_time ASC"])
+    assert [r.data.tags.get("navllm.eval.prefix_key") for r in evals] == [None, _eval_entry(cache, 4).name]
+    reports = client.search_runs([experiment], "tags.`navllm.stage` = 'report'", order_by=["attributes.start_time ASC"])
+    interim_md = Path(client.download_artifacts(reports[0].info.run_id, "report.md", str(tmp_path))).read_text()
     assert interim_md.splitlines()[0] == "interim: 4 of 8 test episodes, 1 of 2 homes"
-    assert "interim" in interim_md[interim_md.index("## Findings"):interim_md.index("## How runs")]
+    findings = interim_md[interim_md.index("## Findings"):interim_md.index("## How runs")]
+    assert "**Interim verdicts**" in findings and "(interim) |" in findings
+    final_md = (split / "report" / "report.md").read_text()
+    assert not final_md.startswith("interim") and "(interim)" not in final_md
+
+    in_rounds = tmp_path / "eval_in_rounds"
+    shutil.move(cache / "eval", in_rounds)  # the unsplit eval finds no earlier round
+    unsplit = run(load_config(["+variant=semexp", *over(whole)]))
+    unsplit_md = build_report(load_config(over(whole))).markdown.read_text()
+    for name in ("episodes.csv", "trajectories.json"):
+        assert (_eval_entry(tmp_path, 8, "eval_in_rounds") / name).read_bytes() == \
+            (_eval_entry(cache, 8) / name).read_bytes()
+    assert evals[-1].data.metrics["success"] == unsplit["success"] and unsplit["episodes"] == 8
+    assert _numbers(final_md) == _numbers(unsplit_md)

@@ -14,6 +14,12 @@ jobs_order: [il, no_ft, rl, semexp, full, direct_action, "sweep:mixing_weight", 
 # Training seeds: every job but the sweep runs once per seed (`seed=S`: every trained stage and the
 # eval's sampling); the report aggregates over seeds. Episodes do not depend on it (sim.episodes_seed).
 seeds: [0]
+# Rounds of test homes: round k evaluates every row on the first round_homes[k] test homes (the
+# rows' training comes first), then the report is rebuilt on those episodes ("interim: ..."); a
+# last round evaluates the rest. Each round reuses the earlier rounds' episodes (an episode's
+# result does not depend on the others), so the final report's numbers are those of one round.
+# The sweep's trials are spread over the rounds but the last. [] = one round.
+round_homes: [2, 6, 12]
 jobs: 2                  # jobs at once; the laptop has 2 cores (each job then gets threads // jobs)
 sweep_trials: 6          # the study's total trials: the grid's six weights (relaunching adds none once reached)
 log_dir: ablate_logs/${profile.name}   # one <job>.log each; relative to the launch directory

@@ -44,3 +44,4 @@ obs_encoder:
   pretrain: {episodes: 16, steps: 60, checkpoint_every: 30, log_every: 10}
 ablate:
   sweep_trials: 3
+  round_homes: []        # two test homes: a round of one would add a launch per row and a report

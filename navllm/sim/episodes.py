@@ -105,15 +105,20 @@ def _scene_episodes(split, scene_seed, count, sim_cfg, seed, first_index) -> lis
     return episodes
 
 
+def home_episode_counts(split: str, sim_cfg, count: int | None = None) -> list[int]:
+    """How many of `count` (default `sim.splits.<split>.episodes`) episodes each home of the split
+    holds, in the order they come: spread evenly, the first homes one more."""
+    homes = int(sim_cfg["splits"][split]["scenes"])
+    count = int(sim_cfg["splits"][split]["episodes"]) if count is None else int(count)
+    if count < 0 or homes < 1:
+        raise ValueError(f"split {split!r}: need scenes >= 1 and episodes >= 0, got {homes} scenes, {count} episodes")
+    return [count // homes + (i < count % homes) for i in range(homes)]
+
+
 def make_episodes(split: str, sim_cfg, seed: int = 0, count: int | None = None) -> list[Episode]:
     """`count` (default `sim.splits.<split>.episodes`) episodes spread evenly over the split's homes."""
-    seeds = split_seeds(split, sim_cfg)
-    count = int(sim_cfg["splits"][split]["episodes"]) if count is None else int(count)
-    if count < 0 or not seeds:
-        raise ValueError(f"split {split!r}: need scenes >= 1 and episodes >= 0, got {len(seeds)} scenes, {count} episodes")
     episodes = []
-    for i, scene_seed in enumerate(seeds):
-        n = count // len(seeds) + (i < count % len(seeds))
+    for scene_seed, n in zip(split_seeds(split, sim_cfg), home_episode_counts(split, sim_cfg, count)):
         episodes += _scene_episodes(split, scene_seed, n, sim_cfg, seed, len(episodes))
     return episodes
 
