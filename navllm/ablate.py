@@ -119,14 +119,12 @@ def sweep_variant(sweep: str, overrides: list[str]) -> str:
 
 
 def best_point(sweep: str, overrides: list[str], launch_dir: Path) -> list[str]:
-    """The best COMPLETE trial's parameters of a sweep's study, as overrides (`model.mix_weight=0.8`).
-
-    Ties (the same objective value) go to the trial at the variant's own values (the composed
-    config's, e.g. full's mix_weight 0.8, which its own job evaluates on test), else to the lowest
-    point: the report's rule for the chosen weight, so the two agree. Optuna's best_trial would
-    take the first tied trial, and a grid's order is random."""
+    """The best COMPLETE trial's parameters of a sweep's study, as overrides (`model.mix_weight=0.8`),
+    by the report's rule (navllm.report.store.best_point): of tied trials the one at the
+    variant's own values (the composed config's, e.g. full's mix_weight 0.8), else the lowest."""
     import optuna
 
+    from navllm.report.store import best_point as best_of, same_value
     from navllm.sweep.study import resolve_storage
 
     cfg = sweep_config(sweep, overrides)
@@ -137,22 +135,10 @@ def best_point(sweep: str, overrides: list[str], launch_dir: Path) -> list[str]:
     if not done:
         raise RuntimeError(f"sweep {sweep}: no COMPLETE trial in study {sweeper.study_name}; run the sweep first")
     sign = 1.0 if study.direction == optuna.study.StudyDirection.MAXIMIZE else -1.0
-    top = max(sign * t.value for t in done)
-    tied = [t for t in done if sign * t.value >= top - 1e-12]
-
-    def at_own_values(trial) -> bool:
-        return all(_same_value(value, OmegaConf.select(cfg, name)) for name, value in trial.params.items())
-
-    own = [t for t in tied if at_own_values(t)]
-    best = own[0] if own else min(tied, key=lambda t: [value for _, value in sorted(t.params.items())])
+    best = best_of(done, lambda t: sign * t.value,
+                   lambda t: all(same_value(v, OmegaConf.select(cfg, name)) for name, v in t.params.items()),
+                   lambda t: [value for _, value in sorted(t.params.items())])
     return [f"{name}={value}" for name, value in sorted(best.params.items())]
-
-
-def _same_value(trial_value, config_value) -> bool:
-    """A trial's parameter equals the config's value (floats within the report's same_weight 1e-9)."""
-    if isinstance(trial_value, float) and isinstance(config_value, (int, float)):
-        return abs(trial_value - float(config_value)) <= 1e-9
-    return trial_value == config_value
 
 
 def sweep_is_complete(sweep: str, overrides: list[str], launch_dir: Path, n_trials: int) -> bool:
@@ -431,7 +417,7 @@ def interim_report(cfg: DictConfig, episodes: int):
     """The report on the first `episodes` test episodes: every row's runs of its interim round."""
     from navllm.report import build_report
 
-    return build_report(OmegaConf.merge(cfg, {"report": {"identity": {"episodes": episodes}}}))
+    return build_report(OmegaConf.merge(cfg, {"report": {"identity": {"episodes": episodes}}}), interim=True)
 
 
 EVAL_PROGRESS = re.compile(r"eval episodes:[^|\r\n]*\|[^|\r\n]*\|\s*(\d+)/(\d+)")
@@ -471,7 +457,8 @@ class Progress:
         self.finished += task.episodes
 
     def refresh(self) -> None:
-        live = sum(min(episodes_in_log(path), t.episodes) for t, path in list(self.running.items()) if t.kind != "sweep")
+        live = sum(min(episodes_in_log(path), t.episodes)  # a sweep's log holds its trials' bars: credited at its end
+                   for t, path in list(self.running.items()) if t.kind != "sweep")
         self.bar.n = self.finished + live
         current = min((t.round for t in self.running), default=None)
         self.bar.set_description_str(f"round {current}/{self.rounds}" if current and self.rounds > 1 else "ablation",

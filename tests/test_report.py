@@ -292,8 +292,8 @@ def test_sweep_claim(written_db, tmp_path, success_at, verdict_expected):
     sel = select_runs(written_db, name, "tiny", EXPECT4, DEFAULT_WEIGHT, tmp_path / "s")
     found = sweep_finding(sel, HierarchicalBootstrap(2000, 0), "tiny")
     assert found.verdict == verdict_expected, found
-    # the chosen weight: the best val success; of tied weights the one with a test run (none
-    # here), else the lowest
+    # the chosen weight: the best val success; of tied weights the default (0.5: none here), else
+    # the lowest
     best = max(success_at, key=lambda w: (np.mean(success_at[w]), -w))
     assert sel.chosen_weight == best and f"best w = {best:g}" in found.note
     assert found.delta is not None  # every verdict comes with its paired difference

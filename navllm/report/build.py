@@ -25,8 +25,8 @@ from navllm.report import findings as claims
 from navllm.report import tables
 from navllm.report.paper import MODE_TABLE, OURS, TABLE1, TABLE2
 from navllm.report.stats import HierarchicalBootstrap
-from navllm.report.store import (SELECTION_RULE, Selection, default_mix_weight, expected_identity,
-                                 open_experiment, select_runs)
+from navllm.report.store import (SELECTION_RULE, Selection, compose_full, default_mix_weight,
+                                 expected_identity, open_experiment, select_runs)
 from navllm.report.tables import MethodResult
 from navllm.report.timing import StageTimes, markdown_stage_times, stage_times
 from navllm.tracking.mlflow_store import code_version, get_or_create_experiment
@@ -125,15 +125,14 @@ def boot_line(boot: HierarchicalBootstrap) -> str:
             "sum), NavLLM rows whose prompt carries the collector's suggestion.")
 
 
-def interim_line(results: dict[str, MethodResult], expected, cfg: DictConfig) -> str | None:
-    """"interim: N of M test episodes, H of S homes" when the rows hold fewer test episodes than
-    the profile's test split (a round of navllm.ablate: every row on the first H test homes),
-    else None."""
-    test = cfg.sim.splits.test
-    if expected.episodes >= int(test.episodes):
-        return None
+def interim_line(results: dict[str, MethodResult], expected, cfg: DictConfig) -> str:
+    """"interim: N of M test episodes, H of S homes": a round of navllm.ablate, every row on the
+    first N test episodes (its first H homes) of the profile's M."""
+    sim = cfg.get("sim") or compose_full(str(cfg.profile.name))["sim"]  # a report-only config has no sim
+    test = sim["splits"]["test"]
     played = max((r.homes for r in results.values() if r.ran), default=0)
-    return f"interim: {expected.episodes} of {int(test.episodes)} test episodes, {played} of {int(test.scenes)} homes"
+    return (f"interim: {expected.episodes} of {int(test['episodes'])} test episodes, "
+            f"{played} of {int(test['scenes'])} homes")
 
 
 def render_markdown(sel: Selection, results: dict[str, MethodResult], figures: dict[str, Any],
@@ -264,7 +263,9 @@ def _start_report_run(sel: Selection, profile: str) -> tuple[MlflowClient, str]:
     return client, run.info.run_id
 
 
-def build_report(cfg: DictConfig) -> Report:
+def build_report(cfg: DictConfig, interim: bool = False) -> Report:
+    """The report of the runs `cfg.report` selects; `interim`: it is a round's of navllm.ablate
+    (rows on their first `report.identity.episodes` test episodes), and says so."""
     profile = str(cfg.profile.name)
     settings = report_settings(cfg)
     out_dir = _resolve_dir(str(settings.dir))
@@ -282,7 +283,7 @@ def build_report(cfg: DictConfig) -> Report:
                              "test runs at whatever weight they used.")
         results = tables.compute_results(sel.rows, boot)
         found = claims.findings(results, sel, boot, profile)
-        interim = interim_line(results, expected, cfg)
+        first_line = interim_line(results, expected, cfg) if interim else None
         times = stage_times(*open_experiment(str(cfg.tracking.uri), str(cfg.tracking.experiment), profile),
                             profile=profile)
         if out_dir.exists():
@@ -320,8 +321,9 @@ def build_report(cfg: DictConfig) -> Report:
             md = out_dir / "report.md"
             tex = out_dir / "report.tex"
             md.write_text(render_markdown(sel, results, figures, profile, boot, weight_source, run_id, found, times,
-                                         interim))
-            tex.write_text(render_latex(sel, results, figures, profile, boot, weight_source, run_id, found, interim))
+                                         first_line))
+            tex.write_text(render_latex(sel, results, figures, profile, boot, weight_source, run_id, found,
+                                       first_line))
             pngs = sorted((out_dir / "figures").glob("*.png"))
             if client is not None:
                 client.log_artifacts(run_id, str(out_dir))

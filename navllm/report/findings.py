@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 from navllm.report.paper import METHODS, PAPER, PAPER_MIX_WEIGHT, ROWS
 from navllm.report.stats import Estimate, HierarchicalBootstrap
-from navllm.report.store import Selection, same_weight
+from navllm.report.store import Selection, best_point, same_weight
 from navllm.report.tables import DIGITS, METRIC_LABELS, MethodResult, fmt_est, row_command
 
 HOLDS, REVERSED, INCONCLUSIVE, NOT_RUN = "holds", "reversed", "inconclusive", "not run"
@@ -121,7 +121,8 @@ def sweep_finding(sel: Selection, boot: HierarchicalBootstrap, profile: str) -> 
         test = boot.estimate([r.episodes for r in sel.chosen_test], "success", stream=f"test w={best.weight:g}")
         note += f"; test Success at w = {best.weight:g}: {fmt_est(test, 'success')}"
     if best is paper_point:  # 0.8 leads: by more than the noise? (ties: the lowest other weight)
-        runner_up = max((p for p in points if p is not paper_point), key=lambda p: (p.mean_success, -p.weight))
+        runner_up = best_point([p for p in points if p is not paper_point], lambda p: p.mean_success,
+                               lambda p: False, lambda p: p.weight)
         delta = boot.difference([r.episodes for r in paper_point.runs], [r.episodes for r in runner_up.runs],
                                 "success", f"w={paper_point.weight:g}", f"w={runner_up.weight:g}")
         claim = f"Success at w = {PAPER_MIX_WEIGHT:g} (the best) minus at the next-best w ({runner_up.weight:g}), val"

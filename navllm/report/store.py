@@ -19,7 +19,7 @@ from collections import defaultdict
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, Sequence, TypeVar
 from urllib.parse import urlparse
 
 import pandas as pd
@@ -48,8 +48,8 @@ SELECTION_RULE = (
     "stops naming the runs. The mixing figure uses the sweep trials of `full` (runs with "
     "`mlflow.parentRunId`) on `val` (identity: split `val`, the composed `eval.episodes` / "
     "`eval.max_steps` for `eval.split=val`, mode argmax; one val world key), one point per "
-    "weight, and the chosen weight's test run (the best val success; of tied weights the one "
-    "evaluated on test, else the lowest)."
+    "weight, and the chosen weight's test run (the best val success; of tied weights the default, "
+    "else the lowest: the rule of the ablation's `best:` job)."
 )
 PARENT_TAG = "mlflow.parentRunId"
 PROGRESS_ENV = "MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR"
@@ -196,8 +196,31 @@ def mix_weight_of(params: dict[str, str]) -> float | None:
     return None
 
 
+def same_value(a: Any, b: Any) -> bool:
+    """Two parameter values are the same point (floats within 1e-9: a weight read back from a
+    tag or a study)."""
+    if isinstance(a, float) and isinstance(b, (int, float)) and not isinstance(b, bool):
+        return abs(a - float(b)) <= 1e-9
+    return a == b
+
+
 def same_weight(a: float | None, b: float | None) -> bool:
-    return a is not None and b is not None and abs(a - b) <= 1e-9
+    return a is not None and b is not None and same_value(float(a), b)
+
+
+P = TypeVar("P")
+
+
+def best_point(points: Sequence[P], score: Callable[[P], float], is_default: Callable[[P], bool],
+               order: Callable[[P], Any]) -> P:
+    """A sweep's best point, the one rule for the ablation's `best:` job and the report's chosen
+    weight: the highest score; of the points tied at it, the one at the variant's default (its own
+    job evaluates it on test), else the lowest by `order`. (Optuna's best_trial takes the first
+    tied trial, and a grid's order is random.)"""
+    top = max(score(p) for p in points)
+    tied = [p for p in points if score(p) >= top - 1e-12]
+    default = [p for p in tied if is_default(p)]
+    return default[0] if default else min(tied, key=order)
 
 
 @dataclass(frozen=True)
@@ -409,14 +432,12 @@ def select_runs(
                      and (world_key is None or r.world_key == world_key)]
         return one_per_seed(at_weight, notes, f"full w={weight:g}")
 
-    # The chosen weight: the best val success; of tied weights the one evaluated on test (the
-    # ablation's `best:` job takes Optuna's best trial, which breaks ties its own way), else the lowest.
+    # The chosen weight: the ablation's `best:` job's (`best_point`), so its test run is the one shown.
     chosen_weight, chosen_test = None, []
     if points:
-        top = max(p.mean_success for p in points)
-        tied = [p.weight for p in points if p.mean_success >= top - 1e-12]
-        tested = [(w, at_w) for w in tied if (at_w := test_runs_at(w))]  # a walrus binds in this scope
-        chosen_weight, chosen_test = tested[0] if tested else (tied[0], [])
+        chosen_weight = best_point(points, lambda p: p.mean_success,
+                                   lambda p: same_weight(p.weight, default_mix_weight), lambda p: p.weight).weight
+        chosen_test = test_runs_at(chosen_weight)
     return Selection(experiment, tracking_uri, chosen_rows, world_key, expected, points,
                      chosen_weight, chosen_test, default_mix_weight, notes, len(runs))
 
