@@ -4,27 +4,35 @@ Runs every job in `ablate.jobs_order`, each as its own `python -m navllm.run` pr
 or baseline from conf/variant, optionally with overrides (`il eval.mode=argmax`), `sweep:NAME` for
 a sweep in sweeps/ (its trials evaluate on val), or `best:NAME`, which waits for that sweep and
 evaluates its best point on test. Every job but a sweep runs once per training seed in
-`ablate.seeds` (`seed=S`); the sweep tunes at the first seed. Jobs run
-`ablate.jobs` of them at once, then builds the report. Jobs share upstream stages (homes,
-demonstrations, the IL collector, the LLM, the observation encoder) through the stage cache,
-whose per-stage lock makes a job that needs a stage another job is computing wait for it and
-reuse it: nothing is computed twice. Every stage is cached, so re-running after it finished
-recomputes nothing, and a job whose stages are all cached is not even launched: before the
-first job starts, each job's pipeline runs here under `stage_cache.reuse_only()` (~0.1 s a
-job), and a sweep whose study already holds its trials is not
-relaunched (`ablate.reuse_check: false` launches every job). A job that fails is reported with
-the tail of its log and the rest go on (its report cell says "not run" with the command that
-fills it).
+`ablate.seeds` (`seed=S`); the sweep tunes at the first seed. Jobs run `ablate.jobs` of them at
+once, then the report is built. Jobs share upstream stages (homes, demonstrations, the IL
+collector, the LLM, the observation encoder) through the stage cache, whose per-stage lock makes
+a job that needs a stage another job is computing wait for it and reuse it: nothing is computed
+twice. Every stage is cached, so re-running after it finished recomputes nothing, and a job
+whose stages are all cached is not even launched: before the first job starts, each job's
+pipeline runs here under `stage_cache.reuse_only()` (~0.1 s a job), and a sweep whose study
+already holds its trials is not relaunched (`ablate.reuse_check: false` launches every job). A
+job that fails is reported with the tail of its log and the rest go on (its report cell says
+"not run" with the command that fills it).
 
-Each job's output goes to `<ablate.log_dir>/<job>.log`; the console shows one line per job.
+Rounds (`ablate.round_homes`, `plan_rounds`): round k evaluates every row (every job but a
+sweep or a best point) on the first `round_homes[k]` test homes (`eval.episodes=N`), then the
+report is rebuilt on those episodes, its first line "interim: N of M test episodes, H of S
+homes"; the last round evaluates every episode and gives the final report. A row's rounds reuse
+each other's episodes (navllm.stages.evaluated_prefix), so the final numbers are those of one
+unsplit evaluation, and an interrupted ablation resumes at the next round. The rows' training
+comes with their first round, before any second one; the sweep's trials are spread over the
+rounds but the last.
+
+Each launch's output goes to `<ablate.log_dir>/<job>[_round_k].log`; the console shows a line
+per launch and a bar that counts evaluated episodes over every launch (a running job's own
+progress read from its log), with an ETA from the rate so far, the round and the jobs running.
 Ctrl-C stops the ablation (exit 130): no job starts after it, the running ones stop on the same
 signal (they share its process group), and the same command resumes, every finished stage reused.
 With `jobs` > 1 each job gets `threads // jobs` torch threads (at least 1; the default `threads`
 is 1 already), so the jobs share the cores instead of fighting over them.
 
-Where the jobs run: by default each is a local process, forked from a job server that imported
-torch, transformers, MLflow, Hydra and the pipeline once (navllm.processes.run_module_as_job: it
-runs `navllm.run` as `python -m` would, without ~4 s of imports per job). `hydra/launcher=slurm`
+Where the jobs run: by default each is a local subprocess (`run_job`). `hydra/launcher=slurm`
 (conf/hydra/launcher/slurm.yaml, as for sweeps) or `hydra/launcher=submitit_local` submits each
 job through submitit instead: the submitted function is `run_job` itself, so a SLURM job (or a
 submitit local job) runs the very same `navllm.run` command and writes the same log.
@@ -40,6 +48,7 @@ import logging
 import math
 import re
 import shlex
+import subprocess
 import sys
 import threading
 import time
@@ -54,7 +63,6 @@ from omegaconf.errors import OmegaConfBaseException
 from tqdm import tqdm
 
 from navllm.config import load_config, load_hydra_config
-from navllm.processes import run_module_as_job, start_job_server
 from navllm.validate import ConfigError, bad_value, check_config, exit_on_config_error
 
 log = logging.getLogger("navllm.ablate")
@@ -197,13 +205,13 @@ def cached_metrics(command: list[str], log_path: Path) -> dict | None:
 
 
 def run_job(command: list[str], log_path: Path, cwd: Path | None = None) -> tuple[int, float]:
-    """Run one job with its output in `log_path`; returns (exit code, minutes). Called here by
-    the local runner, or inside a submitit job (then `cwd` is the launch directory). The job's
-    process is forked from a server that imported its heavy dependencies once
-    (navllm.processes.run_module_as_job): a cached job's whole run ~1.1 s instead of ~4.8 s."""
+    """Run one job (`python -m navllm.run ...`) as a subprocess with its output in `log_path`;
+    returns (exit code, minutes). Called here by the local runner, or inside a submitit job
+    (then `cwd` is the launch directory): a job runs the one way everywhere."""
     started = time.time()
     log_path.write_text("$ " + " ".join(command[1:]) + "\n")
-    code = run_module_as_job(command, log_path, cwd)
+    with open(log_path, "a") as out:
+        code = subprocess.run(command, stdout=out, stderr=subprocess.STDOUT, cwd=cwd).returncode
     return code, (time.time() - started) / 60
 
 
@@ -497,9 +505,7 @@ def main(overrides: list[str]) -> int:
              f" ({threads} torch thread(s) each)" if threads else "",
              f", each a submitit {cluster} job" if cluster else "", log_dir)
     runner = run_job
-    if cluster is None:
-        start_job_server()  # it imports the jobs' dependencies on another core while the checks below run
-    else:
+    if cluster is not None:
         exit_on_config_error(lambda: submitit_executor(cluster, launcher, log_dir / ".submitit", "check"))
         runner = submitit_runner(cluster, launcher, log_dir / ".submitit", tqdm.write)
 

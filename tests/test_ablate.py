@@ -10,7 +10,6 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from navllm import ablate
-from navllm.processes import run_module_as_job, start_job_server
 
 FAST = ["eval.episodes=2", "sim.max_steps=40", "ablate.report=false", "semexp.goal_policy=frontier",
         "sim.splits.train.scenes=2", "sim.splits.train.episodes=4", "training.segmenter.episodes=2",
@@ -69,26 +68,6 @@ def test_parallel_jobs_share_stages_and_a_failing_job_does_not_stop_the_rest(tmp
     # ablate.reuse_check=false launches every job all the same
     assert ablate.main([*_overrides(tmp_path, ["semexp"], jobs=1), "ablate.reuse_check=false"]) == 0
     assert "semexp: done" in capsys.readouterr().out
-
-
-def test_a_job_forked_from_the_job_server_gives_what_python_m_gives(tmp_path, monkeypatch):
-    """A job runs as `python -m` would run it, in the caller's directory and environment at the
-    job's start (not the server's, started before they changed), with the same output and exit code."""
-    start_job_server()
-    (tmp_path / "in.json").write_text('{"b": 1, "a": [2]}')
-    monkeypatch.chdir(tmp_path)
-    monkeypatch.setenv("PYTHONUSERBASE", str(tmp_path / "user base"))
-    logs = []
-    for i, args in enumerate((["json.tool", "--sort-keys", "in.json"], ["site", "--user-base"],
-                              ["json.tool", "missing.json"])):
-        command = [sys.executable, "-m", *args]
-        expected = subprocess.run(command, capture_output=True, text=True)
-        log = tmp_path / f"job{i}.log"
-        log.write_text("$ the job's command\n")
-        assert run_module_as_job(command, log) == expected.returncode
-        logs.append(log.read_text())
-        assert logs[-1] == "$ the job's command\n" + expected.stdout + expected.stderr
-    assert '{\n    "a": [' in logs[0] and "user base" in logs[1] and "missing.json" in logs[2]
 
 
 def _sigint_as_at_a_terminal() -> None:

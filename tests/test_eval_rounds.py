@@ -61,6 +61,7 @@ def test_an_ablation_in_rounds_gives_the_unsplit_records_and_report(tmp_path, mo
     assert "**Interim verdicts**" in findings and "(interim) |" in findings
     final_md = (split / "report" / "report.md").read_text()
     assert not final_md.startswith("interim") and "(interim)" not in final_md
+    assert "1 test run(s) on the first episodes only (an ablation's earlier rounds" in final_md
 
     in_rounds = tmp_path / "eval_in_rounds"
     shutil.move(cache / "eval", in_rounds)  # the unsplit eval finds no earlier round

@@ -332,6 +332,15 @@ def one_per_seed(runs: list[EvalRun], notes: list[str], what: str) -> list[EvalR
     return picked
 
 
+def is_earlier_round(run: EvalRun, expected: Expected) -> bool:
+    """A test run on the first episodes only (`eval.episodes` < the rows'), as navllm.ablate's
+    interim rounds leave them, at the rows' max_steps."""
+    ident = run.identity
+    episodes = _as_int(ident["episodes"]) if ident else None
+    return ident is not None and ident["split"] == "test" and episodes is not None and \
+        episodes < expected.episodes and _as_int(ident["max_steps"]) == int(expected.max_steps)
+
+
 def _one_world(runs_by_what: dict[str, list[EvalRun]], split: str, tracking_uri: str) -> str | None:
     """The single world key these runs share, else a ReportError naming them and the fix."""
     worlds: dict[str, list[tuple[str, EvalRun]]] = defaultdict(list)
@@ -382,6 +391,7 @@ def select_runs(
     tagged = [r for r in finished if r.identity is not None]
 
     candidates: dict[str, list[EvalRun]] = {}
+    rounds = 0  # runs of an ablation's earlier rounds: one note for them all
     for key, row in rows.items():
         of_variant = [r for r in tagged if r.variant == row.variant and not r.is_sweep_trial]
         match = [r for r in of_variant
@@ -396,10 +406,16 @@ def select_runs(
                              f"{default_mix_weight:g} are not Ours' row (the sweep's chosen weight may be one).")
         elsewhere = [r for r in of_variant if r.identity["mode"] == row.mode
                      and not r.matches("test", expected.episodes, expected.max_steps, row.mode)]
+        earlier = [r for r in elsewhere if is_earlier_round(r, expected)]
+        rounds += len(earlier)
+        elsewhere = [r for r in elsewhere if r not in earlier]
         if elsewhere:
             notes.append(f"`{row.variant}` ({row.mode}): {len(elsewhere)} run(s) at another eval "
                          f"identity ignored, e.g. {elsewhere[0].describe()}.")
         candidates[key] = match
+    if rounds:
+        notes.append(f"{rounds} test run(s) on the first episodes only (an ablation's earlier rounds, "
+                     f"fewer than {expected.episodes}) are not rows.")
     for key, match in candidates.items():
         _one_world({key: match}, "test", tracking_uri)
     chosen_rows = {key: one_per_seed(match, notes, key) for key, match in candidates.items()}
