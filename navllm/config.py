@@ -216,6 +216,7 @@ class AblateConfig:
 
     jobs_order: list[str] = MISSING
     seeds: list[int] = MISSING
+    round_homes: list[int] = MISSING
     jobs: int = MISSING
     sweep_trials: int = MISSING
     log_dir: str = MISSING

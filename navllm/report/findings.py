@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 from navllm.report.paper import METHODS, PAPER, PAPER_MIX_WEIGHT, ROWS
 from navllm.report.stats import Estimate, HierarchicalBootstrap
-from navllm.report.store import Selection, same_weight
+from navllm.report.store import Selection, best_point, same_weight
 from navllm.report.tables import COLLISION_RATE, DIGITS, METRIC_LABELS, RATES, MethodResult, fmt_est, row_command
 
 HOLDS, REVERSED, INCONCLUSIVE, NOT_RUN = "holds", "reversed", "inconclusive", "not run"
@@ -122,7 +122,8 @@ def sweep_finding(sel: Selection, boot: HierarchicalBootstrap, profile: str) -> 
         test = boot.estimate([r.episodes for r in sel.chosen_test], "success", stream=f"test w={best.weight:g}")
         note += f"; test Success at w = {best.weight:g}: {fmt_est(test, 'success')}"
     if best is paper_point:  # 0.8 leads: by more than the noise? (ties: the lowest other weight)
-        runner_up = max((p for p in points if p is not paper_point), key=lambda p: (p.mean_success, -p.weight))
+        runner_up = best_point([p for p in points if p is not paper_point], lambda p: p.mean_success,
+                               lambda p: False, lambda p: p.weight)
         delta = boot.difference([r.episodes for r in paper_point.runs], [r.episodes for r in runner_up.runs],
                                 "success", f"w={paper_point.weight:g}", f"w={runner_up.weight:g}")
         claim = f"Success at w = {PAPER_MIX_WEIGHT:g} (the best) minus at the next-best w ({runner_up.weight:g}), val"
@@ -153,20 +154,34 @@ def _digits(f: Finding) -> int:
     return DIGITS.get("collisions", 3) if "Collisions" in f.claim else 3
 
 
-def markdown_findings(items: list[Finding], confidence: float) -> str:
+def interim_note(interim: str | None) -> str:
+    """What an interim report's verdicts say of themselves (`interim`: its first line)."""
+    if interim is None:
+        return ""
+    return (f" **Interim verdicts** ({interim[len('interim: '):]}): each may change as the "
+            "ablation's later rounds add homes.")
+
+
+def _verdict_cell(f: Finding, interim: str | None) -> str:
+    return f"**{f.verdict}**" + (" (interim)" if interim is not None else "")
+
+
+def markdown_findings(items: list[Finding], confidence: float, interim: str | None = None) -> str:
+    """The findings table; `interim` (an interim report's first line) marks every verdict interim."""
     counts = {v: sum(f.verdict == v for f in items) for v in (HOLDS, REVERSED, INCONCLUSIVE, NOT_RUN)}
     summary = ", ".join(f"{n} {v}" for v, n in counts.items())
-    lines = ["## Findings: the paper's claims", f"{len(items)} claims: {summary}. {VERDICT_RULE} "
-             f"Intervals: {confidence * 100:g}%.", "",
+    lines = ["## Findings: the paper's claims", f"{len(items)} claims: {summary}.{interim_note(interim)} "
+             f"{VERDICT_RULE} Intervals: {confidence * 100:g}%.", "",
              "| Source | Claim | Paper | Ours: Δ [CI] | Verdict | Note |", "|---|---|---|---|---|---|"]
     for f in items:
         lines.append(f"| {f.source} | {f.claim} | {f.paper} | {_delta_md(f, _digits(f))} | "
-                     f"**{f.verdict}** | {f.note} |")
+                     f"{_verdict_cell(f, interim)} | {f.note} |")
     return "\n".join(lines)
 
 
-def latex_findings(items: list[Finding], confidence: float, md_to_tex) -> str:
-    body = [r"\section*{Findings: the paper's claims}", md_to_tex(VERDICT_RULE)
+def latex_findings(items: list[Finding], confidence: float, md_to_tex, interim: str | None = None) -> str:
+    rule = (interim_note(interim).strip() + " " if interim else "") + VERDICT_RULE
+    body = [r"\section*{Findings: the paper's claims}", md_to_tex(rule)
             + md_to_tex(f" Intervals: {confidence * 100:g}%."), "", r"{\small",
             r"\begin{longtable}{p{0.12\linewidth}p{0.30\linewidth}p{0.17\linewidth}p{0.20\linewidth}l}",
             r"\toprule", r"Source & Claim & Paper & Ours: $\Delta$ [CI] & Verdict \\", r"\midrule"]
@@ -174,7 +189,7 @@ def latex_findings(items: list[Finding], confidence: float, md_to_tex) -> str:
         delta = md_to_tex(_delta_md(f, _digits(f)))
         note = (r"\newline {\scriptsize " + md_to_tex(f.note) + "}") if f.note else ""
         body.append(" & ".join([md_to_tex(f.source), md_to_tex(f.claim) + note, md_to_tex(f.paper),
-                                delta, rf"\textbf{{{f.verdict}}}"]) + r" \\")
+                                delta, md_to_tex(_verdict_cell(f, interim))]) + r" \\")
     body += [r"\bottomrule", r"\end{longtable}}"]
     return "\n".join(body)
 

@@ -19,7 +19,7 @@ from collections import defaultdict
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, Sequence, TypeVar
 from urllib.parse import urlparse
 
 import pandas as pd
@@ -48,8 +48,8 @@ SELECTION_RULE = (
     "stops naming the runs. The mixing figure uses the sweep trials of `full` (runs with "
     "`mlflow.parentRunId`) on `val` (identity: split `val`, the composed `eval.episodes` / "
     "`eval.max_steps` for `eval.split=val`, mode argmax; one val world key), one point per "
-    "weight, and the chosen weight's test run (the best val success; of tied weights the one "
-    "evaluated on test, else the lowest)."
+    "weight, and the chosen weight's test run (the best val success; of tied weights the default, "
+    "else the lowest: the rule of the ablation's `best:` job)."
 )
 PARENT_TAG = "mlflow.parentRunId"
 PROGRESS_ENV = "MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR"
@@ -196,8 +196,31 @@ def mix_weight_of(params: dict[str, str]) -> float | None:
     return None
 
 
+def same_value(a: Any, b: Any) -> bool:
+    """Two parameter values are the same point (floats within 1e-9: a weight read back from a
+    tag or a study)."""
+    if isinstance(a, float) and isinstance(b, (int, float)) and not isinstance(b, bool):
+        return abs(a - float(b)) <= 1e-9
+    return a == b
+
+
 def same_weight(a: float | None, b: float | None) -> bool:
-    return a is not None and b is not None and abs(a - b) <= 1e-9
+    return a is not None and b is not None and same_value(float(a), b)
+
+
+P = TypeVar("P")
+
+
+def best_point(points: Sequence[P], score: Callable[[P], float], is_default: Callable[[P], bool],
+               order: Callable[[P], Any]) -> P:
+    """A sweep's best point, the one rule for the ablation's `best:` job and the report's chosen
+    weight: the highest score; of the points tied at it, the one at the variant's default (its own
+    job evaluates it on test), else the lowest by `order`. (Optuna's best_trial takes the first
+    tied trial, and a grid's order is random.)"""
+    top = max(score(p) for p in points)
+    tied = [p for p in points if score(p) >= top - 1e-12]
+    default = [p for p in tied if is_default(p)]
+    return default[0] if default else min(tied, key=order)
 
 
 @dataclass(frozen=True)
@@ -309,6 +332,15 @@ def one_per_seed(runs: list[EvalRun], notes: list[str], what: str) -> list[EvalR
     return picked
 
 
+def is_earlier_round(run: EvalRun, expected: Expected) -> bool:
+    """A test run on the first episodes only (`eval.episodes` < the rows'), as navllm.ablate's
+    interim rounds leave them, at the rows' max_steps."""
+    ident = run.identity
+    episodes = _as_int(ident["episodes"]) if ident else None
+    return ident is not None and ident["split"] == "test" and episodes is not None and \
+        episodes < expected.episodes and _as_int(ident["max_steps"]) == int(expected.max_steps)
+
+
 def _one_world(runs_by_what: dict[str, list[EvalRun]], split: str, tracking_uri: str) -> str | None:
     """The single world key these runs share, else a ReportError naming them and the fix."""
     worlds: dict[str, list[tuple[str, EvalRun]]] = defaultdict(list)
@@ -359,6 +391,7 @@ def select_runs(
     tagged = [r for r in finished if r.identity is not None]
 
     candidates: dict[str, list[EvalRun]] = {}
+    rounds = 0  # runs of an ablation's earlier rounds: one note for them all
     for key, row in rows.items():
         of_variant = [r for r in tagged if r.variant == row.variant and not r.is_sweep_trial]
         match = [r for r in of_variant
@@ -373,10 +406,16 @@ def select_runs(
                              f"{default_mix_weight:g} are not Ours' row (the sweep's chosen weight may be one).")
         elsewhere = [r for r in of_variant if r.identity["mode"] == row.mode
                      and not r.matches("test", expected.episodes, expected.max_steps, row.mode)]
+        earlier = [r for r in elsewhere if is_earlier_round(r, expected)]
+        rounds += len(earlier)
+        elsewhere = [r for r in elsewhere if r not in earlier]
         if elsewhere:
             notes.append(f"`{row.variant}` ({row.mode}): {len(elsewhere)} run(s) at another eval "
                          f"identity ignored, e.g. {elsewhere[0].describe()}.")
         candidates[key] = match
+    if rounds:
+        notes.append(f"{rounds} test run(s) on the first episodes only (an ablation's earlier rounds, "
+                     f"fewer than {expected.episodes}) are not rows.")
     for key, match in candidates.items():
         _one_world({key: match}, "test", tracking_uri)
     chosen_rows = {key: one_per_seed(match, notes, key) for key, match in candidates.items()}
@@ -409,14 +448,12 @@ def select_runs(
                      and (world_key is None or r.world_key == world_key)]
         return one_per_seed(at_weight, notes, f"full w={weight:g}")
 
-    # The chosen weight: the best val success; of tied weights the one evaluated on test (the
-    # ablation's `best:` job takes Optuna's best trial, which breaks ties its own way), else the lowest.
+    # The chosen weight: the ablation's `best:` job's (`best_point`), so its test run is the one shown.
     chosen_weight, chosen_test = None, []
     if points:
-        top = max(p.mean_success for p in points)
-        tied = [p.weight for p in points if p.mean_success >= top - 1e-12]
-        tested = [(w, at_w) for w in tied if (at_w := test_runs_at(w))]  # a walrus binds in this scope
-        chosen_weight, chosen_test = tested[0] if tested else (tied[0], [])
+        chosen_weight = best_point(points, lambda p: p.mean_success,
+                                   lambda p: same_weight(p.weight, default_mix_weight), lambda p: p.weight).weight
+        chosen_test = test_runs_at(chosen_weight)
     return Selection(experiment, tracking_uri, chosen_rows, world_key, expected, points,
                      chosen_weight, chosen_test, default_mix_weight, notes, len(runs))
 
