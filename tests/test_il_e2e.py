@@ -4,7 +4,7 @@ IL's val SoftSPL has to beat, by a margin, a uniformly random agent and the same
 untrained on the same val episodes, and the behaviour-cloning loss logged to MLflow
 (`train/loss` of the train_il run) has to go down. Not success: at the tiny budget IL's success
 on these 40 episodes swings between 0.000 and 0.175 with the training seed and with the CPU's
-convolution kernels (README, "Determinism"), while its SoftSPL stays at 0.21-0.32 against
+convolution kernels (README, "GPUs and clusters"), while its SoftSPL stays at 0.21-0.32 against
 0.014 (random) and 0.018 (untrained, sampled): SoftSPL tells a policy that learnt to head for
 the goal from one that did not on every machine.
 Shares the session's tiny store with tests/test_e2e_tiny.py (same stages, computed once).

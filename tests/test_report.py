@@ -146,7 +146,8 @@ def store(tmp_path_factory):
                             mode="sampled", weight=DEFAULT_WEIGHT, start=31),
         "rl": log("rl", 0, _outcomes(template, alternating), mode="sampled", start=32),
     }
-    sweep = client.create_run(exp, tags={"navllm.stage": "sweep", "navllm.variant": "full"}).info.run_id
+    sweep = client.create_run(exp, tags={"navllm.stage": "sweep", "navllm.variant": "full",
+                                         "navllm.sweep": "mixing_weight-tiny"}).info.run_id
     sweep_success = {0.0: zeros, 0.2: alternating, DEFAULT_WEIGHT: ones, 0.8: zeros, 1.0: alternating}
     for i, (w, success) in enumerate(sweep_success.items()):
         written[f"trial_{w:g}"] = log("full", 0, _outcomes(template, success), mode="argmax", split="val",
@@ -283,13 +284,18 @@ def test_sweep_claim(written_db, tmp_path, success_at, verdict_expected):
     client = MlflowClient(tracking_uri=written_db)
     name = f"sweep-{tmp_path.name}"  # one experiment per case
     exp = client.create_experiment(name)
-    parent = client.create_run(exp, tags={"navllm.stage": "sweep"}).info.run_id
+    parent = client.create_run(exp, tags={"navllm.stage": "sweep", "navllm.sweep": "mixing_weight-tiny"}).info.run_id
     template = pd.DataFrame({"episode_id": [f"val_{i}" for i in range(4)], "scene_seed": [1, 1, 2, 2],
                              "goal_category": ["bed"] * 4})
     for i, (w, success) in enumerate(success_at.items()):
         _log_run(client, exp, tmp_path, "full", 0, _outcomes(template, success), split="val", world=VAL_WORLD,
                  mode="argmax", episodes=4, weight=w, parent=parent, start=i)
+    # a fine-tuning sweep's trial is `full` on val too, at a weight of its own: no mixing-weight point
+    budget = client.create_run(exp, tags={"navllm.stage": "sweep", "navllm.sweep": "finetune_budget-tiny"}).info.run_id
+    _log_run(client, exp, tmp_path, "full", 0, _outcomes(template, [1, 1, 1, 1]), split="val", world=VAL_WORLD,
+             mode="argmax", episodes=4, weight=0.1, parent=budget, start=9)
     sel = select_runs(written_db, name, "tiny", EXPECT4, DEFAULT_WEIGHT, tmp_path / "s")
+    assert sorted(p.weight for p in sel.sweep_points) == sorted(success_at)
     found = sweep_finding(sel, HierarchicalBootstrap(2000, 0), "tiny")
     assert found.verdict == verdict_expected, found
     # the chosen weight: the best val success; of tied weights the default (0.5: none here), else

@@ -421,19 +421,15 @@ def finetune_data_runs(client, experiment_id: str, scratch: Path, profile: str
                        ) -> tuple[list[tuple[int, EvalRun]], EvalRun | None]:
     """The finetune_data sweep's FINISHED val trials of `full` as (pairs per epoch, eval run), the
     latest per size, and the latest FINISHED IL eval run on val (the reference line), if any."""
-    from navllm.report.store import PARENT_TAG, search_eval_runs
+    from navllm.report.store import search_eval_runs
 
     runs = [EvalRun(r, client, scratch) for r in search_eval_runs(client, experiment_id)]
     runs = [r for r in runs if r.run.info.status == "FINISHED" and r.tags.get("navllm.profile", profile) == profile
             and r.identity is not None and r.identity["split"] == "val"]
-    studies: dict[str, str] = {}
     by_pairs: dict[int, EvalRun] = {}
     for r in sorted((r for r in runs if r.variant == OURS and r.is_sweep_trial), key=lambda r: r.start_time):
-        parent = r.tags[PARENT_TAG]
-        if parent not in studies:
-            studies[parent] = client.get_run(parent).data.tags.get("navllm.sweep", "")
         train_id = r.upstream.get(FINETUNE_STAGE)
-        if not studies[parent].startswith("finetune_data") or train_id is None or r.episodes is None:
+        if not r.sweep_study().startswith("finetune_data") or train_id is None or r.episodes is None:
             continue
         pairs = client.get_run(train_id).data.params.get("pairs_per_epoch")
         if pairs is not None:

@@ -65,6 +65,10 @@ def _as_int(value: str | None) -> int | None:
         return None
 
 
+_STUDY_OF_PARENT: dict[str, str] = {}  # a sweep's parent run id -> its study name (runs never change it)
+MIXING_SWEEP = "mixing_weight"  # the study names of sweeps/mixing_weight.yaml start so
+
+
 class ReportError(RuntimeError):
     """The store cannot give a report: the message says which command fills it."""
 
@@ -104,6 +108,16 @@ class EvalRun:
     @property
     def is_sweep_trial(self) -> bool:
         return bool(self.tags.get(PARENT_TAG))
+
+    def sweep_study(self) -> str:
+        """The Optuna study a sweep trial belongs to (its parent run's `navllm.sweep` tag, e.g.
+        "mixing_weight-small"); "" for a run outside a sweep."""
+        parent = self.tags.get(PARENT_TAG)
+        if not parent:
+            return ""
+        if parent not in _STUDY_OF_PARENT:
+            _STUDY_OF_PARENT[parent] = self.client.get_run(parent).data.tags.get("navllm.sweep", "")
+        return _STUDY_OF_PARENT[parent]
 
     @property
     def mix_weight(self) -> float | None:
@@ -423,13 +437,15 @@ def select_runs(
     machines = sorted({machine_of(r) for runs in chosen_rows.values() for r in runs} - {None})
     if len(machines) > 1:
         notes.append(f"The rows' eval runs ran on {len(machines)} kinds of machine ({'; '.join(machines)}): "
-                     "trained stages are bit-identical only on one kind (README, \"Determinism\"), so a "
+                     "trained stages are bit-identical only on one kind (README, \"GPUs and clusters\"), so a "
                      "row rebuilt on another kind of machine can differ per episode.")
 
-    # The sweep: val trials of `full`, one point per weight.
-    trials = [r for r in tagged if r.variant == OURS and r.is_sweep_trial and r.mix_weight is not None
+    # The mixing-weight sweep: val trials of `full`, one point per weight (the fine-tuning sweeps'
+    # trials are `full` on val too, at the default weight, and are no points of this figure).
+    mixing = [r for r in tagged if r.variant == OURS and r.is_sweep_trial and r.sweep_study().startswith(MIXING_SWEEP)]
+    trials = [r for r in mixing if r.mix_weight is not None
               and r.matches("val", expected.val_episodes, expected.val_max_steps, "argmax")]
-    off = [r for r in tagged if r.variant == OURS and r.is_sweep_trial and r not in trials]
+    off = [r for r in mixing if r not in trials]
     if off:
         notes.append(f"{len(off)} sweep trial(s) at another eval identity ignored, e.g. {off[0].describe()}.")
     _one_world({"sweep trial": trials}, "val", tracking_uri)

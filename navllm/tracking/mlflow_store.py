@@ -55,7 +55,7 @@ def machine() -> dict[str, str]:
     """The CPU and the kernels a stage ran on. Trained stages are bit-identical from run to run
     on one kind of machine, not across kinds: oneDNN picks its convolution kernels by the CPU's
     instruction set (AVX2, AVX-512, ...), and their last bits differ, so the weights drift
-    apart over training (README, "Determinism"). These tags say which runs can be compared bit
+    apart over training (README, "GPUs and clusters"). These tags say which runs can be compared bit
     for bit."""
     import torch
 
