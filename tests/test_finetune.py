@@ -146,3 +146,14 @@ def test_heldout_curve_is_logged_per_pairs_seen_with_the_shuffle(model, tmp_path
     assert all(0 <= v <= 1 for name, v, _ in logged if name in ("heldout/accuracy", "heldout/follow_rate"))
     saved = json.loads((tmp_path / HELDOUT_FILE).read_text())
     assert saved["pairs"] == 8 and set(saved["shuffle"]) == {"obs/changed", "obs/nll_rise"}  # no history tokens
+
+
+def test_heldout_sample_holds_the_stop_steps():
+    from navllm.training.heldout import stop_steps_first
+
+    pool = torch.arange(100)
+    few = stop_steps_first(pool, pool % 40 == 0, 10, seed=0)  # stop steps 0, 40, 80
+    assert len(few) == 10 and {0, 40, 80} <= set(few.tolist()) and torch.equal(few, few.sort().values)
+    many = stop_steps_first(pool, pool % 2 == 0, 10, seed=0)  # 50 stop steps: half the sample
+    assert len(many) == 10 and int((many % 2 == 0).sum()) == 5
+    assert torch.equal(many, stop_steps_first(pool, pool % 2 == 0, 10, seed=0))  # a function of the seed

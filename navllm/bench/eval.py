@@ -27,14 +27,13 @@ rendering runs beside the caller's and shows only as the wait under `transfer`.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
-import tempfile
 import time
 from collections import defaultdict
-from pathlib import Path
 
 import numpy as np
+
+from navllm.bench import add_cache_dir_argument, run_in_cache_dir
 
 
 class Timers:
@@ -77,23 +76,13 @@ def main(argv=None) -> int:
     ap.add_argument("--episodes", type=int, default=16, help="val episodes of small to evaluate")
     ap.add_argument("--max-steps", type=int, default=60, help="step limit per episode")
     ap.add_argument("--train-scale", type=float, default=0.05, help="fraction of small's training to run")
-    ap.add_argument("--cache-dir", default=None, help="scratch dir for the stage cache and MLflow store "
-                    "(default: a temporary dir; pass one to reuse the built stages across runs)")
+    add_cache_dir_argument(ap)
     ap.add_argument("override", nargs="*", help="more config overrides (key=value)")
     args = ap.parse_args(argv)
     from transformers.utils import logging as hf_logging
     hf_logging.disable_progress_bar()
     hf_logging.set_verbosity_error()
-    if args.cache_dir is None:
-        with tempfile.TemporaryDirectory() as tmp:
-            args.cache_dir = tmp
-            result = run(args)
-    else:
-        Path(args.cache_dir).mkdir(parents=True, exist_ok=True)
-        args.cache_dir = str(Path(args.cache_dir).resolve())
-        result = run(args)
-    print(json.dumps(result))
-    return 0
+    return run_in_cache_dir(args, run)
 
 
 def run(args) -> dict:

@@ -16,12 +16,12 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import json
 import sys
 import tempfile
 import time
 import types
-from pathlib import Path
+
+from navllm.bench import add_cache_dir_argument, run_in_cache_dir
 
 
 def main(argv=None) -> int:
@@ -29,22 +29,12 @@ def main(argv=None) -> int:
     ap.add_argument("--updates", type=int, default=20, help="updates to run")
     ap.add_argument("--warmup", type=int, default=3, help="first updates left out of the mean")
     ap.add_argument("--train-scale", type=float, default=0.05, help="fraction of small's segmenter training")
-    ap.add_argument("--cache-dir", default=None, help="scratch dir for the stage cache and MLflow store "
-                    "(default: a temporary dir; pass one to reuse the built stages across runs)")
+    add_cache_dir_argument(ap)
     ap.add_argument("override", nargs="*", help="more config overrides (key=value)")
     args = ap.parse_args(argv)
     if args.updates <= args.warmup:
         raise SystemExit(f"--updates={args.updates} must exceed --warmup={args.warmup}")
-    if args.cache_dir is None:
-        with tempfile.TemporaryDirectory() as tmp:
-            args.cache_dir = tmp
-            result = run(args)
-    else:
-        Path(args.cache_dir).mkdir(parents=True, exist_ok=True)
-        args.cache_dir = str(Path(args.cache_dir).resolve())
-        result = run(args)
-    print(json.dumps(result))
-    return 0
+    return run_in_cache_dir(args, run)
 
 
 def run(args) -> dict:

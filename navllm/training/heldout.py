@@ -99,6 +99,18 @@ def greedy_stop_understated(cents: np.ndarray, digit_probs: np.ndarray, threshol
     return (cents[:, STOP] < 10) & (tenths[:, threshold:].sum(1) > 0.5)
 
 
+def stop_steps_first(pool: torch.Tensor, is_stop: torch.Tensor, pairs: int, seed: int) -> torch.Tensor:
+    """`pairs` steps of `pool`, sorted: its STOP steps (up to half of them, drawn at random when
+    there are more), the rest drawn at random from the other steps. A demonstration has one
+    stop step among dozens, so a plain draw of a few dozen steps may hold none, and STOP recall
+    is what fine-tuning learns last."""
+    g = torch.Generator().manual_seed(int(seed))
+    stops, others = pool[is_stop], pool[~is_stop]
+    stops = stops[torch.randperm(len(stops), generator=g)[:pairs // 2]]
+    others = others[torch.randperm(len(others), generator=g)[:pairs - len(stops)]]
+    return torch.cat([stops, others]).sort().values
+
+
 class HeldOut:
     """A fixed sample of `pairs` target steps (null: all) of `examples` (or the steps `index`),
     scored teacher-forced."""
@@ -109,8 +121,7 @@ class HeldOut:
         if len(pool) == 0:
             raise ValueError("held-out scoring: no target step among the held-out examples (every train_mask 0)")
         if pairs is not None and pairs < len(pool):
-            g = torch.Generator().manual_seed(int(seed))
-            pool = pool[torch.randperm(len(pool), generator=g)[:pairs]].sort().values
+            pool = stop_steps_first(pool, examples["actions"][pool] == STOP, pairs, seed)
         self.examples, self.index = examples, pool
         self.mix_weight = check_mix_weight(model_cfg["mix_weight"])
         self.collision_check = bool(model_cfg["collision_check"])
