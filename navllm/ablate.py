@@ -26,7 +26,8 @@ rounds but the last.
 
 Each launch's output goes to `<ablate.log_dir>/<job>[_round_k].log`; the console shows a line
 per launch and a bar that counts evaluated episodes over every launch (a running job's own
-progress read from its log), with an ETA from the rate so far, the round and the jobs running.
+progress read from its log), with an ETA from each chain's rate so far (Progress), the round and
+the jobs running.
 Ctrl-C stops the ablation (exit 130): no job starts after it, the running ones stop on the same
 signal (they share its process group), and the same command resumes, every finished stage reused.
 With `jobs` > 1 each job gets `threads // jobs` torch threads (at least 1; the default `threads`
@@ -444,35 +445,74 @@ def episodes_in_log(log_path: Path) -> int:
     return int(found[-1][0]) if found else 0
 
 
+EVAL_DONE = re.compile(r"stage eval +done in ([0-9.]+) s")
+
+
+def eval_seconds_in_log(log_path: Path) -> float | None:
+    """Seconds the eval stage of a finished job took (its last "stage eval done in N s" line)."""
+    try:
+        found = EVAL_DONE.findall(log_path.read_text(errors="replace"))
+    except OSError:
+        return None
+    return float(found[-1]) if found else None
+
+
 class Progress:
     """The console's bar: episodes evaluated over every launch (a row's round counts its new test
     episodes, a sweep's part its trials' val episodes), running jobs' own progress included, an
-    ETA from the rate so far, the round and the jobs running."""
+    ETA, the round and the jobs running.
 
-    def __init__(self, tasks: list[Task], done: set[Task], rounds: int):
-        self.rounds = rounds
+    The ETA is the work left, priced at each chain's own rate so far, over the jobs at once: a
+    row's seconds per episode of its last finished eval (a later round only evaluates: its
+    training is cached), a sweep's wall seconds per val episode of its last finished part (its
+    trials fine-tune too). While some chain has no finished launch (its training is still ahead)
+    the ETA is a lower bound, shown as ">=", with how many chains are not yet timed."""
+
+    def __init__(self, tasks: list[Task], done: set[Task], rounds: int, jobs: int = 1):
+        self.rounds, self.jobs = rounds, max(1, jobs)
+        self.left = [t for t in tasks if t not in done]
         self.finished = sum(t.episodes for t in done)
         self.running: dict[Task, Path] = {}
+        self.started_at: dict[Task, float] = {}
+        self.seconds_per_episode: dict[str, float] = {}  # by chain
         self.bar = tqdm(total=sum(t.episodes for t in tasks), initial=self.finished, unit="ep",
                         desc="ablation", dynamic_ncols=True, smoothing=0.0,
-                        bar_format="{desc}: {n_fmt}/{total_fmt} episodes |{bar}| {elapsed}<{remaining}{postfix}")
+                        bar_format="{desc}: {n_fmt}/{total_fmt} episodes |{bar}| {elapsed}{postfix}")
 
     def start(self, task: Task, log_path: Path) -> None:
         self.running[task] = log_path
+        self.started_at[task] = time.time()
 
     def end(self, task: Task) -> None:
-        self.running.pop(task, None)
+        log_path = self.running.pop(task, None)
         self.finished += task.episodes
+        if task in self.left:
+            self.left.remove(task)
+        wall = time.time() - self.started_at.pop(task, time.time())
+        seconds = eval_seconds_in_log(log_path) if task.kind == "row" and log_path is not None else wall
+        if seconds is not None and task.episodes > 0:
+            self.seconds_per_episode[task.chain] = seconds / task.episodes
+
+    def eta(self, live: dict[Task, int]) -> str:
+        if not self.left:
+            return ""
+        if not self.seconds_per_episode:
+            return "ETA: once a first job is done"
+        rate = self.seconds_per_episode
+        seconds = sum(max(0, t.episodes - live.get(t, 0)) * rate[t.chain] for t in self.left if t.chain in rate)
+        eta = tqdm.format_interval(seconds / self.jobs)
+        untimed = {t.chain for t in self.left if t.chain not in rate}
+        return f"ETA >= {eta} ({len(untimed)} not yet timed)" if untimed else f"ETA {eta}"
 
     def refresh(self) -> None:
-        live = sum(min(episodes_in_log(path), t.episodes)  # a sweep's log holds its trials' bars: credited at its end
-                   for t, path in list(self.running.items()) if t.kind != "sweep")
-        self.bar.n = self.finished + live
+        live = {t: min(episodes_in_log(path), t.episodes)  # a sweep's log holds its trials' bars: credited at its end
+                for t, path in list(self.running.items()) if t.kind != "sweep"}
+        self.bar.n = self.finished + sum(live.values())
         current = min((t.round for t in self.running), default=None)
         self.bar.set_description_str(f"round {current}/{self.rounds}" if current and self.rounds > 1 else "ablation",
                                      refresh=False)
-        self.bar.set_postfix_str("running: " + ", ".join(t.label for t in self.running) if self.running else "",
-                                 refresh=False)
+        parts = [self.eta(live)] + (["running: " + ", ".join(t.label for t in self.running)] if self.running else [])
+        self.bar.set_postfix_str(", ".join(p for p in parts if p), refresh=False)
         self.bar.refresh()
 
     def close(self) -> None:
@@ -551,7 +591,7 @@ def main(overrides: list[str]) -> int:
 
     interrupted = threading.Event()  # set on Ctrl-C: a task waiting for another then starts nothing
     futures: dict[Task, Future] = {}
-    progress = Progress(tasks, set(cached), len(rounds))
+    progress = Progress(tasks, set(cached), len(rounds), n_jobs)
 
     def play(task: Task) -> tuple[int, float]:
         log_path = log_paths[task]

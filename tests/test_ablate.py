@@ -7,6 +7,7 @@ import sys
 import time
 
 import pytest
+from tqdm import tqdm
 from mlflow.tracking import MlflowClient
 
 from navllm import ablate
@@ -215,3 +216,29 @@ def test_rounds_put_every_rows_training_first_and_the_sweep_before_the_last_roun
         list(tiny.ablate.jobs_order)
     with pytest.raises(ablate.ConfigError, match="ablate.round_homes"):
         ablate.check_rounds(load_config(["profile=small", "ablate.round_homes=[0]"]))
+
+
+def test_the_eta_prices_the_work_left_at_each_chains_own_rate(tmp_path):
+    """A row's rate is its finished eval's seconds per episode (read from its log), a sweep's its
+    part's wall seconds per val episode; chains not yet timed make the ETA a lower bound."""
+    tasks = ablate.plan_rounds(["il", "full", "sweep:mixing_weight"], [20, 200], 2, 10)
+    progress = ablate.Progress(tasks, set(), rounds=2, jobs=2)
+    try:
+        assert progress.eta({}) == "ETA: once a first job is done"
+        il_1, full_1, sweep, il_2, full_2, = tasks
+        log = tmp_path / "il.log"
+        log.write_text("stage eval         done in 3.0 s (run abc)\nstage eval         done in 40.0 s (run def)\n")
+        progress.start(il_1, log)
+        progress.end(il_1)  # 40 s for 20 episodes: 2 s an episode
+        assert progress.eta({}) == f"ETA >= {tqdm.format_interval(180 * 2 / 2)} (2 not yet timed)"
+        progress.start(full_1, tmp_path / "full.log")
+        (tmp_path / "full.log").write_text("stage eval         done in 100.0 s (run x)\n")
+        progress.end(full_1)  # 5 s an episode
+        progress.start(sweep, tmp_path / "sweep.log")
+        progress.started_at[sweep] -= 60.0  # the sweep's part ran 60 s: 3 s a val episode
+        progress.end(sweep)
+        assert progress.eta({}) == f"ETA {tqdm.format_interval((180 * 2 + 180 * 5) / 2)}"
+        # a running launch's episodes already evaluated are not left
+        assert progress.eta({il_2: 90}) == f"ETA {tqdm.format_interval((90 * 2 + 180 * 5) / 2)}"
+    finally:
+        progress.close()
