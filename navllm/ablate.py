@@ -465,8 +465,8 @@ class Progress:
     The ETA is the work left, priced at each chain's own rate so far, over the jobs at once: a
     row's seconds per episode of its last finished eval (a later round only evaluates: its
     training is cached), a sweep's wall seconds per val episode of its last finished part (its
-    trials fine-tune too). While some chain has no finished launch (its training is still ahead)
-    the ETA is a lower bound, shown as ">=", with how many chains are not yet timed."""
+    trials fine-tune too). A chain with no finished launch yet (its training still ahead) is
+    priced at the mean rate of those timed, and the ETA says how many such chains there are."""
 
     def __init__(self, tasks: list[Task], done: set[Task], rounds: int, jobs: int = 1):
         self.rounds, self.jobs = rounds, max(1, jobs)
@@ -499,10 +499,11 @@ class Progress:
         if not self.seconds_per_episode:
             return "ETA: once a first job is done"
         rate = self.seconds_per_episode
-        seconds = sum(max(0, t.episodes - live.get(t, 0)) * rate[t.chain] for t in self.left if t.chain in rate)
+        guess = sum(rate.values()) / len(rate)  # a chain not yet timed: the mean rate of those timed
+        seconds = sum(max(0, t.episodes - live.get(t, 0)) * rate.get(t.chain, guess) for t in self.left)
         eta = tqdm.format_interval(seconds / self.jobs)
         untimed = {t.chain for t in self.left if t.chain not in rate}
-        return f"ETA >= {eta} ({len(untimed)} not yet timed)" if untimed else f"ETA {eta}"
+        return f"ETA {eta} ({len(untimed)} not yet timed)" if untimed else f"ETA {eta}"
 
     def refresh(self) -> None:
         live = {t: min(episodes_in_log(path), t.episodes)  # a sweep's log holds its trials' bars: credited at its end

@@ -220,7 +220,7 @@ def test_rounds_put_every_rows_training_first_and_the_sweep_before_the_last_roun
 
 def test_the_eta_prices_the_work_left_at_each_chains_own_rate(tmp_path):
     """A row's rate is its finished eval's seconds per episode (read from its log), a sweep's its
-    part's wall seconds per val episode; chains not yet timed make the ETA a lower bound."""
+    part's wall seconds per val episode; a chain not yet timed is priced at the mean of those timed."""
     tasks = ablate.plan_rounds(["il", "full", "sweep:mixing_weight"], [20, 200], 2, 10)
     progress = ablate.Progress(tasks, set(), rounds=2, jobs=2)
     try:
@@ -230,7 +230,8 @@ def test_the_eta_prices_the_work_left_at_each_chains_own_rate(tmp_path):
         log.write_text("stage eval         done in 3.0 s (run abc)\nstage eval         done in 40.0 s (run def)\n")
         progress.start(il_1, log)
         progress.end(il_1)  # 40 s for 20 episodes: 2 s an episode
-        assert progress.eta({}) == f"ETA >= {tqdm.format_interval(180 * 2 / 2)} (2 not yet timed)"
+        # full (20 + 180 episodes) and the sweep (20 val episodes) at il's 2 s, il's 180 at its own
+        assert progress.eta({}) == f"ETA {tqdm.format_interval((180 + 200 + 20) * 2 / 2)} (2 not yet timed)"
         progress.start(full_1, tmp_path / "full.log")
         (tmp_path / "full.log").write_text("stage eval         done in 100.0 s (run x)\n")
         progress.end(full_1)  # 5 s an episode
