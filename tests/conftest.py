@@ -2,8 +2,8 @@
 tests, so world, demonstrations and the IL checkpoint are computed once per session.
 
 The suite runs in 2 pytest-xdist workers (pyproject's addopts). A session fixture is made once
-per worker, so every test on the tiny store goes to one worker (with a few others, to balance),
-in file order (`--dist loadgroup`); the other worker takes the rest of the suite meanwhile."""
+per worker, so every test on the tiny store goes to one worker, in file order (`--dist
+loadgroup`); both workers share the rest of the suite."""
 import contextlib
 import os
 import shutil
@@ -28,14 +28,9 @@ def store_overrides(store: Path) -> list[str]:
     return ["profile=tiny", f"cache_dir={store}/cache", f"tracking.uri=sqlite:///{store}/mlflow.db"]
 
 
-# Slow tests that need no store but join its worker, so that the two workers' loads match (the
-# store's chain ~420 s, the rest ~640 s without these); by node id, as pytest names them.
-BESIDE_THE_STORE = ("tests/test_eval_rounds.py::", "tests/test_kill_resume.py::test_kill_9_in_rl_training")
-
-
 def pytest_collection_modifyitems(items):
     for item in items:
-        if "tiny_store" in getattr(item, "fixturenames", ()) or item.nodeid.startswith(BESIDE_THE_STORE):
+        if "tiny_store" in getattr(item, "fixturenames", ()):
             item.add_marker(pytest.mark.xdist_group("tiny_store"))
 
 

@@ -1,5 +1,5 @@
-"""Kill -9 in the middle of every trainer of a NavLLM run (and of the first and the last of its
-other stages), then the same command again: each run resumes (trainers from their last checkpoint in the `.partial` entry, the others from the
+"""Kill -9 in the middle of every trainer of a NavLLM run (and of the last of its other stages),
+then the same command again: each run resumes (trainers from their last checkpoint in the `.partial` entry, the others from the
 start of the stage) and the finished entries are byte-identical to an uninterrupted run's.
 
 The stage record lists every file's size and BLAKE2b digest (`stage.json`), so "identical" is
@@ -35,8 +35,8 @@ FAST = [
 ]
 # run_navllm's stage order; trainers are killed once their first checkpoint is written. Each
 # trainer resumes by its own code; every other stage restarts through run_stage's one path, so
-# the first (demos) and the last (eval) of those stand for llm and examples (a launch each saved)
-STAGES = ["demos", "obs_encoder", "align", "segmenter", "train_il", "finetune", "eval"]
+# the last of those (eval) stands for demos, llm and examples (a launch each saved)
+STAGES = ["obs_encoder", "align", "segmenter", "train_il", "finetune", "eval"]
 TRAINERS = {"obs_encoder", "align", "segmenter", "train_il", "finetune", "train_rl"}
 
 

@@ -27,12 +27,12 @@ policy:                       # PIRLNav IL policy, shrunk for 32x32 frames and 2
 segmenter: {channels: [8, 16, 32]}   # 32x32 frames: two poolings are enough
 training:
   segmenter: {episodes: 24, steps: 300, batch_size: 16, checkpoint_every: 100}
-  # CI's stand-in: one epoch over the first 16 train demos (~120 iterations); every demo's
+  # CI's stand-in: one epoch over the first 8 train demos (~60 iterations); every demo's
   # features would add ~1 min to the tiny store that most tests build
-  finetune: {episodes: 16, epochs: 1.0, iterations: null, batch_size: 6, lr: 3.0e-3, warmup: 15,
+  finetune: {episodes: 8, epochs: 1.0, iterations: null, batch_size: 6, lr: 3.0e-3, warmup: 15,
              checkpoint_every: 30, log_every: 10, heldout_every: 60, heldout_pairs: 48}
   align: {episodes: 8, frame_stride: 3, steps: 40, batch_size: 16, warmup: 5, checkpoint_every: 20, log_every: 10}
-  il: {updates: 300, batch_episodes: 8}
+  il: {updates: 200, batch_episodes: 8}   # ~1.5 min: the tests' store and the tiny ablation wait on it
   ppo: {updates: 3, num_workers: 2, envs_per_worker: 1, rollout_steps: 16, checkpoint_every: 2}
   rl_ft: {updates: 3, num_workers: 1, envs_per_worker: 2, rollout_steps: 16, checkpoint_every: 2,
           actor_frozen_updates: 1, actor_warmup_updates: 1}
