@@ -24,7 +24,8 @@ unsplit evaluation, and an interrupted ablation resumes at the next round. The r
 comes with their first round, before any second one; the sweep's trials are spread over the
 rounds but the last.
 
-Each launch's output goes to `<ablate.log_dir>/<job>[_round_k].log`; the console shows a line
+Each launch's output is appended to `<ablate.log_dir>/<job>[_round_k].log` (a resumed job's
+earlier attempts stay above, each from its "$ <command>" line); the console shows a line
 per launch and a bar that counts evaluated episodes over every launch (a running job's own
 progress read from its log), with an ETA from each chain's rate so far (Progress), the round and
 the jobs running.
@@ -170,9 +171,9 @@ def sweep_is_complete(sweep: str, overrides: list[str], launch_dir: Path, n_tria
 
 @contextlib.contextmanager
 def navllm_logs_to(log_path: Path):
-    """navllm's log records (the stages' "reused" lines) into `log_path`, not the console."""
+    """navllm's log records (the stages' "reused" lines) appended to `log_path`, not the console."""
     logger = logging.getLogger("navllm")
-    handler = logging.FileHandler(log_path, mode="w")
+    handler = logging.FileHandler(log_path, mode="a")
     handler.setFormatter(logging.Formatter("[%(asctime)s][%(name)s][%(levelname)s] - %(message)s"))
     propagate, level = logger.propagate, logger.level
     logger.addHandler(handler)
@@ -210,8 +211,9 @@ def run_job(command: list[str], log_path: Path, cwd: Path | None = None) -> tupl
     returns (exit code, minutes). Called here by the local runner, or inside a submitit job
     (then `cwd` is the launch directory): a job runs the one way everywhere."""
     started = time.time()
-    log_path.write_text("$ " + " ".join(command[1:]) + "\n")
-    with open(log_path, "a") as out:
+    with open(log_path, "a") as out:  # appended: an earlier attempt's log (a killed run, say) stays above
+        out.write("$ " + " ".join(command[1:]) + "\n")
+        out.flush()
         code = subprocess.run(command, stdout=out, stderr=subprocess.STDOUT, cwd=cwd).returncode
     return code, (time.time() - started) / 60
 
@@ -429,6 +431,14 @@ def interim_report(cfg: DictConfig, episodes: int):
     return build_report(OmegaConf.merge(cfg, {"report": {"identity": {"episodes": episodes}}}), interim=True)
 
 
+def last_attempt(text: str) -> str:
+    """A job's log from its last attempt on: each launch appends from a line "$ <command>", each
+    reuse check from its logged "... - $ <command>  (every stage cached: ...)" line."""
+    lines = text.splitlines(keepends=True)
+    starts = [i for i, line in enumerate(lines) if line.startswith("$ ") or "] - $ " in line]
+    return "".join(lines[starts[-1]:]) if starts else text
+
+
 EVAL_PROGRESS = re.compile(r"eval episodes:[^|\r\n]*\|[^|\r\n]*\|\s*(\d+)/(\d+)")
 
 
@@ -441,7 +451,7 @@ def episodes_in_log(log_path: Path) -> int:
             tail = log_file.read().decode(errors="replace")
     except OSError:
         return 0
-    found = EVAL_PROGRESS.findall(tail)
+    found = EVAL_PROGRESS.findall(last_attempt(tail))
     return int(found[-1][0]) if found else 0
 
 
@@ -451,7 +461,7 @@ EVAL_DONE = re.compile(r"stage eval +done in ([0-9.]+) s")
 def eval_seconds_in_log(log_path: Path) -> float | None:
     """Seconds the eval stage of a finished job took (its last "stage eval done in N s" line)."""
     try:
-        found = EVAL_DONE.findall(log_path.read_text(errors="replace"))
+        found = EVAL_DONE.findall(last_attempt(log_path.read_text(errors="replace")))
     except OSError:
         return None
     return float(found[-1]) if found else None
@@ -606,7 +616,8 @@ def main(overrides: list[str]) -> int:
             try:
                 best = best_point(sweep_of(task), best_overrides(task.job), Path.cwd())
             except Exception as error:  # noqa: BLE001 - reported as this job's failure, the rest go on
-                log_path.write_text(f"sweep {sweep_of(task)} (exit {code}) gave no best point: {error}\n")
+                with open(log_path, "a") as out:
+                    out.write(f"$ best point of {sweep_of(task)}\nsweep (exit {code}) gave no best point: {error}\n")
                 return 1, 0.0
             log.info("%s: the sweep's best point is %s", task.label, " ".join(best))
         progress.start(task, log_path)

@@ -64,6 +64,8 @@ def test_parallel_jobs_share_stages_and_a_failing_job_does_not_stop_the_rest(tmp
     for job in ("semexp", "rl"):
         assert f"{job}: nothing to run, every stage cached" in out and f"{job}: done" not in out
         log = (tmp_path / "logs" / f"{job}.log").read_text()
+        assert "computing" in log  # the earlier attempts' logs are kept
+        log = ablate.last_attempt(log)
         assert "computing" not in log and "stage eval         reused" in log
     assert len(_eval_runs(tmp_path)) == 2
     # ablate.reuse_check=false launches every job all the same
@@ -83,10 +85,10 @@ def test_ctrl_c_stops_the_ablation_and_starts_no_further_job(tmp_path):
     command = [sys.executable, "-m", "navllm.ablate", *_overrides(tmp_path, ["il", "rl", "semexp"], jobs=1)]
     ablation = subprocess.Popen(command, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                                 start_new_session=True, preexec_fn=_sigint_as_at_a_terminal)
-    first = tmp_path / "logs" / "il.log"  # run_job starts a job's log with "$ " and its command
+    first = tmp_path / "logs" / "il.log"  # run_job starts each attempt with "$ " and its command
     deadline = time.time() + 180
-    while not (first.exists() and first.read_text().startswith("$ ") and "stage train_il     computing" in
-               first.read_text()):
+    while not (first.exists() and ablate.last_attempt(first.read_text()).startswith("$ ") and
+               "stage train_il     computing" in first.read_text()):
         assert ablation.poll() is None, ablation.communicate()[0]
         assert time.time() < deadline, "the first job did not reach train_il within 3 minutes"
         time.sleep(0.2)
@@ -96,7 +98,7 @@ def test_ctrl_c_stops_the_ablation_and_starts_no_further_job(tmp_path):
     assert "interrupted: 2 job(s) not started (rl, semexp)" in out and "Run the same command again to resume" in out
     assert "KeyboardInterrupt" in first.read_text() and "stage train_il     done" not in first.read_text()
     for job in ("rl", "semexp"):  # their logs hold the ablation's reuse check only, not a job's run
-        assert not (tmp_path / "logs" / f"{job}.log").read_text().startswith("$ ")
+        assert not ablate.last_attempt((tmp_path / "logs" / f"{job}.log").read_text()).startswith("$ ")
 
 
 def test_jobs_repeat_per_seed_and_the_sweep_tunes_once():
@@ -243,3 +245,19 @@ def test_the_eta_prices_the_work_left_at_each_chains_own_rate(tmp_path):
         assert progress.eta({il_2: 90}) == f"ETA {tqdm.format_interval((90 * 2 + 180 * 5) / 2)}"
     finally:
         progress.close()
+
+
+def test_a_jobs_log_keeps_its_attempts_and_progress_reads_the_last(tmp_path):
+    """A resumed job appends to its log: the bar and the ETA read only its last attempt."""
+    log = tmp_path / "full_round_2.log"
+    log.write_text("$ -m navllm.run +variant=full eval.episodes=60\n"
+                   "eval episodes:  75%|#######5  | 30/40 [01:00<00:20,  2.0s/ep]\nKilled\n")
+    assert ablate.episodes_in_log(log) == 30
+    with open(log, "a") as out:
+        out.write("[2026-01-01 00:00:00,000][navllm][INFO] - $ -m navllm.run +variant=full eval.episodes=60  "
+                  "(every stage cached: checked by navllm.ablate in its process)\n")
+    assert ablate.episodes_in_log(log) == 0 and ablate.eval_seconds_in_log(log) is None
+    with open(log, "a") as out:
+        out.write("$ -m navllm.run +variant=full eval.episodes=60\n"
+                  "eval episodes:  25%|##5       | 10/40 [00:20<01:00,  2.0s/ep]\n")
+    assert ablate.episodes_in_log(log) == 10 and "30/40" in log.read_text()
