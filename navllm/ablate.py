@@ -480,7 +480,7 @@ class Progress:
 
     def __init__(self, tasks: list[Task], done: set[Task], rounds: int, jobs: int = 1):
         self.rounds, self.jobs = rounds, max(1, jobs)
-        self.left = [t for t in tasks if t not in done]
+        self.left = set(tasks) - done  # launches not yet ended
         self.finished = sum(t.episodes for t in done)
         self.running: dict[Task, Path] = {}
         self.started_at: dict[Task, float] = {}
@@ -496,8 +496,7 @@ class Progress:
     def end(self, task: Task) -> None:
         log_path = self.running.pop(task, None)
         self.finished += task.episodes
-        if task in self.left:
-            self.left.remove(task)
+        self.left.discard(task)
         wall = time.time() - self.started_at.pop(task, time.time())
         seconds = eval_seconds_in_log(log_path) if task.kind == "row" and log_path is not None else wall
         if seconds is not None and task.episodes > 0:
