@@ -106,7 +106,7 @@ def test_no_import_cycles():
 # drives them (stages -> agents -> pipeline -> run -> the tools that run whole pipelines). The
 # helpers sit on no floor: any floor may import them, but reach no higher floor through them.
 FLOORS = (("sim",), ("demos",), ("models",), ("training",), ("eval",), ("tracking",), ("report",),
-          ("stages",), ("agents",), ("pipeline",), ("run",), ("ablate", "teacher_forced", "bench"))
+          ("stages",), ("agents",), ("pipeline",), ("run",), ("ablate", "teacher_forced", "probe", "bench"))
 HELPERS = ("config", "config_values", "devices", "locks", "checkpoints", "processes", "sweep", "validate")
 
 

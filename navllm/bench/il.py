@@ -47,13 +47,13 @@ def run(args) -> dict:
     from navllm.config import load_config
     from navllm.demos import load_demos, replay
     from navllm.models.segmenter import load_segmenter
-    from navllm.pipeline import segmenter_of
+    from navllm.pipeline import segmenter_of, setup_run
     from navllm.training import il
 
     eval_args = types.SimpleNamespace(train_scale=args.train_scale, cache_dir=args.cache_dir, episodes=16,
                                       max_steps=60, override=args.override)
     cfg = load_config(_overrides(eval_args))
-    ctx = stages.setup_run(cfg)
+    ctx = setup_run(cfg)
     mlflow.set_tracking_uri(cfg.tracking.uri)
     world = stages.world_stage(ctx, "train")
     demos = stages.demos_stage(ctx, world)
