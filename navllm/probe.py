@@ -1,4 +1,4 @@
-"""`python -m navllm.probe +variant=NAME [profile=...] [overrides] [--out FILE]`
+"""`python -m navllm.probe +variant=NAME [profile=...] [overrides] [--truth] [--out FILE] [--cfg job]`
 
 What the NavLLM's inputs carry about the demonstrated action, apart from the LLM. Small
 classifiers ("probes") read one input at a time, beside the goal, and predict the
@@ -193,6 +193,8 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="seed of the probes' initialisation")
     parser.add_argument("--truth", action="store_true",
                         help="also probe the encoder's pretraining targets from ground truth (replays every demo)")
+    parser.add_argument("--cfg", choices=["job"], default=None,
+                        help="print the composed and checked config and exit, as navllm.run's --cfg job")
     parser.add_argument("--out", type=Path, default=None, help="also write the JSON here")
     args, overrides = parser.parse_known_args(sys.argv[1:] if argv is None else argv)
     if args.components < 1:
@@ -200,6 +202,11 @@ def main(argv=None) -> int:
     logging.basicConfig(level=logging.INFO, format="[%(asctime)s][%(name)s][%(levelname)s] - %(message)s")
     cfg = load_config(overrides)
     check_or_exit(cfg)
+    if args.cfg == "job":
+        from omegaconf import OmegaConf
+
+        print(OmegaConf.to_yaml(cfg))
+        return 0
     result = probe(cfg, args.components, args.seed, args.truth)
     print(summary(result))
     line = json.dumps(result)
