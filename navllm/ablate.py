@@ -458,10 +458,12 @@ def episodes_in_log(log_path: Path) -> int:
 EVAL_DONE = re.compile(r"stage eval +done in ([0-9.]+) s")
 
 
-def eval_seconds_in_log(log_path: Path) -> float | None:
-    """Seconds the eval stage of a finished job took (its last "stage eval done in N s" line)."""
+def eval_seconds_in_log(log_path: Path, any_attempt: bool = False) -> float | None:
+    """Seconds the eval stage of a finished job took (its last attempt's last "stage eval done in
+    N s" line; any_attempt: the last of any attempt, e.g. the launch that computed a cached job)."""
     try:
-        found = EVAL_DONE.findall(last_attempt(log_path.read_text(errors="replace")))
+        text = log_path.read_text(errors="replace")
+        found = EVAL_DONE.findall(text if any_attempt else last_attempt(text))
     except OSError:
         return None
     return float(found[-1]) if found else None
@@ -476,15 +478,23 @@ class Progress:
     row's seconds per episode of its last finished eval (a later round only evaluates: its
     training is cached), a sweep's wall seconds per val episode of its last finished part (its
     trials fine-tune too). A chain with no finished launch yet (its training still ahead) is
-    priced at the mean rate of those timed, and the ETA says how many such chains there are."""
+    priced at the mean rate of those timed, and the ETA says how many such chains there are.
+    On a resume, a row already done is timed from its log (`log_paths`): the eval of the launch
+    that computed it."""
 
-    def __init__(self, tasks: list[Task], done: set[Task], rounds: int, jobs: int = 1):
+    def __init__(self, tasks: list[Task], done: set[Task], rounds: int, jobs: int = 1,
+                 log_paths: dict[Task, Path] | None = None):
         self.rounds, self.jobs = rounds, max(1, jobs)
         self.left = set(tasks) - done  # launches not yet ended
         self.finished = sum(t.episodes for t in done)
         self.running: dict[Task, Path] = {}
         self.started_at: dict[Task, float] = {}
         self.seconds_per_episode: dict[str, float] = {}  # by chain
+        for task in tasks:  # in plan order: a chain's latest round done prices it
+            if task in done and task.kind == "row" and task.episodes > 0 and log_paths and task in log_paths:
+                seconds = eval_seconds_in_log(log_paths[task], any_attempt=True)
+                if seconds is not None:
+                    self.seconds_per_episode[task.chain] = seconds / task.episodes
         self.bar = tqdm(total=sum(t.episodes for t in tasks), initial=self.finished, unit="ep",
                         desc="ablation", dynamic_ncols=True, smoothing=0.0,
                         bar_format="{desc}: {n_fmt}/{total_fmt} episodes |{bar}| {elapsed}{postfix}")
@@ -601,7 +611,7 @@ def main(overrides: list[str]) -> int:
 
     interrupted = threading.Event()  # set on Ctrl-C: a task waiting for another then starts nothing
     futures: dict[Task, Future] = {}
-    progress = Progress(tasks, set(cached), len(rounds), n_jobs)
+    progress = Progress(tasks, set(cached), len(rounds), n_jobs, log_paths)
 
     def play(task: Task) -> tuple[int, float]:
         log_path = log_paths[task]

@@ -247,6 +247,22 @@ def test_the_eta_prices_the_work_left_at_each_chains_own_rate(tmp_path):
         progress.close()
 
 
+def test_a_resumed_ablation_prices_its_eta_from_the_rows_already_done(tmp_path):
+    """A row done before the resume (its log: the launch that computed it, then a reuse check)
+    prices its chain at once; a chain with nothing done is priced at the mean of those timed."""
+    tasks = ablate.plan_rounds(["il", "full"], [20, 200], 2, 10)
+    il_1, full_1, il_2, full_2 = tasks
+    log = tmp_path / "il_round_1.log"
+    log.write_text("$ -m navllm.run +variant=il\nstage eval         done in 40.0 s (run a)\n"
+                   "[2026-01-01 00:00:00,000][navllm][INFO] - $ -m navllm.run +variant=il  (every stage cached: ...)\n")
+    progress = ablate.Progress(tasks, {il_1}, rounds=2, jobs=1, log_paths={t: tmp_path / f"{t.label}.log" for t in tasks}
+                               | {il_1: log})
+    try:  # il at 2 s an episode; full, not yet timed, at il's rate
+        assert progress.eta({}) == f"ETA {tqdm.format_interval((180 + 20 + 180) * 2)} (1 not yet timed)"
+    finally:
+        progress.close()
+
+
 def test_a_jobs_log_keeps_its_attempts_and_progress_reads_the_last(tmp_path):
     """A resumed job appends to its log: the bar and the ETA read only its last attempt."""
     log = tmp_path / "full_round_2.log"
