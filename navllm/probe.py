@@ -28,10 +28,8 @@ per input, the val accuracy, NLL and STOP recall, and the train accuracy.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sys
-from pathlib import Path
 
 import torch
 import torch.nn.functional as F
@@ -185,36 +183,20 @@ def summary(result: dict) -> str:
 
 
 def main(argv=None) -> int:
-    from navllm.config import load_config
-    from navllm.run import check_or_exit
+    from navllm.teacher_forced import tool_main
 
     parser = argparse.ArgumentParser(prog="python -m navllm.probe", description=__doc__.split("\n\n")[1])
     parser.add_argument("--components", type=int, default=64, help="principal directions kept of each token input")
     parser.add_argument("--seed", type=int, default=0, help="seed of the probes' initialisation")
     parser.add_argument("--truth", action="store_true",
                         help="also probe the encoder's pretraining targets from ground truth (replays every demo)")
-    parser.add_argument("--cfg", choices=["job"], default=None,
-                        help="print the composed and checked config and exit, as navllm.run's --cfg job")
-    parser.add_argument("--out", type=Path, default=None, help="also write the JSON here")
-    args, overrides = parser.parse_known_args(sys.argv[1:] if argv is None else argv)
-    if args.components < 1:
-        parser.error(f"--components {args.components}: need at least 1")
-    logging.basicConfig(level=logging.INFO, format="[%(asctime)s][%(name)s][%(levelname)s] - %(message)s")
-    cfg = load_config(overrides)
-    check_or_exit(cfg)
-    if args.cfg == "job":
-        from omegaconf import OmegaConf
 
-        print(OmegaConf.to_yaml(cfg))
-        return 0
-    result = probe(cfg, args.components, args.seed, args.truth)
-    print(summary(result))
-    line = json.dumps(result)
-    print(line)
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(line + "\n")
-    return 0
+    def compute(cfg, args) -> dict:
+        if args.components < 1:
+            parser.error(f"--components {args.components}: need at least 1")
+        return probe(cfg, args.components, args.seed, args.truth)
+
+    return tool_main(parser, argv, compute, summary)
 
 
 if __name__ == "__main__":

@@ -157,13 +157,14 @@ def summary(result: dict) -> str:
     return "\n".join(lines)
 
 
-def main(argv=None) -> int:
+def tool_main(parser: argparse.ArgumentParser, argv, compute, summarise) -> int:
+    """The diagnostic tools' command line (this module's and navllm.probe's): `parser`'s options
+    beside config overrides, plus --out and --cfg job (print the composed, checked config and
+    exit, as navllm.run's). Otherwise prints summarise(result) and result as one JSON line, where
+    result = compute(cfg, args)."""
     from navllm.config import load_config
     from navllm.run import check_or_exit
 
-    parser = argparse.ArgumentParser(prog="python -m navllm.teacher_forced", description=__doc__.split("\n\n")[1])
-    parser.add_argument("--steps", type=int, default=240, help="random pool steps to score (and at most as many stop steps)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the draw of random steps")
     parser.add_argument("--out", type=Path, default=None, help="also write the JSON here")
     parser.add_argument("--cfg", choices=["job"], default=None,
                         help="print the composed and checked config and exit, as navllm.run's --cfg job")
@@ -176,14 +177,21 @@ def main(argv=None) -> int:
 
         print(OmegaConf.to_yaml(cfg))
         return 0
-    result = teacher_forced(cfg, args.steps, args.seed)
-    print(summary(result))
+    result = compute(cfg, args)
+    print(summarise(result))
     line = json.dumps(result)
     print(line)
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(line + "\n")
     return 0
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m navllm.teacher_forced", description=__doc__.split("\n\n")[1])
+    parser.add_argument("--steps", type=int, default=240, help="random pool steps to score (and at most as many stop steps)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the draw of random steps")
+    return tool_main(parser, argv, lambda cfg, args: teacher_forced(cfg, args.steps, args.seed), summary)
 
 
 if __name__ == "__main__":
