@@ -45,8 +45,9 @@ class ParentRun:
         from mlflow.entities import Param
         from mlflow.tracking import MlflowClient
 
-        from navllm.tracking.mlflow_store import get_or_create_experiment
+        from navllm.tracking.mlflow_store import get_or_create_experiment, prepare_store
 
+        prepare_store(uri)
         self.client = MlflowClient(tracking_uri=uri)
         with _first_writer_lock(uri):
             experiment_id = get_or_create_experiment(self.client, experiment)

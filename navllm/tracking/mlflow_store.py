@@ -8,22 +8,29 @@ navllm.tracking, so the two packages form no import cycle.
 """
 from __future__ import annotations
 
+import contextlib
 import functools
 import logging
 import os
 import platform
+import shutil
+import sqlite3
 import subprocess
 import tempfile
+import time
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import mlflow
 from mlflow.entities import Param
+from mlflow.store.tracking import DEFAULT_LOCAL_FILE_AND_ARTIFACT_PATH
 from mlflow.tracking import MlflowClient
+from mlflow.utils.uri import resolve_uri_if_local
 from omegaconf import OmegaConf
 
 from navllm.sweep import TrialPruned
+from navllm.sweep.study import sqlite_path
 from navllm.tracking.types import RunContext, StageOutput
 
 log = logging.getLogger(__name__)
@@ -85,8 +92,59 @@ def get_or_create_experiment(client: MlflowClient, name: str) -> str:
         return client.get_experiment_by_name(name).experiment_id
 
 
+def empty_store_template() -> Path:
+    """An empty sqlite store made by this MLflow version, kept under ~/.cache/navllm
+    ($XDG_CACHE_HOME): built once per machine and version, then copied by `prepare_store`."""
+    cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "navllm"
+    template = cache / f"mlflow-{mlflow.__version__}-empty.db"
+    if not template.is_file():
+        cache.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=cache) as tmp:
+            MlflowClient(tracking_uri=f"sqlite:///{tmp}/mlflow.db").search_experiments()
+            os.replace(Path(tmp, "mlflow.db"), template)  # atomic: a racing process writes the same
+    return template
+
+
+def prepare_store(tracking_uri: str) -> None:
+    """Start a new local sqlite store as a copy of an empty one (`empty_store_template`).
+
+    MLflow creates its schema by running every migration, ~5 s of CPU for each new store (each
+    test, bench and sweep in a fresh directory makes one); a copy takes milliseconds. The copy
+    is MLflow's own empty store with its "Default" experiment pointed at ./mlruns of this
+    directory, as MLflow would have made it. It lands atomically, so first writers cannot race
+    on the schema. On any failure MLflow creates the store itself."""
+    path = sqlite_path(tracking_uri)
+    if path is None or path == ":memory:" or Path(path).exists():
+        return
+    target, template = Path(path), None
+    try:
+        template = empty_store_template()
+        target.parent.mkdir(parents=True, exist_ok=True)
+        tmp = target.with_name(f".{target.name}.{os.getpid()}.{time.monotonic_ns()}")
+        try:
+            shutil.copyfile(template, tmp)
+            artifacts = Path(resolve_uri_if_local(DEFAULT_LOCAL_FILE_AND_ARTIFACT_PATH), "0")
+            now = int(time.time() * 1000)
+            with contextlib.closing(sqlite3.connect(tmp)) as db, db:
+                db.execute("UPDATE experiments SET artifact_location = ?, creation_time = ?, "
+                           "last_update_time = ? WHERE experiment_id = 0", (str(artifacts), now, now))
+            try:
+                os.link(tmp, target)  # fails if another process made the store meanwhile
+            except FileExistsError:
+                pass
+        finally:
+            Path(tmp).unlink(missing_ok=True)
+    except sqlite3.Error as exc:  # a damaged template: made anew next time
+        log.warning("the empty-store template %s is unreadable (%s): removed; MLflow creates %s",
+                    template, exc, path)
+        template.unlink(missing_ok=True)
+    except (OSError, mlflow.exceptions.MlflowException) as exc:
+        log.debug("no template copy for %s (%s): MLflow creates the store", path, exc)
+
+
 def setup(tracking_uri: str, experiment: str) -> str:
     """Point MLflow at the store and make `experiment` the active one; returns its id."""
+    prepare_store(tracking_uri)
     mlflow.set_tracking_uri(tracking_uri)
     experiment_id = get_or_create_experiment(MlflowClient(), experiment)
     mlflow.set_experiment(experiment_id=experiment_id)
