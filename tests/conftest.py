@@ -3,9 +3,17 @@ tests, so world, demonstrations and the IL checkpoint are computed once per sess
 
 The suite runs in 2 pytest-xdist workers (pyproject's addopts). A session fixture is made once
 per worker, so every test on the tiny store goes to one worker, in file order (`--dist
-loadgroup`); both workers share the rest of the suite."""
+loadgroup`); both workers share the rest of the suite.
+
+Every test process computes on one torch thread, as navllm's jobs do (`threads: 1`): two
+workers on 2 cores, each with torch's default of a thread per core, kept both cores busy with
+OpenMP threads spinning for each other (2.4x the CPU time of the in-process model tests).
+OMP_NUM_THREADS is set before torch is imported, so processes the tests start inherit it."""
 import contextlib
 import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
 import shutil
 import signal
 import socket
@@ -17,6 +25,9 @@ import urllib.request
 from pathlib import Path
 
 import pytest
+import torch
+
+torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
 
 
 @pytest.fixture(scope="session")
