@@ -7,8 +7,10 @@ rule on a few homes (the cheapest that run every part of a stage: the worlds, a 
 a few segmenter steps, an eval)."""
 import json
 import os
+import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import pandas as pd
 import pytest
@@ -30,6 +32,13 @@ def _env() -> dict:
 @pytest.mark.slow
 def test_two_jobs_write_at_once_to_postgres_directly_and_through_a_server(postgres_url):
     work = fast_dir("navllm-pg-tracking-")
+    try:
+        _two_jobs_at_once(postgres_url, work)
+    finally:  # on tmpfs: memory until removed
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def _two_jobs_at_once(postgres_url: str, work: Path) -> None:
     database = create_database(postgres_url, "tracking")
     with running_mlflow_server(database, work, _env()) as server:  # creates the schema first
         uris = {"sql": database, "server": server}
