@@ -7,7 +7,8 @@ loadgroup`); both workers share the rest of the suite.
 
 Every test process computes on one torch thread, as navllm's jobs do (`threads: 1`): two
 workers on 2 cores, each with torch's default of a thread per core, kept both cores busy with
-OpenMP threads spinning for each other (2.4x the CPU time of the in-process model tests).
+OpenMP threads spinning for each other (the in-process model tests took 1.2-2.1x the CPU
+time, 2.4x beside other jobs).
 OMP_NUM_THREADS is set before torch is imported, so processes the tests start inherit it."""
 import contextlib
 import os

@@ -110,13 +110,10 @@ def work():
 @pytest.fixture(scope="session")
 def mlflow_template():
     """An initialised MLflow sqlite store (creating the schema takes seconds): tests that
-    are not about first-time creation start from a copy."""
-    from mlflow.tracking import MlflowClient
+    are not about first-time creation start from a copy. navllm's own (its new stores copy it)."""
+    from navllm.tracking.mlflow_store import empty_store_template
 
-    path = _fast_dir("navllm-mlflow-template-") / "mlflow.db"
-    MlflowClient(tracking_uri=f"sqlite:///{path}").search_experiments()
-    yield path
-    shutil.rmtree(path.parent, ignore_errors=True)
+    return empty_store_template()
 
 
 # --- search space, sampler, pruner, reporter (in-process) ------------------------------

@@ -137,7 +137,8 @@ def prepare_store(tracking_uri: str) -> None:
     except sqlite3.Error as exc:  # a damaged template: made anew next time
         log.warning("the empty-store template %s is unreadable (%s): removed; MLflow creates %s",
                     template, exc, path)
-        template.unlink(missing_ok=True)
+        if template is not None:
+            template.unlink(missing_ok=True)
     except (OSError, mlflow.exceptions.MlflowException) as exc:
         log.debug("no template copy for %s (%s): MLflow creates the store", path, exc)
 
