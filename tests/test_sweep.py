@@ -27,6 +27,7 @@ from conftest import running_mlflow_server
 from navllm.sweep import Reporter, reporter
 from navllm.sweep.space import ACCEPTED_FORMS, SearchSpaceError, parse_space
 from navllm.sweep.study import make_pruner, make_sampler, resolve_storage
+from navllm.tracking.mlflow_store import prepare_store
 
 REPO = Path(__file__).resolve().parents[1]
 APP = REPO / "tests" / "sweep_app" / "app.py"
@@ -105,15 +106,6 @@ def work():
     path = _fast_dir("navllm-sweep-test-")
     yield path
     shutil.rmtree(path, ignore_errors=True)
-
-
-@pytest.fixture(scope="session")
-def mlflow_template():
-    """An initialised MLflow sqlite store (creating the schema takes seconds): tests that
-    are not about first-time creation start from a copy. navllm's own (its new stores copy it)."""
-    from navllm.tracking.mlflow_store import empty_store_template
-
-    return empty_store_template()
 
 
 # --- search space, sampler, pruner, reporter (in-process) ------------------------------
@@ -239,8 +231,8 @@ def test_enqueued_points_run_first_and_once(work):
     assert proc.returncode != 0 and "hydra.sweeper.enqueue[0]" in proc.stdout + proc.stderr
 
 
-def test_failed_trial_is_recorded_and_the_sweep_goes_on(work, mlflow_template):
-    shutil.copy(mlflow_template, work / "mlflow.db")
+def test_failed_trial_is_recorded_and_the_sweep_goes_on(work):
+    prepare_store(f"sqlite:///{work}/mlflow.db")  # skip the schema migrations
     run_sweep(work, "hydra.sweeper.n_trials=3", "fail_trial=1")
     trials = load(f"sqlite:///{work / 'quad.optuna.db'}").trials
     assert [t.state for t in trials] == [TrialState.COMPLETE, TrialState.FAIL, TrialState.COMPLETE]
@@ -250,10 +242,10 @@ def test_failed_trial_is_recorded_and_the_sweep_goes_on(work, mlflow_template):
     assert sorted((m.step, m.value) for m in states) == [(0, 1.0), (1, 3.0), (2, 1.0)]
 
 
-def test_pruner_prunes_across_processes(work, mlflow_template):
+def test_pruner_prunes_across_processes(work):
     """Median pruning with parallel joblib trials: TrialPruned is raised in a worker
     process and comes back to the sweeper through Hydra's JobReturn."""
-    shutil.copy(mlflow_template, work / "mlflow.db")
+    prepare_store(f"sqlite:///{work}/mlflow.db")  # skip the schema migrations
     run_sweep(
         work, "hydra/launcher=joblib", "hydra.launcher.n_jobs=2",
         "hydra.sweeper.n_trials=8", "hydra.sweeper.pruner.name=median",
@@ -323,12 +315,12 @@ def _start_and_stop(work: Path, sig: int, number: int) -> None:
         log.close()
 
 
-def test_interrupted_trials_are_marked_and_replaced(work, mlflow_template):
+def test_interrupted_trials_are_marked_and_replaced(work):
     """A sweeper killed -9 leaves its trial RUNNING: the next launch on this host marks it
     interrupted. A sweeper stopped by SIGTERM marks its own trial. Interrupted trials are
     FAIL but do not count towards n_trials, and the next trial retries the interrupted point,
     so relaunching completes the sweep as if nothing had stopped it."""
-    shutil.copy(mlflow_template, work / "mlflow.db")
+    prepare_store(f"sqlite:///{work}/mlflow.db")  # skip the schema migrations
     _start_and_stop(work, signal.SIGKILL, number=0)
     _start_and_stop(work, signal.SIGTERM, number=1)
     run_sweep(work, "hydra.sweeper.n_trials=2")
@@ -363,10 +355,10 @@ def test_bad_configs_fail_before_any_trial(work):
 # postgres_url: the throw-away PostgreSQL cluster of tests/conftest.py
 
 
-def test_two_workers_share_one_postgres_study(work, postgres_url, mlflow_template):
+def test_two_workers_share_one_postgres_study(work, postgres_url):
     """Two sweep processes at once on one study, same sweep dir: exactly n_trials trials,
     every trial run once, with its own params and its own output dir."""
-    shutil.copy(mlflow_template, work / "mlflow.db")
+    prepare_store(f"sqlite:///{work}/mlflow.db")  # skip the schema migrations
     n = 8
     args = sweep_cmd(f"hydra.sweeper.storage={postgres_url}", f"hydra.sweeper.n_trials={n}",
                      "hydra.sweeper.study_name=pg-two", "sleep=0.15", "child_runs=true")
@@ -405,9 +397,9 @@ def test_two_workers_share_one_postgres_study(work, postgres_url, mlflow_templat
 
 
 @pytest.fixture
-def mlflow_server(work, mlflow_template):
+def mlflow_server(work):
     """`mlflow server` on a free port in front of a copy of the template sqlite store."""
-    shutil.copy(mlflow_template, work / "server.db")  # skip the schema migrations
+    prepare_store(f"sqlite:///{work}/server.db")  # skip the schema migrations
     with running_mlflow_server(f"sqlite:///{work / 'server.db'}", work, env()) as url:
         yield url
 
