@@ -2,6 +2,10 @@
 # CI and tests: every stage runs in minutes on 2 cores.
 profile:
   name: tiny
+# Replay in the calling process: the suite and the tiny ablation keep both cores busy with two
+# processes, where two spawned workers' imports (~5 s each) cost more than they save (tiny's 128
+# demos: 6-7 CPU-s in process against ~10 in two workers). The frames are the same.
+workers: 1
 sim:
   image_size: [32, 32]
   # Episodes end at 300 steps, not Habitat's 500 (small and paper keep 500): tiny homes are 2-3
