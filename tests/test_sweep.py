@@ -335,6 +335,29 @@ def test_interrupted_trials_are_marked_and_replaced(work):
     assert sorted(p.info.status for p in parents) == ["FINISHED", "KILLED", "RUNNING"]
 
 
+def test_a_sigterm_inside_the_sweepers_storage_writes_unwinds_after_them():
+    """A SIGTERM that lands while the sweeper writes its study (admitting or telling trials)
+    waits for the write to finish, then unwinds the sweep as anywhere else."""
+    from hydra_plugins.navllm_optuna_sweeper._impl import _SigtermUnwinds
+
+    previous = signal.getsignal(signal.SIGTERM)
+    sigterm = _SigtermUnwinds()
+    try:
+        written = []
+        with pytest.raises(SystemExit) as stopped:
+            with sigterm.deferred():
+                os.kill(os.getpid(), signal.SIGTERM)
+                time.sleep(0.05)  # the handler has run: the write goes on all the same
+                written.append("the whole write")
+        assert written == ["the whole write"] and stopped.value.code == 128 + signal.SIGTERM
+        with pytest.raises(SystemExit):  # outside a write it unwinds at once
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(5)
+    finally:
+        sigterm.hold()
+        signal.signal(signal.SIGTERM, previous)
+
+
 def test_bad_configs_fail_before_any_trial(work):
     proc = run_sweep(work, "hydra.sweeper.params.x='uniform(0,1)'", ok=False)
     assert proc.returncode != 0

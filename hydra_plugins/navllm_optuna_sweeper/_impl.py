@@ -16,6 +16,7 @@ See navllm.sweep for what the jobs receive and must do.
 """
 from __future__ import annotations
 
+import contextlib
 import importlib
 import logging
 import math
@@ -172,7 +173,8 @@ class OptunaSweeperImpl(Sweeper):
         sigterm = _SigtermUnwinds()
         try:
             while True:
-                batch = self._admit(study, self.n_jobs, in_flight)
+                with sigterm.deferred():
+                    batch = self._admit(study, self.n_jobs, in_flight)
                 if not batch:
                     break
                 overrides = [
@@ -182,12 +184,13 @@ class OptunaSweeperImpl(Sweeper):
                 self.validate_batch_is_legal(overrides)
                 # Job numbers = trial numbers (consecutive within a batch, see _admit).
                 returns = self.launcher.launch(overrides, initial_job_idx=batch[0][0].number)
-                for (trial, params), ret in zip(batch, returns):
-                    frozen = self._tell(study, trial, params, ret)
-                    in_flight.remove(trial)
-                    ran += 1
-                    if parent is not None:
-                        parent.log_trial(frozen, _best_trial(study))
+                with sigterm.deferred():
+                    for (trial, params), ret in zip(batch, returns):
+                        frozen = self._tell(study, trial, params, ret)
+                        in_flight.remove(trial)
+                        ran += 1
+                        if parent is not None:
+                            parent.log_trial(frozen, _best_trial(study))
             status = "FINISHED"
         except (KeyboardInterrupt, SystemExit):
             status = "KILLED"
@@ -485,20 +488,43 @@ class _SigtermUnwinds:
 
     An exception raised by a signal handler can be swallowed (e.g. when it lands inside a
     garbage-collector callback), so the handler re-sends the signal every second until the
-    sweep's cleanup begins (`hold`)."""
+    sweep's cleanup begins (`hold`).
+
+    Inside `deferred()` (the sweeper's own study and parent-run writes) a SIGTERM unwinds only
+    once the block is done: raised inside a storage write, it could leave that connection
+    holding sqlite's write lock, and the cleanup's write marking the trial then waited out the
+    60 s busy timeout while the sweep seemed to ignore the signal."""
 
     def __init__(self) -> None:
         self.timer: Optional[threading.Timer] = None
+        self.deferring = False
+        self.pending: Optional[int] = None
         try:
             self.previous = signal.signal(signal.SIGTERM, self._handler)
         except ValueError:  # not the main thread: leave signals alone
             self.previous = None
 
     def _handler(self, signum, frame) -> None:
+        if self.deferring:
+            self.pending = signum
+            return
+        if self.timer is not None:  # one re-send pending at a time, the one `hold` cancels
+            self.timer.cancel()
         self.timer = threading.Timer(1.0, os.kill, (os.getpid(), signum))
         self.timer.daemon = True
         self.timer.start()
         raise SystemExit(128 + signum)
+
+    @contextlib.contextmanager
+    def deferred(self):
+        self.deferring = True
+        try:
+            yield
+        finally:
+            self.deferring = False
+            if self.pending is not None:
+                signum, self.pending = self.pending, None
+                self._handler(signum, None)
 
     def hold(self) -> None:
         if self.previous is not None:
