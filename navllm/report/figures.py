@@ -401,6 +401,8 @@ def finetune_data_figure(points: list[tuple[int, EvalRun]], il_val: EvalRun | No
             ref = boot.estimate([il_val.episodes], metric, stream="il val")
             ax.axhline(ref.mean, color="gray", ls="--", label=f"IL, val ({ref.mean:.3f})")
         ax.set_xscale("log")
+        ax.set_xticks(xs, [f"{x:,}" for x in xs])  # the sizes themselves: log minor labels overlap
+        ax.minorticks_off()
         ax.set_xlabel("fine-tuning pairs (per epoch)")
         ax.set_ylabel(f"val {label}")
         ax.grid(alpha=0.3)
