@@ -491,9 +491,9 @@ class _SigtermUnwinds:
     sweep's cleanup begins (`hold`).
 
     Inside `deferred()` (the sweeper's own study and parent-run writes) a SIGTERM unwinds only
-    once the block is done: raised inside a storage write, it could leave that connection
-    holding sqlite's write lock, and the cleanup's write marking the trial then waited out the
-    60 s busy timeout while the sweep seemed to ignore the signal."""
+    once the block is done: raised inside a storage write, it can leave that connection
+    holding sqlite's write lock, and the cleanup's own write (marking the trial interrupted)
+    would wait out the 60 s busy timeout."""
 
     def __init__(self) -> None:
         self.timer: Optional[threading.Timer] = None
