@@ -34,6 +34,9 @@ hydra:
       name: tpe
       seed: 0
       n_startup_trials: 4
+      # two workers on one study: a running trial counts as a bad one, so the other worker
+      # draws elsewhere (without it both drew the same point of these 18)
+      constant_liar: true
     pruner:
       name: none                # each trial's val evaluation is what is compared
     params:

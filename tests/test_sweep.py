@@ -335,6 +335,23 @@ def test_interrupted_trials_are_marked_and_replaced(work):
     assert sorted(p.info.status for p in parents) == ["FINISHED", "KILLED", "RUNNING"]
 
 
+def test_an_interrupted_point_is_retried_once_and_not_while_it_waits_or_runs():
+    from hydra_plugins.navllm_optuna_sweeper._impl import retry_point
+
+    study = optuna.create_study()
+    point = {"x": 1.0}
+    assert retry_point(study, point)                      # enqueued: WAITING
+    assert not retry_point(study, point)                  # a second interrupted copy of it
+    trial = study.ask()                                   # a worker takes it: RUNNING
+    assert not retry_point(study, point)
+    trial.suggest_float("x", 0.0, 2.0)
+    assert not retry_point(study, point)                  # RUNNING, its params set
+    assert retry_point(study, {"x": 0.5})                 # another point
+    study.tell(trial, 1.0)
+    assert retry_point(study, point)                      # done: a new interruption retries it
+    assert [t.state for t in study.trials] == [TrialState.COMPLETE, TrialState.WAITING, TrialState.WAITING]
+
+
 def test_a_sigterm_inside_the_sweepers_storage_writes_unwinds_after_them():
     """A SIGTERM that lands while the sweeper writes its study (admitting or telling trials)
     waits for the write to finish, then unwinds the sweep as anywhere else."""

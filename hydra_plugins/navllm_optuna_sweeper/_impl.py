@@ -277,9 +277,9 @@ class OptunaSweeperImpl(Sweeper):
         # The next trial retries the same point: its job is the same command, whose stages
         # resume from what the interrupted one left in the stage cache, so it ends as an
         # uninterrupted trial would have.
-        study.enqueue_trial(params, skip_if_exists=False)
-        log.error("trial %d marked FAIL (interrupted, not counted; its point is tried again): %s",
-                  number, reason)
+        retried = retry_point(study, params)
+        log.error("trial %d marked FAIL (interrupted, not counted; %s): %s", number,
+                  "its point is tried again" if retried else "its point already waits or runs", reason)
 
     def _fail_orphans(self, study: optuna.Study) -> None:
         """RUNNING trials whose sweeper ran on this host and is gone (killed -9, a crashed
@@ -470,6 +470,17 @@ class OptunaSweeperImpl(Sweeper):
             log.info("study %s: best trial %d, %s=%.6g, params %s (%s)", self.study_name,
                      best.number, self.objective, best.value, best.params, summary["trial_states"])
         return summary
+
+
+def retry_point(study: optuna.Study, params: Dict[str, Any]) -> bool:
+    """Enqueue `params` for the next trial, unless a trial already waits for or runs that
+    point (two interrupted trials of one point, or another worker on it): a second copy
+    would only wait on the first one's stage locks and then count as a trial of its own."""
+    pending = study.get_trials(deepcopy=False, states=(TrialState.WAITING, TrialState.RUNNING))
+    if any((t.params or t.system_attrs.get("fixed_params")) == params for t in pending):
+        return False
+    study.enqueue_trial(params, skip_if_exists=False)
+    return True
 
 
 def _alive(pid: int) -> bool:
