@@ -477,7 +477,7 @@ def retry_point(study: optuna.Study, params: Dict[str, Any]) -> bool:
     point (two interrupted trials of one point, or another worker on it): a second copy
     would only wait on the first one's stage locks and then count as a trial of its own."""
     pending = study.get_trials(deepcopy=False, states=(TrialState.WAITING, TrialState.RUNNING))
-    if any((t.params or t.system_attrs.get("fixed_params")) == params for t in pending):
+    if any((t.system_attrs.get("fixed_params") or t.params) == params for t in pending):
         return False
     study.enqueue_trial(params, skip_if_exists=False)
     return True
