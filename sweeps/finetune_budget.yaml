@@ -35,7 +35,7 @@ hydra:
       seed: 0
       n_startup_trials: 4
       # two workers on one study: a running trial counts as a bad one, so the other worker
-      # draws elsewhere (without it both drew the same point of these 18)
+      # draws elsewhere (plain TPE tends to give both the same point of these 18)
       constant_liar: true
     pruner:
       name: none                # each trial's val evaluation is what is compared

@@ -46,8 +46,8 @@ def pytest_collection_modifyitems(items):
             item.add_marker(pytest.mark.xdist_group("tiny_store"))
     # Longest first: xdist hands out the tiny-store group (the largest unit) first, then the
     # other tests in this order, a test at a time to whichever worker is nearly out of work.
-    # A long test left to the end of the order ran after the group on the group's worker and
-    # finished the suite alone; modules with a slow test go first, whole (module fixtures).
+    # A long test late in the order can land after the group on the group's worker and finish
+    # the suite alone; so modules with a slow test go first, whole (module fixtures).
     slow_modules = {item.module.__name__ for item in items if item.get_closest_marker("slow")}
     items.sort(key=lambda item: item.module.__name__ not in slow_modules)
 
