@@ -135,12 +135,15 @@ def best_point(sweep: str, overrides: list[str], launch_dir: Path) -> list[str]:
     import optuna
 
     from navllm.report.store import best_point as best_of, same_value
-    from navllm.sweep.study import resolve_storage
+    from navllm.sweep.study import mismatch_message, resolve_storage
 
     cfg = sweep_config(sweep, overrides)
     sweeper = cfg.hydra.sweeper
     storage = resolve_storage(sweeper.storage, str(sweeper.study_name), launch_dir)
     study = optuna.load_study(study_name=str(sweeper.study_name), storage=storage)
+    mismatch = study_mismatch(study, cfg)
+    if mismatch is not None:
+        raise RuntimeError(f"sweep {sweep}: {mismatch_message(str(sweeper.study_name), storage, mismatch)}")
     done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
     if not done:
         raise RuntimeError(f"sweep {sweep}: no COMPLETE trial in study {sweeper.study_name}; run the sweep first")
@@ -151,20 +154,36 @@ def best_point(sweep: str, overrides: list[str], launch_dir: Path) -> list[str]:
     return [f"{name}={value}" for name, value in sorted(best.params.items())]
 
 
+def study_mismatch(study, cfg: DictConfig) -> str | None:
+    """How the config `study`'s trials were made under differs from the sweep's composed `cfg`
+    (None: the same, or not recorded); the sweeper's own check (navllm.sweep.study)."""
+    from navllm.sweep.space import parse_space
+    from navllm.sweep.study import config_mismatch, trial_config
+
+    sweeper = cfg.hydra.sweeper
+    searched = [d.name for d in parse_space(OmegaConf.to_container(sweeper.params, resolve=True))]
+    return config_mismatch(study, trial_config(cfg, searched, list(sweeper.not_in_trial_config)))
+
+
 def sweep_is_complete(sweep: str, overrides: list[str], launch_dir: Path, n_trials: int) -> bool:
     """Whether relaunching the sweep would add no trial: its study holds n_trials counted trials
-    and none of them is still RUNNING (its sweeper may be alive elsewhere, or dead and due to be
-    replaced by the next launch)."""
+    of this config and none of them is still RUNNING (its sweeper may be alive elsewhere, or
+    dead and due to be replaced by the next launch). A study made under another config is not
+    complete: relaunched, its sweep stops with what to do about it."""
     import optuna
 
     from navllm.sweep.study import counted_trials, resolve_storage
 
-    sweeper = sweep_config(sweep, overrides).hydra.sweeper
+    cfg = sweep_config(sweep, overrides)
+    sweeper = cfg.hydra.sweeper
     storage = resolve_storage(sweeper.storage, str(sweeper.study_name), launch_dir)
     try:
-        trials = optuna.load_study(study_name=str(sweeper.study_name), storage=storage).get_trials(deepcopy=False)
+        study = optuna.load_study(study_name=str(sweeper.study_name), storage=storage)
     except KeyError:  # no study of that name yet
         return False
+    if study_mismatch(study, cfg) is not None:
+        return False
+    trials = study.get_trials(deepcopy=False)
     running = any(t.state == optuna.trial.TrialState.RUNNING for t in trials)
     return not running and counted_trials(trials) >= n_trials
 

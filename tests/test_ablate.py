@@ -165,6 +165,16 @@ def test_a_sweep_is_relaunched_until_its_study_holds_its_trials(tmp_path):
     study.tell(running, 0.75)
     assert complete()
 
+    # trials made under another default (here: fine-tuning epochs) are not this config's: the
+    # sweep is relaunched (and stops, saying what to do), and no best point is read from them
+    from navllm.sweep.study import TRIAL_CONFIG, record_config, trial_config
+
+    other = ablate.sweep_config("mixing_weight", ["profile=tiny", "training.finetune.epochs=2"])
+    record_config(study, trial_config(other, ["model.mix_weight"], list(other.hydra.sweeper.not_in_trial_config)))
+    assert TRIAL_CONFIG in study.user_attrs and not complete()
+    with pytest.raises(RuntimeError, match=r"another config \(training.finetune.epochs: 2.0 -> 1.0\)"):
+        ablate.best_point("mixing_weight", ["profile=tiny"], tmp_path)
+
 
 def test_launcher_configs_map_to_submitit_parameters_it_accepts(tmp_path, capsys):
     """hydra/launcher=slurm and submitit_local give submitit parameters that submitit itself

@@ -7,6 +7,7 @@ so each trial takes milliseconds; the sweeper is the real plugin.
 """
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import signal
@@ -217,6 +218,32 @@ def test_sweep_default_storage_resume_and_mlflow_children(work):
     assert_parent_and_children(uri, n_parents=3, n_children=3)
 
 
+def test_a_study_made_under_another_config_is_refused_and_kept(work):
+    run_sweep(work, "hydra.sweeper.n_trials=2")
+    db = work / "quad.optuna.db"
+    storage = f"sqlite:///{db}"
+    recorded = json.loads(load(storage).user_attrs["navllm.trial_config"])
+    assert recorded["blocks"] == 3 and "x" not in recorded and "hydra" not in recorded  # x is searched
+
+    # Another default under the same study name: its trials are not this config's, so the
+    # sweep stops before any trial, in one line that names the key and the fix
+    proc = subprocess.run(sweep_cmd("hydra.sweeper.n_trials=4", "blocks=4", "hydra.sweep.dir=multirun2"),
+                          cwd=work, env={**env(), "HYDRA_FULL_ERROR": "0"}, capture_output=True, text=True,
+                          timeout=TIMEOUT)
+    err = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2, proc.stderr
+    assert "blocks: 3 -> 4" in err[-1] and f"mv {db} {db}.old" in err[-1] and "study_name=quad-2" in err[-1]
+    assert [t.state for t in load(storage).trials] == [TrialState.COMPLETE] * 2  # nothing lost
+    # a key no result depends on (hydra.sweeper.not_in_trial_config) keeps the study
+    run_sweep(work, "hydra.sweeper.n_trials=3", "sleep=0.01", "hydra.sweep.dir=multirun3")
+    assert len(load(storage).trials) == 3
+
+    # moved aside as the message says, the new config gets a study of its own
+    db.rename(work / "quad.optuna.db.old")
+    run_sweep(work, "hydra.sweeper.n_trials=1", "blocks=4", "hydra.sweep.dir=multirun4")
+    assert json.loads(load(storage).user_attrs["navllm.trial_config"])["blocks"] == 4
+
+
 def test_enqueued_points_run_first_and_once(work):
     run_sweep(work, "hydra.sweeper.n_trials=2", "hydra.sweeper.enqueue=[{x:0.25}]")
     storage = f"sqlite:///{work / 'quad.optuna.db'}"
@@ -323,7 +350,7 @@ def test_interrupted_trials_are_marked_and_replaced(work):
     prepare_store(f"sqlite:///{work}/mlflow.db")  # skip the schema migrations
     _start_and_stop(work, signal.SIGKILL, number=0)
     _start_and_stop(work, signal.SIGTERM, number=1)
-    run_sweep(work, "hydra.sweeper.n_trials=2")
+    run_sweep(work, "hydra.sweeper.n_trials=2", "blocks=60")  # the same config, without the sleep
     trials = load(f"sqlite:///{work / 'quad.optuna.db'}").trials
     assert [t.state for t in trials] == [TrialState.FAIL, TrialState.FAIL,
                                          TrialState.COMPLETE, TrialState.COMPLETE]

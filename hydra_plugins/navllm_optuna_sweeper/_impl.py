@@ -37,18 +37,23 @@ from hydra.types import HydraContext, TaskFunction
 from omegaconf import DictConfig, ListConfig, OmegaConf
 from optuna.trial import TrialState
 
+from .config import NOT_IN_TRIAL_CONFIG
 from navllm.sweep.space import Dimension, flatten, parse_space, quote
 from navllm.validate import ConfigError, exit_on_config_error
 from navllm.sweep.study import (
     INTERRUPTED,
+    config_mismatch,
     counted_trials,
     make_pruner,
     make_sampler,
+    mismatch_message,
     pick_objective,
+    record_config,
     redact,
     resolve_storage,
     sqlite_path,
     study_lock,
+    trial_config,
 )
 
 log = logging.getLogger(__name__)
@@ -72,6 +77,7 @@ class OptunaSweeperImpl(Sweeper):
         enqueue: Any = (),
         mlflow: bool = True,
         config_check: Optional[str] = "navllm.validate.check_config",
+        not_in_trial_config: Sequence[str] = NOT_IN_TRIAL_CONFIG,
     ) -> None:
         def plain(node: Any) -> Dict[str, Any]:
             if isinstance(node, DictConfig):
@@ -105,6 +111,7 @@ class OptunaSweeperImpl(Sweeper):
         make_pruner(self.pruner_spec)
         self.use_mlflow = bool(mlflow)
         self.config_check = config_check
+        self.not_in_trial_config = [str(key) for key in not_in_trial_config]
         self.tracking_uri_override: Optional[str] = None
 
         self.hydra_context: Optional[HydraContext] = None
@@ -155,7 +162,7 @@ class OptunaSweeperImpl(Sweeper):
         if self.config_check:
             exit_on_config_error(lambda: self._check_space_extremes(example))
 
-        study = self._open_study()
+        study = exit_on_config_error(self._open_study)
         sweep_dir = Path(self.config.hydra.sweep.dir)
         sweep_dir.mkdir(parents=True, exist_ok=True)
         OmegaConf.save(self.config, sweep_dir / "multirun.yaml")
@@ -247,6 +254,13 @@ class OptunaSweeperImpl(Sweeper):
                 pruner=make_pruner(self.pruner_spec),
                 load_if_exists=True,
             )
+            # a study made under other defaults holds no trial of this config: refuse it
+            config = trial_config(self.config, [d.name for d in self.dims], self.not_in_trial_config)
+            mismatch = config_mismatch(study, config)
+            if mismatch is not None:
+                raise ConfigError("hydra.sweeper.study_name",
+                                  mismatch_message(self.study_name, self.storage_url, mismatch))
+            record_config(study, config)
             for point in self.enqueue:  # under the lock: two workers add a point once
                 study.enqueue_trial(point, skip_if_exists=True)
             if study.metric_names is None:  # optuna-dashboard shows "success", not "Objective 0"

@@ -5,6 +5,10 @@ from typing import Any, Dict, List, Optional
 
 from hydra.core.config_store import ConfigStore
 
+# navllm's keys no result depends on (no stage key holds them): changing one keeps a study
+NOT_IN_TRIAL_CONFIG = ["ablate", "report", "tracking", "cache_dir", "device", "threads", "workers",
+                       "eval.num_envs", "eval.block_size"]
+
 
 @dataclass
 class SamplerConf:
@@ -70,6 +74,9 @@ class NavllmOptunaSweeperConf:
     # cannot work; the sweeper runs it on a job at each edge of each searched range before any
     # trial exists. null: no check (an app that is not navllm's).
     config_check: Optional[str] = "navllm.validate.check_config"
+    # Keys no result depends on: a study records its trials' config without them (and without
+    # the searched keys and `hydra`), and refuses a launch whose config differs elsewhere.
+    not_in_trial_config: List[str] = field(default_factory=lambda: list(NOT_IN_TRIAL_CONFIG))
 
 
 ConfigStore.instance().store(

@@ -10,10 +10,14 @@
   creates the next one, which makes `n_trials` exact with any number of workers.
 - `make_sampler(spec, trial_number)`, `make_pruner(spec)`: from the sweeper's config.
 - `counted_trials(trials)`: how many of a study's trials count towards `n_trials`.
+- `trial_config(cfg, searched, ignored)`, `config_mismatch(study, config)`: what every trial of a
+  study shares (the job config but the searched keys), recorded on the study, so a study made
+  under other defaults is refused, not taken for this config's.
 """
 from __future__ import annotations
 
 import contextlib
+import copy
 import hashlib
 import logging
 import os
@@ -33,6 +37,70 @@ SAMPLERS = ("tpe", "random", "grid", "qmc")
 # n_trials: relaunching the sweep replaces it.
 INTERRUPTED = "navllm.interrupted"
 PRUNERS = ("median", "percentile", "none")
+
+
+TRIAL_CONFIG = "navllm.trial_config"  # the study user attr that holds it
+
+
+def trial_config(cfg: Any, searched: Sequence[str], ignored: Sequence[str]) -> dict:
+    """What a study's trials share: the composed job config without `hydra`, the searched keys
+    and the `ignored` ones, interpolations as written (`${...}`: their targets are in it)."""
+    from omegaconf import OmegaConf
+
+    plain = OmegaConf.to_container(cfg, resolve=False) if not isinstance(cfg, dict) else copy.deepcopy(cfg)
+    for dotted in ("hydra", *ignored, *searched):
+        *parents, leaf = dotted.split(".")
+        node = plain
+        for part in parents:
+            node = node.get(part) if isinstance(node, dict) else None
+        if isinstance(node, dict):
+            node.pop(leaf, None)
+    return plain
+
+
+def _flat(node: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(node, dict) and node:
+        return {k: v for key, value in node.items() for k, v in _flat(value, f"{prefix}{key}.").items()}
+    return {prefix[:-1]: node}
+
+
+def config_mismatch(study: optuna.Study, config: dict) -> str | None:
+    """None when `study` was made for `config` (a `trial_config`) or records none (a study of
+    an older navllm: it is taken as this config's); else the differing keys, a few of them."""
+    import json
+
+    recorded = study.user_attrs.get(TRIAL_CONFIG)
+    if recorded is None:
+        return None
+    old, new = _flat(json.loads(recorded)), _flat(json.loads(json.dumps(config, default=str)))
+    keys = sorted(k for k in old.keys() | new.keys() if old.get(k, "<absent>") != new.get(k, "<absent>"))
+    if not keys:
+        return None
+    shown = [f"{k}: {old.get(k, '<absent>')!r} -> {new.get(k, '<absent>')!r}" for k in keys[:4]]
+    more = f" and {len(keys) - 4} more" if len(keys) > 4 else ""
+    return "; ".join(shown) + more
+
+
+def mismatch_message(study_name: str, storage_url: str, mismatch: str) -> str:
+    path = sqlite_path(storage_url)
+    aside = (f"move its file aside (mv {path} {path}.old: nothing in it is lost)" if path not in (None, ":memory:")
+             else "delete it (optuna delete-study) or keep it")
+    return (f"study {study_name!r} in {redact(storage_url)} holds the trials of another config ({mismatch}), "
+            f"so none of them is this config's. Fix: {aside} and relaunch, or name a new study: "
+            f"hydra.sweeper.study_name={study_name}-2")
+
+
+def record_config(study: optuna.Study, config: dict) -> None:
+    """Record `config` on a study that records none yet (a new one, or one of an older navllm)."""
+    import json
+
+    if TRIAL_CONFIG in study.user_attrs:
+        return
+    if study.get_trials(deepcopy=False):
+        log.warning("study %s records no config (an older navllm made it): its %d trials are taken as "
+                    "this config's; if its defaults changed since, move its storage aside",
+                    study.study_name, len(study.get_trials(deepcopy=False)))
+    study.set_user_attr(TRIAL_CONFIG, json.dumps(config, sort_keys=True, default=str))
 
 
 def resolve_storage(url: str | None, study_name: str, launch_dir: str | os.PathLike) -> str:

@@ -7,6 +7,7 @@ hydra:
   sweeper:
     study_name: quad
     config_check: null        # the test app is not navllm: no navllm config check
+    not_in_trial_config: [tracking, sleep, child_runs]   # the app's keys no result depends on
     direction: maximize
     objective: success
     n_trials: 3
