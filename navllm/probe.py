@@ -167,8 +167,10 @@ def probe(cfg, components: int = 64, seed: int = 0, truth: bool = False) -> dict
                                                   progress=True), cfg.demos)
         train_ex["truth"], val_ex["truth"] = truth_of(cfg, train_demos, train_ex), truth_of(cfg, val_demos, val_ex)
     result = probe_features(train_ex, val_ex, components, seed)
+    upstream = {"obs_encoder": obs_enc, "train_il": il, "examples": examples, "heldout_examples": held}
     return {"variant": str(cfg.variant.name), "profile": str(cfg.profile.name), "obs_encoder": obs_enc.key,
-            "examples": examples.key, "heldout_examples": held.key, **result}
+            "examples": examples.key, "heldout_examples": held.key,
+            "upstream": {name: out.run_id for name, out in upstream.items()}, **result}
 
 
 def summary(result: dict) -> str:

@@ -107,7 +107,10 @@ def teacher_forced(cfg, steps: int = 240, seed: int = 0) -> dict:
 
     log.info("teacher-forced: %d random pool steps and %d stop steps of %d (%s)", len(random_idx), len(stop_idx),
              len(pool), cfg.variant.name)
+    stages = {"llm": chain.llm, "obs_encoder": chain.obs_enc, "align": chain.align, "train_il": chain.il,
+              "examples": chain.examples, "finetune": chain.finetuned, "heldout_examples": chain.heldout}
     result = {"variant": str(cfg.variant.name), "profile": str(cfg.profile.name), "output": model.output,
+              "upstream": {name: out.run_id for name, out in stages.items() if out is not None},
               "finetune": chain.finetuned.key if chain.finetuned is not None else None, "pool": int(len(pool)),
               "pool_stop_steps": int((actions == STOP).sum()), "seed": int(seed),
               "random": answer_stats(model, batch_of(random_idx), model.output)}
@@ -161,7 +164,10 @@ def tool_main(parser: argparse.ArgumentParser, argv, compute, summarise) -> int:
     """The diagnostic tools' command line (this module's and navllm.probe's): `parser`'s options
     beside config overrides, plus --out and --cfg job (print the composed, checked config and
     exit, as navllm.run's). Otherwise prints summarise(result) and result as one JSON line, where
-    result = compute(cfg, args)."""
+    result = compute(cfg, args), and logs it as an MLflow run (navllm.tracking.mlflow_store.
+    log_tool_run) tied to the stages in result["upstream"]."""
+    from navllm.tracking.mlflow_store import log_tool_run
+
     from navllm.config import load_config
     from navllm.run import check_or_exit
 
@@ -184,6 +190,8 @@ def tool_main(parser: argparse.ArgumentParser, argv, compute, summarise) -> int:
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(line + "\n")
+    run_id = log_tool_run(cfg, parser.prog.split()[-1], result, result.get("upstream", {}))
+    log.info("logged as MLflow run %s (%s)", run_id, cfg.tracking.uri)
     return 0
 
 

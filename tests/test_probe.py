@@ -41,6 +41,15 @@ def test_the_probe_reads_the_stores_features_and_names_them(tiny_store, tmp_path
         assert (tiny_store / "cache" / key / result[key] / "stage.json").is_file()
     for s in result["probes"].values():
         assert 0 <= s["val_accuracy"] <= 1 and s["val_nll"] > 0
+    # logged as a run of its own, tied to the stages it read
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(f"sqlite:///{tiny_store}/mlflow.db")
+    experiment = client.get_experiment_by_name("navllm-tiny")
+    (run,) = client.search_runs([experiment.experiment_id], "tags.`navllm.tool` = 'navllm.probe'")
+    assert run.data.tags["navllm.upstream.examples"] == result["upstream"]["examples"]
+    assert run.data.metrics["probes/observation_history/val_accuracy"] == pytest.approx(
+        result["probes"]["observation+history"]["val_accuracy"])
 
 
 def test_the_probe_needs_the_collectors_history(tiny_store):

@@ -35,6 +35,18 @@ def test_direct_action_answers_are_scored_against_their_targets(tiny_store, tmp_
     assert set(held["shuffle"]) == {"obs/changed", "obs/nll_rise", "history/changed", "history/nll_rise"}
     assert held["stop_decoding"] == {} and "expected" not in held  # the action form writes no digits
 
+    # logged as a run of its own, tied to the fine-tuned model it scored
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(f"sqlite:///{tiny_store}/mlflow.db")
+    experiment = client.get_experiment_by_name("navllm-tiny")
+    (run,) = client.search_runs([experiment.experiment_id], "tags.`navllm.tool` = 'navllm.teacher_forced'")
+    finetune = client.get_run(run.data.tags["navllm.upstream.finetune"])
+    assert finetune.data.tags["navllm.stage"] == "finetune" and result["upstream"]["finetune"] == finetune.info.run_id
+    assert run.data.tags["navllm.variant"] == "direct_action" and run.data.tags["navllm.git_commit"]
+    assert run.data.metrics["random/chosen_is_target"] == pytest.approx(r["chosen_is_target"])
+    assert {"config.yaml", "result.json"} <= {a.path for a in client.list_artifacts(run.info.run_id)}
+
 
 def test_only_navllm_variants_and_at_least_one_step(tiny_store):
     with pytest.raises(ValueError, match=r"\+variant=il is a baseline"):

@@ -13,6 +13,7 @@ import functools
 import logging
 import os
 import platform
+import re
 import shutil
 import sqlite3
 import subprocess
@@ -275,3 +276,38 @@ def log_stage_config(ctx: RunContext, stage_config: Any) -> None:
         path = Path(tmp) / "config.yaml"
         path.write_text(OmegaConf.to_yaml(ctx.cfg, resolve=True))
         mlflow.log_artifact(str(path))
+
+
+TOOL_TAG = "navllm.tool"  # a diagnostic's run (navllm.teacher_forced, navllm.probe): no stage
+
+
+def log_tool_run(cfg: Any, tool: str, result: dict, upstream: dict[str, str]) -> str:
+    """A diagnostic tool's result as one run of the profile's experiment, traceable like a
+    stage's: the resolved config (`config.yaml`), the code version, the seed, the machine and
+    the runs of the stages it read (`upstream`: stage -> run id, as tags
+    `navllm.upstream.<stage>`), every number of `result` as a metric
+    (nested keys joined by `/`, `observation+history` as `observation_history`) and the whole
+    of it as `result.json`."""
+    import json
+
+    ctx = RunContext.from_config(cfg)
+    tags = {TOOL_TAG: tool, "navllm.variant": ctx.variant, "navllm.profile": ctx.profile,
+            "navllm.seed": str(cfg.seed), **code_version(), **machine(),
+            **{f"navllm.upstream.{name}": run_id for name, run_id in upstream.items()}}
+
+    def numbers(node: Any, prefix: str = "") -> dict[str, float]:
+        if isinstance(node, dict):
+            return {k: v for key, value in node.items() for k, v in numbers(value, f"{prefix}{key}/").items()}
+        if isinstance(node, (int, float)) and not isinstance(node, bool):  # MLflow's name characters
+            return {re.sub(r"[^\w\-. :/]", "_", prefix[:-1]): float(node)}
+        return {}
+
+    flush_metrics()
+    setup(cfg.tracking.uri, cfg.tracking.experiment)
+    with mlflow.start_run(run_name=f"{ctx.variant}/{tool}", tags=tags) as run:
+        mlflow.log_metrics(numbers(result))
+        with tempfile.TemporaryDirectory() as tmp:
+            (Path(tmp) / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
+            (Path(tmp) / "result.json").write_text(json.dumps(result, indent=1))
+            mlflow.log_artifacts(tmp)
+        return run.info.run_id
