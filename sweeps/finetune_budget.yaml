@@ -28,7 +28,8 @@ hydra:
     storage: null               # null: sqlite:///<launch dir>/<study_name>.optuna.db
     direction: maximize
     objective: success
-    n_trials: 12                # the 3 x 3 x 2 grid has 18 points: TPE picks 12 after 4 random ones
+    n_trials: 10                # of the 3 x 3 x 2 grid's 18 points: the default, 4 random ones, then
+                                # TPE's; at small a 4-epoch trial holds a core for ~1 h
     n_jobs: null
     sampler:
       name: tpe
@@ -45,5 +46,5 @@ hydra:
           epochs: choice(1, 2, 4)
           lr: choice(1e-4, 3e-4, 1e-3)
           sampling: choice(uniform, stop_oversample)
-    enqueue:                    # the profile's current default first
-      - training: {finetune: {epochs: 1, lr: 3.0e-4, sampling: uniform}}
+    enqueue:                    # small's default first
+      - training: {finetune: {epochs: 2, lr: 3.0e-4, sampling: uniform}}

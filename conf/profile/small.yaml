@@ -21,8 +21,9 @@ segmenter: {channels: [8, 16, 32]}   # [16, 32, 64] costs ~3x per step at 64x64
 training:
   segmenter: {steps: 1000, batch_size: 16}  # a few minutes on 2 cores
   # lr chosen on val (README, "what stands in for what"): at 3e-3 direct_action learnt only its answers' marginal
-  # every train demo (~25k pairs), epochs counted over them (sweeps/finetune_budget.yaml picks them on val)
-  finetune: {episodes: null, epochs: 1.0, iterations: null, batch_size: 6, lr: 3.0e-4, warmup: 50,
+  # every train demo (27,273 pairs), 2 epochs of them (9,092 iterations of 6) at lr 3e-4, uniform
+  # draws: the best of 9 points of +sweep=finetune_budget on val (docs/RESULTS.md)
+  finetune: {episodes: null, epochs: 2.0, iterations: null, batch_size: 6, lr: 3.0e-4, warmup: 50,
              checkpoint_every: 500, heldout_every: 500, heldout_pairs: 480}
   align: {episodes: 60, steps: 300, batch_size: 16, warmup: 20, checkpoint_every: 100, log_every: 20}
   il: {updates: 900, batch_episodes: 8}      # val success 0.775 sampled (40 episodes)
