@@ -166,10 +166,9 @@ def tool_main(parser: argparse.ArgumentParser, argv, compute, summarise) -> int:
     exit, as navllm.run's). Otherwise prints summarise(result) and result as one JSON line, where
     result = compute(cfg, args), and logs it as an MLflow run (navllm.tracking.mlflow_store.
     log_tool_run) tied to the stages in result["upstream"]."""
-    from navllm.tracking.mlflow_store import log_tool_run
-
     from navllm.config import load_config
     from navllm.run import check_or_exit
+    from navllm.tracking.mlflow_store import log_tool_run
 
     parser.add_argument("--out", type=Path, default=None, help="also write the JSON here")
     parser.add_argument("--cfg", choices=["job"], default=None,

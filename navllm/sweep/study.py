@@ -84,7 +84,7 @@ def config_mismatch(study: optuna.Study, config: dict) -> str | None:
 def mismatch_message(study_name: str, storage_url: str, mismatch: str) -> str:
     path = sqlite_path(storage_url)
     aside = (f"move its file aside (mv {path} {path}.old: nothing in it is lost)" if path not in (None, ":memory:")
-             else "delete it (optuna delete-study) or keep it")
+             else f"delete it (optuna delete-study --study-name {study_name} --storage URL)")
     return (f"study {study_name!r} in {redact(storage_url)} holds the trials of another config ({mismatch}), "
             f"so none of them is this config's. Fix: {aside} and relaunch, or name a new study: "
             f"hydra.sweeper.study_name={study_name}-2")
