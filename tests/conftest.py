@@ -40,10 +40,19 @@ def store_overrides(store: Path) -> list[str]:
     return ["profile=tiny", f"cache_dir={store}/cache", f"tracking.uri=sqlite:///{store}/mlflow.db"]
 
 
+def _uses_module_fixture(item) -> bool:
+    defs = getattr(getattr(item, "_fixtureinfo", None), "name2fixturedefs", {})
+    return any(d.scope == "module" for ds in defs.values() for d in ds)
+
+
 def pytest_collection_modifyitems(items):
     for item in items:
         if "tiny_store" in getattr(item, "fixturenames", ()):
             item.add_marker(pytest.mark.xdist_group("tiny_store"))
+        elif _uses_module_fixture(item):
+            # a module fixture is built once per worker: one worker for all its tests builds it
+            # once (test_demos' demonstrations took 12-13 s on each worker)
+            item.add_marker(pytest.mark.xdist_group(item.module.__name__))
     # Longest first: xdist hands out the tiny-store group (the largest unit) first, then the
     # other tests in this order, a test at a time to whichever worker is nearly out of work.
     # A long test late in the order can land after the group on the group's worker and finish
