@@ -443,11 +443,13 @@ def check_rounds(cfg: DictConfig) -> list[int]:
     return round_episodes(cfg)
 
 
-def interim_report(cfg: DictConfig, episodes: int):
-    """The report on the first `episodes` test episodes: every row's runs of its interim round."""
+def interim_report(cfg: DictConfig, episodes: int, overrides: list[str]):
+    """The report on the first `episodes` test episodes: every row's runs of its interim round
+    (`overrides`: the ablation's, which its jobs ran with)."""
     from navllm.report import build_report
 
-    return build_report(OmegaConf.merge(cfg, {"report": {"identity": {"episodes": episodes}}}), interim=True)
+    return build_report(OmegaConf.merge(cfg, {"report": {"identity": {"episodes": episodes}}}), interim=True,
+                        overrides=overrides)
 
 
 def last_attempt(text: str) -> str:
@@ -661,7 +663,7 @@ def main(overrides: list[str]) -> int:
     def report_round(k: int) -> None:
         """Round k's interim report, once every row's round-k launch is done."""
         try:
-            report = interim_report(cfg, rounds[k - 1])
+            report = interim_report(cfg, rounds[k - 1], overrides)
             first = report.markdown.read_text().splitlines()[0]
             tqdm.write(f"round {k} of {len(rounds)} done after {(time.time() - started) / 60:.1f} min: "
                        f"{report.markdown} ({first})")
@@ -709,7 +711,7 @@ def main(overrides: list[str]) -> int:
     if cfg.ablate.report:
         from navllm.report import build_report
 
-        report = build_report(cfg)
+        report = build_report(cfg, overrides=overrides)
     log.info("ablation done in %.1f min%s", (time.time() - started) / 60,
              f"; failed: {', '.join(failed)}" if failed else "")
     if report is not None:

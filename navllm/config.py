@@ -247,6 +247,7 @@ class ReportConfig:
     default_mix_weight: Optional[float] = MISSING
     identity: ReportIdentityConfig = MISSING
     world: Optional[str] = MISSING
+    composed_runs_only: bool = MISSING
     log_to_mlflow: bool = MISSING
 
     def __post_init__(self) -> None:

@@ -30,6 +30,7 @@ from navllm.stages import (
     il_stage, llm_stage, obs_encoder_stage, segmenter_scores_stage, segmenter_stage, train_rl_ft_stage,
     train_rl_stage, train_semexp_stage, world_stage,
 )
+from navllm.tracking.stage_cache import keys_only
 from navllm.tracking.types import RunContext, StageOutput
 
 
@@ -130,7 +131,7 @@ def heldout_figures(finetuned) -> dict[str, float]:
     (heldout/*, shuffle/*; none without a held-out curve): a sweep keeps them as user attrs."""
     from navllm.training.finetune import HELDOUT_FILE
 
-    if finetuned is None or not finetuned.path(HELDOUT_FILE).exists():
+    if finetuned is None or finetuned.keys_only or not finetuned.path(HELDOUT_FILE).exists():
         return {}
     saved = json.loads(finetuned.path(HELDOUT_FILE).read_text())
     return {f"{part}/{k}": float(v) for part in ("heldout", "shuffle") for k, v in saved[part].items()}
@@ -153,3 +154,13 @@ def eval_world(ctx) -> "StageOutput":
 PIPELINES: dict[str, Callable[[DictConfig], dict]] = {
     "il": run_il, "rl": run_rl, "rl_ft": run_rl_ft, "semexp": run_semexp, "navllm": run_navllm,
 }
+
+
+def stage_keys(cfg: DictConfig) -> dict[str, str]:
+    """The cache key of every stage a run of `cfg` has ({stage name: key}), from the config alone:
+    no stage is read, computed or logged. The report keeps the eval runs whose key is the one
+    the composed config gives (navllm/report/store.py)."""
+    with keys_only() as keys:
+        PIPELINES[cfg.variant.kind](cfg)
+    return keys
+

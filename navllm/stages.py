@@ -627,8 +627,12 @@ def _save_eval_artifacts(records: list[dict], workdir: Path) -> None:
 
 
 def eval_metrics(out: StageOutput) -> dict:
-    """Metrics of a (possibly reused) eval stage, read back from its episode table."""
+    """Metrics of a (possibly reused) eval stage, read back from its episode table (none for a
+    key alone: `stage_cache.keys_only`)."""
     from navllm.eval.evaluate import summarize
+
+    if out.keys_only:
+        return {}
 
     table = pd.read_csv(out.path("episodes.csv"))
     records = table.to_dict("records")

@@ -188,3 +188,30 @@ def test_ablation_through_submitit_local_reuses_the_tiny_store_and_builds_the_re
         # | method | mode | paper success | paper SoftSPL | our success [CI] | ...
         assert re.match(r"\| [^|]+ \| [^|]+ \| [^|]+ \| [^|]+ \| \d\.\d{3} \[", line), line
     assert "not run: `python -m navllm.run +variant=rl " in report  # not in this ablation
+
+
+def test_a_row_takes_only_the_runs_the_composed_config_makes(tiny_store, tmp_path):
+    """Every variant's eval key from the config alone (`stage_keys`) is the one its real run
+    has; and a later `no_ft` run at the same eval identity but other settings (decode=expected:
+    a new eval, nothing trained) is no row of the report, which by identity alone it would be."""
+    from navllm.pipeline import stage_keys
+    from navllm.report.paper import ROWS
+    from navllm.report.store import ComposedKeys, Expected, select_runs
+
+    overrides = [*store_overrides(tiny_store), *SHORT_EVAL]
+    client = MlflowClient(f"sqlite:///{tiny_store}/mlflow.db")
+    exp = client.get_experiment_by_name("navllm-tiny").experiment_id
+    for variant in NAVLLM_VARIANTS:  # run above, by test_navllm_variant_end_to_end
+        key = stage_keys(load_config([f"+variant={variant}", *overrides]))["eval"]
+        assert client.search_runs([exp], f"tags.`navllm.cache_key` = '{key}'"), variant
+
+    run(load_config(["+variant=no_ft", *overrides, "model.decode=expected"]))
+    expected = Expected(episodes=4, max_steps=40, val_episodes=8, val_max_steps=40, source="this test")
+    uri, rows = f"sqlite:///{tiny_store}/mlflow.db", {"no_ft": ROWS["no_ft"]}
+    latest = select_runs(uri, "navllm-tiny", "tiny", expected, 0.8, tmp_path / "a", rows=rows).rows["no_ft"]
+    composed = select_runs(uri, "navllm-tiny", "tiny", expected, 0.8, tmp_path / "b", rows=rows,
+                           composed=ComposedKeys(overrides))
+    assert '"decode": "expected"' in latest[0].tags["navllm.agent"]
+    assert [r.tags["navllm.cache_key"] for r in composed.rows["no_ft"]] == \
+        [stage_keys(load_config(["+variant=no_ft", *overrides]))["eval"]]
+    assert any("`no_ft` (argmax): 1 run(s) made under other settings" in n for n in composed.notes), composed.notes

@@ -66,7 +66,7 @@ def test_an_ablation_in_rounds_gives_the_unsplit_records_and_report(tmp_path, mo
     in_rounds = tmp_path / "eval_in_rounds"
     shutil.move(cache / "eval", in_rounds)  # the unsplit eval finds no earlier round
     unsplit = run(load_config(["+variant=semexp", *over(whole)]))
-    unsplit_md = build_report(load_config(over(whole))).markdown.read_text()
+    unsplit_md = build_report(load_config(over(whole)), overrides=over(whole)).markdown.read_text()
     for name in ("episodes.csv", "trajectories.json"):
         assert (_eval_entry(tmp_path, 8, "eval_in_rounds") / name).read_bytes() == \
             (_eval_entry(cache, 8) / name).read_bytes()

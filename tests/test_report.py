@@ -90,7 +90,8 @@ def _identity_settings():
     return [f"report.default_mix_weight={DEFAULT_WEIGHT}",
             f"report.identity.episodes={EPISODES}", f"report.identity.max_steps={MAX_STEPS}",
             f"report.identity.val_episodes={EPISODES}", f"report.identity.val_max_steps={MAX_STEPS}",
-            "report.bootstrap_resamples=2000"]
+            "report.bootstrap_resamples=2000",
+            "report.composed_runs_only=false"]  # the written runs' stage keys are made up
 
 
 @pytest.fixture(scope="module")

@@ -6,7 +6,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 from omegaconf import OmegaConf
 
-from navllm.tracking.stage_cache import NotCached, reuse_only, run_stage
+from navllm.tracking.stage_cache import NotCached, keys_only, reuse_only, run_stage, stage_key
 from navllm.tracking.types import RunContext
 
 
@@ -52,6 +52,23 @@ def test_upstream_and_reuse_recorded_on_consumer(ctx):
     tags = MlflowClient().get_run(demos.run_id).data.tags
     assert tags["navllm.upstream.world"] == world.run_id
     assert tags["navllm.reused.world"] == "true"
+
+
+def test_keys_only_gives_the_keys_and_touches_nothing(ctx):
+    """The report's question (which eval run would this config make?): under keys_only() each
+    stage is its key alone, the one a real run gives, and nothing is computed or written."""
+    def compute(workdir):
+        raise AssertionError("keys_only computed a stage")
+
+    with keys_only() as keys:
+        world = run_stage(ctx, "world", {"a": 1}, {}, compute)
+        demos = run_stage(ctx, "demos", {"b": 1}, {"world": world}, compute)
+    assert keys == {"world": world.key, "demos": demos.key} and demos.keys_only and not demos.run_id
+    assert demos.key == stage_key("demos", 1, {"b": 1}, {"world": world})
+    assert not ctx.cache_dir.exists() and not MlflowClient(ctx.cfg.tracking.uri).search_experiments(
+        filter_string="name = 'navllm-tiny'")
+    real = run_stage(ctx, "world", {"a": 1}, {}, lambda d: None)
+    assert real.key == world.key and not real.keys_only
 
 
 def test_reuse_only_reuses_finished_entries_and_computes_nothing(ctx):

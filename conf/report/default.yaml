@@ -25,5 +25,10 @@ identity:
 # The test world key (tag navllm.eval.world) the rows must share. null = the one all matching
 # runs have (runs on several worlds stop the report with their ids); set it to pick one.
 world: null
+# Only the runs the composed config makes: a row's eval run must have the eval stage key that
+# `+variant=<variant>` with the launch's overrides gives (a run trained under another budget,
+# say, is left out and named in the notes). false: every run of the eval identity, the latest
+# per seed.
+composed_runs_only: true
 # Also record the report as an MLflow run (tag navllm.stage=report) with the files as artifacts.
 log_to_mlflow: true

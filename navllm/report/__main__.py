@@ -17,10 +17,12 @@ register_schemas()  # before @hydra.main composes: conf/ YAML files name them in
 
 @hydra.main(config_path=str(CONF_DIR), config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> None:
+    from hydra.core.hydra_config import HydraConfig
+
     from navllm.report import ReportError, build_report
 
-    try:
-        report = build_report(cfg)
+    try:  # the command line's overrides: a row's runs are the ones they compose (report.composed_runs_only)
+        report = build_report(cfg, overrides=list(HydraConfig.get().overrides.task))
     except ReportError as exc:
         raise SystemExit(f"navllm.report: {exc}") from None
     ran = [v for v, r in report.results.items() if r.ran]

@@ -14,7 +14,7 @@ import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 from mlflow.tracking import MlflowClient
 from omegaconf import DictConfig, OmegaConf
@@ -25,7 +25,7 @@ from navllm.report import findings as claims
 from navllm.report import tables
 from navllm.report.paper import MODE_TABLE, OURS, TABLE1, TABLE2
 from navllm.report.stats import HierarchicalBootstrap
-from navllm.report.store import (SELECTION_RULE, Selection, compose_full, default_mix_weight,
+from navllm.report.store import (SELECTION_RULE, ComposedKeys, Selection, compose_full, default_mix_weight,
                                  expected_identity, open_experiment, select_runs)
 from navllm.report.tables import MethodResult
 from navllm.report.timing import StageTimes, markdown_stage_times, stage_times
@@ -268,9 +268,12 @@ def _start_report_run(sel: Selection, profile: str) -> tuple[MlflowClient, str]:
     return client, run.info.run_id
 
 
-def build_report(cfg: DictConfig, interim: bool = False) -> Report:
+def build_report(cfg: DictConfig, interim: bool = False, overrides: Sequence[str] | None = None) -> Report:
     """The report of the runs `cfg.report` selects; `interim`: it is a round's of navllm.ablate
-    (rows on their first `report.identity.episodes` test episodes), and says so."""
+    (rows on their first `report.identity.episodes` test episodes), and says so. `overrides`: the
+    command line the runs were launched with (the ablation's), composed with each row's variant
+    to learn the eval stage key its runs must have (`report.composed_runs_only`); None:
+    `profile=<profile>` alone."""
     profile = str(cfg.profile.name)
     settings = report_settings(cfg)
     out_dir = _resolve_dir(str(settings.dir))
@@ -281,8 +284,10 @@ def build_report(cfg: DictConfig, interim: bool = False) -> Report:
     scratch = Path(tempfile.mkdtemp(prefix="navllm-report-"))
     try:
         world = settings.get("world")
+        composed = ComposedKeys(overrides if overrides is not None else [f"profile={profile}"]) \
+            if settings.get("composed_runs_only", True) else None
         sel = select_runs(str(cfg.tracking.uri), str(cfg.tracking.experiment), profile, expected,
-                          weight, scratch, world=None if world is None else str(world))
+                          weight, scratch, world=None if world is None else str(world), composed=composed)
         if weight is None and sel.rows.get(OURS):
             sel.notes.append("The default mixing weight is unknown, so Ours' row takes `full` "
                              "test runs at whatever weight they used.")

@@ -10,6 +10,7 @@ trials (split `val`) the same way, and the chosen weight's test run.
 """
 from __future__ import annotations
 
+import copy
 import json
 import logging
 import math
@@ -49,7 +50,11 @@ SELECTION_RULE = (
     "`mlflow.parentRunId`) on `val` (identity: split `val`, the composed `eval.episodes` / "
     "`eval.max_steps` for `eval.split=val`, mode argmax; one val world key), one point per "
     "weight, and the chosen weight's test run (the best val success; of tied weights the default, "
-    "else the lowest: the rule of the ablation's `best:` job)."
+    "else the lowest: the rule of the ablation's `best:` job). Every one of these runs is the composed "
+    "config's: its eval stage key (tag `navllm.cache_key`) is the one the config composed now "
+    "(`+variant=<variant>`, the launch's overrides, the row's identity, seed and weight) gives, so "
+    "a run trained or evaluated under other settings (another fine-tuning budget, say) is never "
+    "a row or a point (`report.composed_runs_only=false` takes them by identity alone)."
 )
 PARENT_TAG = "mlflow.parentRunId"
 PROGRESS_ENV = "MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR"
@@ -247,6 +252,12 @@ class Expected:
     val_max_steps: int
     source: str
 
+    def settings(self, split: str, mode: str) -> dict[str, Any]:
+        """This identity as the config keys a run of `split` in `mode` was launched with."""
+        test = split == "test"
+        return {"eval.split": split, "eval.episodes": self.episodes if test else self.val_episodes,
+                "eval.max_steps": self.max_steps if test else self.val_max_steps, "eval.mode": mode}
+
 
 @dataclass
 class SweepPoint:
@@ -378,8 +389,10 @@ def _one_world(runs_by_what: dict[str, list[EvalRun]], split: str, tracking_uri:
 def select_runs(
     tracking_uri: str, experiment: str, profile: str, expected: Expected,
     default_mix_weight: float | None, scratch: Path | None = None, world: str | None = None,
-    rows: dict[str, Row] | None = None,
+    rows: dict[str, Row] | None = None, composed: "ComposedKeys | None" = None,
 ) -> Selection:
+    """The runs of every row and sweep point; `composed`: keep only the runs whose eval stage key
+    is the composed config's (None: by eval identity alone)."""
     rows = ROWS if rows is None else rows
     client, experiment_id = open_experiment(tracking_uri, experiment, profile)
     scratch = Path(scratch or tempfile.mkdtemp(prefix="navllm-report-"))
@@ -418,6 +431,9 @@ def select_runs(
             if other and key == OURS:
                 notes.append(f"{len(other)} `full` test run(s) at other mixing weights than the default "
                              f"{default_mix_weight:g} are not Ours' row (the sweep's chosen weight may be one).")
+        if composed is not None:
+            match = composed.current(match, row.variant, expected.settings("test", row.mode), notes,
+                                     f"`{row.variant}` ({row.mode})")
         elsewhere = [r for r in of_variant if r.identity["mode"] == row.mode
                      and not r.matches("test", expected.episodes, expected.max_steps, row.mode)]
         earlier = [r for r in elsewhere if is_earlier_round(r, expected)]
@@ -446,6 +462,9 @@ def select_runs(
     trials = [r for r in mixing if r.mix_weight is not None
               and r.matches("val", expected.val_episodes, expected.val_max_steps, "argmax")]
     off = [r for r in mixing if r not in trials]
+    if composed is not None:  # a trial of the mixing sweep is `+variant=full eval.split=val model.mix_weight=w`
+        trials = composed.current(trials, OURS, expected.settings("val", "argmax"), notes,
+                                  "the mixing sweep's trials", weighted=True)
     if off:
         notes.append(f"{len(off)} sweep trial(s) at another eval identity ignored, e.g. {off[0].describe()}.")
     _one_world({"sweep trial": trials}, "val", tracking_uri)
@@ -462,6 +481,9 @@ def select_runs(
                      and same_weight(r.mix_weight, weight)
                      and r.matches("test", expected.episodes, expected.max_steps, "argmax")
                      and (world_key is None or r.world_key == world_key)]
+        if composed is not None:
+            at_weight = composed.current(at_weight, OURS, expected.settings("test", "argmax"), notes,
+                                         f"`full` w={weight:g}", weighted=True)
         return one_per_seed(at_weight, notes, f"full w={weight:g}")
 
     # The chosen weight: the ablation's `best:` job's (`best_point`), so its test run is the one shown.
@@ -489,20 +511,82 @@ def find_mix_weight(config: Any) -> float | None:
     return None
 
 
-def compose_full(profile: str, overrides: tuple[str, ...] = ()) -> dict:
-    """The resolved config of `+variant=full profile=<profile>` (plus overrides), as a dict."""
+def compose_config(args: Sequence[str]):
+    """The config `python -m navllm.run ARGS` would run (a DictConfig)."""
     from hydra import compose
     from hydra.core.global_hydra import GlobalHydra
-    from omegaconf import OmegaConf
 
     from navllm.config import load_config
 
-    args = ["+variant=full", f"profile={profile}", *overrides]
     if GlobalHydra.instance().is_initialized():  # inside `python -m navllm.report` (@hydra.main)
-        cfg = compose(config_name="config", overrides=args)
-    else:
-        cfg = load_config(args)
-    return OmegaConf.to_container(cfg, resolve=True)
+        return compose(config_name="config", overrides=list(args))
+    return load_config(list(args))
+
+
+def compose_full(profile: str, overrides: tuple[str, ...] = ()) -> dict:
+    """The resolved config of `+variant=full profile=<profile>` (plus overrides), as a dict."""
+    from omegaconf import OmegaConf
+
+    return OmegaConf.to_container(compose_config(["+variant=full", f"profile={profile}", *overrides]), resolve=True)
+
+
+class ComposedKeys:
+    """Which eval runs are the composed config's: a run is when its eval stage key (tag
+    `navllm.cache_key`) is the key that `+variant=<variant>` with the launch overrides, set to the
+    run's eval identity, seed and weight, gives (navllm.pipeline.stage_keys: from the config
+    alone, nothing is read). A run trained or evaluated under other settings has another key."""
+
+    def __init__(self, launch_overrides: Sequence[str]):
+        # the variant is the row's; Hydra's own settings (hydra/launcher=...) key no stage
+        self.launch = [o for o in launch_overrides if not o.lstrip("+~").startswith(("variant=", "hydra"))]
+        self._configs: dict[str, Any] = {}
+        self._keys: dict[tuple, str | None] = {}
+        self.failed: dict[str, str] = {}  # variant -> why its key could not be composed
+        self._noted: set[str] = set()
+
+    def key(self, variant: str, settings: dict[str, Any]) -> str | None:
+        """The eval key of `variant` composed once, then `settings` ({dotted key: value}: leaf
+        values, as a command line's `key=value` would set them) applied."""
+        from omegaconf import OmegaConf
+
+        from navllm.pipeline import stage_keys
+
+        memo = (variant, *sorted(settings.items()))
+        if memo in self._keys:
+            return self._keys[memo]
+        try:
+            if variant not in self._configs:
+                self._configs[variant] = compose_config([f"+variant={variant}", *self.launch])
+            cfg = copy.deepcopy(self._configs[variant])  # a DictConfig's .copy() shares its nested nodes
+            for dotted, value in settings.items():
+                OmegaConf.update(cfg, dotted, value, merge=False)
+            self._keys[memo] = stage_keys(cfg)["eval"]
+        except Exception as exc:  # noqa: BLE001 - the report says so and takes the runs by identity
+            self._keys[memo] = None
+            self.failed.setdefault(variant, f"{type(exc).__name__}: {exc}")
+        return self._keys[memo]
+
+    def current(self, runs: list["EvalRun"], variant: str, settings: dict[str, Any], notes: list[str],
+                what: str, weighted: bool = False) -> list["EvalRun"]:
+        """The runs of `runs` whose eval key is the composed config's (at `settings`, each run's
+        seed and, `weighted`, its mixing weight); a note for the others."""
+        kept, other = [], []
+        for r in runs:
+            extra = {"seed": int(r.seed) if r.seed.isdigit() else r.seed}
+            if weighted:
+                extra["model.mix_weight"] = r.mix_weight
+            want = self.key(variant, {**settings, **extra})
+            (kept if want is None or r.tags.get("navllm.cache_key") == want else other).append(r)
+        if variant in self.failed and variant not in self._noted:
+            self._noted.add(variant)
+            notes.append(f"The report cannot compose `+variant={variant}` to check which runs are the config's "
+                         f"({self.failed[variant]}); its runs are taken by eval identity alone.")
+        if other:
+            notes.append(f"{what}: {len(other)} run(s) made under other settings than the config composed now "
+                         f"(their eval stage key is not its key, e.g. {other[0].describe()}) are left out; rerun "
+                         f"them with the current config (`python -m navllm.ablate`), or take every run of the "
+                         f"eval identity with report.composed_runs_only=false.")
+        return kept
 
 
 def default_mix_weight(report_cfg: Any, profile: str) -> tuple[float | None, str]:

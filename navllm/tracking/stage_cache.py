@@ -10,6 +10,8 @@ trials share the world, demonstrations and the IL checkpoint).
 
 Under `reuse_only()` a stage that is not finished raises `NotCached` instead of computing:
 `navllm.ablate` runs a job in its own process only when some stage of it has work to do.
+Under `keys_only()` a stage is its key alone (the config decides it, not the files): the report
+learns so which eval run the composed config would make (`navllm.pipeline.stage_keys`).
 """
 from __future__ import annotations
 
@@ -45,6 +47,7 @@ class NotCached(Exception):
 
 
 _REUSE_ONLY = contextvars.ContextVar("navllm_reuse_only", default=False)
+_KEYS_ONLY: contextvars.ContextVar[dict | None] = contextvars.ContextVar("navllm_keys_only", default=None)
 
 
 @contextlib.contextmanager
@@ -56,6 +59,19 @@ def reuse_only() -> Iterator[None]:
         yield
     finally:
         _REUSE_ONLY.reset(token)
+
+
+@contextlib.contextmanager
+def keys_only() -> Iterator[dict[str, str]]:
+    """Within it, `run_stage` records each stage's key in the dict this yields ({name: key})
+    and returns an output with no files (`keys_only=True`): nothing is read, computed, logged
+    or written. A key is a function of the config and the upstream keys alone."""
+    keys: dict[str, str] = {}
+    token = _KEYS_ONLY.set(keys)
+    try:
+        yield keys
+    finally:
+        _KEYS_ONLY.reset(token)
 
 
 def stage_key(name: str, version: int, config: Any, upstream: dict[str, StageOutput]) -> str:
@@ -149,6 +165,11 @@ def run_stage(
     key = stage_key(name, version, config, upstream)
     final_dir = ctx.cache_dir / name / key
     partial_dir = ctx.cache_dir / name / f"{key}.partial"
+
+    keys = _KEYS_ONLY.get()
+    if keys is not None:
+        keys[name] = key
+        return StageOutput(name, key, final_dir, "", reused=False, keys_only=True)
 
     if _REUSE_ONLY.get():  # no lock: a finished entry is renamed into place whole
         finished = _load_finished(final_dir, name, key, move_damaged=False)

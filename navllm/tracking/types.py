@@ -12,7 +12,8 @@ from omegaconf import DictConfig
 
 @dataclass
 class StageOutput:
-    """A finished stage: where its files are and which MLflow run made them."""
+    """A finished stage: where its files are and which MLflow run made them (`keys_only`: the
+    key alone, from `stage_cache.keys_only()`, with no files and no run)."""
 
     name: str
     key: str
@@ -20,6 +21,7 @@ class StageOutput:
     run_id: str
     reused: bool
     record: dict = field(default_factory=dict)
+    keys_only: bool = False
 
     def path(self, *parts: str) -> Path:
         return self.dir.joinpath(*parts)
