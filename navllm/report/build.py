@@ -329,7 +329,7 @@ def build_report(cfg: DictConfig, interim: bool = False, overrides: Sequence[str
         attempt("finetune_data", "Does Ours improve with data?",
                 lambda: figs.finetune_data_figure(
                     *figs.finetune_data_runs(*open_experiment(str(cfg.tracking.uri), str(cfg.tracking.experiment),
-                                                              profile), scratch, profile),
+                                                              profile), scratch, profile, composed, sel.notes),
                     out_dir, profile, boot))
 
         client = run_id = None

@@ -419,22 +419,35 @@ def finetune_data_figure(points: list[tuple[int, EvalRun]], il_val: EvalRun | No
     return Figure(name, "Does Ours improve with data?", caption)
 
 
-def finetune_data_runs(client, experiment_id: str, scratch: Path, profile: str
-                       ) -> tuple[list[tuple[int, EvalRun]], EvalRun | None]:
+def finetune_data_runs(client, experiment_id: str, scratch: Path, profile: str, composed=None,
+                       notes: list[str] | None = None) -> tuple[list[tuple[int, EvalRun]], EvalRun | None]:
     """The finetune_data sweep's FINISHED val trials of `full` as (pairs per epoch, eval run), the
-    latest per size, and the latest FINISHED IL eval run on val (the reference line), if any."""
+    latest per size, and the latest FINISHED IL eval run on val (the reference line), if any.
+    `composed` (a store.ComposedKeys): only the runs the config composed now makes, each at its
+    own identity and (trials) its number of demonstrations; the others are named in `notes`."""
     from navllm.report.store import search_eval_runs
 
     runs = [EvalRun(r, client, scratch) for r in search_eval_runs(client, experiment_id)]
     runs = [r for r in runs if r.run.info.status == "FINISHED" and r.tags.get("navllm.profile", profile) == profile
             and r.identity is not None and r.identity["split"] == "val"]
+    trials = [r for r in runs if r.variant == OURS and r.is_sweep_trial and r.sweep_study().startswith("finetune_data")]
+    il = [r for r in runs if r.variant == "il" and not r.is_sweep_trial and r.episodes is not None]
+    if composed is not None:
+        def at_own(r: EvalRun) -> dict:
+            ident = r.identity
+            own = {"eval.split": "val", "eval.episodes": int(ident["episodes"]),
+                   "eval.max_steps": int(ident["max_steps"]), "eval.mode": ident["mode"]}
+            demos = ((r.config or {}).get("training") or {}).get("finetune", {}).get("episodes")
+            return own if r.variant == "il" else {**own, "training.finetune.episodes": demos}
+        notes = notes if notes is not None else []
+        trials = composed.current(trials, OURS, at_own, notes, "the finetune_data sweep's trials")
+        il = composed.current(il, "il", at_own, notes, "IL's val runs")
     by_pairs: dict[int, EvalRun] = {}
-    for r in sorted((r for r in runs if r.variant == OURS and r.is_sweep_trial), key=lambda r: r.start_time):
+    for r in sorted(trials, key=lambda r: r.start_time):
         train_id = r.upstream.get(FINETUNE_STAGE)
-        if not r.sweep_study().startswith("finetune_data") or train_id is None or r.episodes is None:
+        if train_id is None or r.episodes is None:
             continue
         pairs = client.get_run(train_id).data.params.get("pairs_per_epoch")
         if pairs is not None:
             by_pairs[int(pairs)] = r  # the latest trial per size
-    il = [r for r in runs if r.variant == "il" and not r.is_sweep_trial and r.episodes is not None]
     return sorted(by_pairs.items()), (max(il, key=lambda r: r.start_time) if il else None)

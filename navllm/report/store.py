@@ -54,7 +54,8 @@ SELECTION_RULE = (
     "config's: its eval stage key (tag `navllm.cache_key`) is the one the config composed now "
     "(`+variant=<variant>`, the launch's overrides, the row's identity, seed and weight) gives, so "
     "a run trained or evaluated under other settings (another fine-tuning budget, say) is never "
-    "a row or a point (`report.composed_runs_only=false` takes them by identity alone)."
+    "a row or a point of the mixing or the data-scale figure (`report.composed_runs_only=false` "
+    "takes them by identity alone)."
 )
 PARENT_TAG = "mlflow.parentRunId"
 PROGRESS_ENV = "MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR"
@@ -566,16 +567,17 @@ class ComposedKeys:
             self.failed.setdefault(variant, f"{type(exc).__name__}: {exc}")
         return self._keys[memo]
 
-    def current(self, runs: list["EvalRun"], variant: str, settings: dict[str, Any], notes: list[str],
-                what: str, weighted: bool = False) -> list["EvalRun"]:
-        """The runs of `runs` whose eval key is the composed config's (at `settings`, each run's
-        seed and, `weighted`, its mixing weight); a note for the others."""
+    def current(self, runs: list["EvalRun"], variant: str, settings: dict[str, Any] | Callable[["EvalRun"], dict],
+                notes: list[str], what: str, weighted: bool = False) -> list["EvalRun"]:
+        """The runs of `runs` whose eval key is the composed config's (at `settings`, or each
+        run's own `settings(run)`, with its seed and, `weighted`, its mixing weight); a note for
+        the others."""
         kept, other = [], []
         for r in runs:
             extra = {"seed": int(r.seed) if r.seed.isdigit() else r.seed}
             if weighted:
                 extra["model.mix_weight"] = r.mix_weight
-            want = self.key(variant, {**settings, **extra})
+            want = self.key(variant, {**(settings(r) if callable(settings) else settings), **extra})
             (kept if want is None or r.tags.get("navllm.cache_key") == want else other).append(r)
         if variant in self.failed and variant not in self._noted:
             self._noted.add(variant)
