@@ -102,11 +102,13 @@ def test_no_import_cycles():
         " <-> ".join(c) for c in found)
 
 
-# The floors, lowest first: those data flows through (sim -> ... -> report), then the wiring that
-# drives them (stages -> agents -> pipeline -> run -> the tools that run whole pipelines). The
-# helpers sit on no floor: any floor may import them, but reach no higher floor through them.
-FLOORS = (("sim",), ("demos",), ("models",), ("training",), ("eval",), ("tracking",), ("report",),
-          ("stages",), ("agents",), ("pipeline",), ("run",), ("ablate", "teacher_forced", "probe", "bench"))
+# The floors, lowest first: those data flows through (sim -> ... -> tracking), then the wiring
+# that drives them (stages -> agents -> pipeline -> run), then the tools that run or read whole
+# pipelines (the report reads the store, and asks the pipeline which stage keys the composed
+# config gives: navllm.pipeline.stage_keys). The helpers sit on no floor: any floor may import
+# them, but reach no higher floor through them.
+FLOORS = (("sim",), ("demos",), ("models",), ("training",), ("eval",), ("tracking",),
+          ("stages",), ("agents",), ("pipeline",), ("run",), ("ablate", "teacher_forced", "probe", "bench", "report"))
 HELPERS = ("config", "config_values", "devices", "locks", "checkpoints", "processes", "sweep", "validate")
 
 
