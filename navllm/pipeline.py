@@ -163,4 +163,3 @@ def stage_keys(cfg: DictConfig) -> dict[str, str]:
     with keys_only() as keys:
         PIPELINES[cfg.variant.kind](cfg)
     return keys
-
