@@ -471,6 +471,17 @@ def build_navllm_of(cfg: DictConfig, llm: StageOutput | None, obs_enc: StageOutp
     return model.to(resolve_device(cfg.device))
 
 
+def with_training_decoding(cfg: DictConfig) -> DictConfig:
+    """cfg with `model.decode` at the default. Decoding is how an evaluation reads the answer:
+    fine-tuning never reads it, but the model it builds scores its held-out curve with it. So
+    every decoding shares one fine-tune, keyed (and scored) as one made with the default."""
+    from navllm.models.navllm_model import DECODES
+
+    pinned = cfg.copy()
+    OmegaConf.update(pinned, "model.decode", DECODES[0])
+    return pinned
+
+
 def finetune_stage(ctx: RunContext, examples: StageOutput, llm: StageOutput | None,
                    obs_enc: StageOutput | None, il: StageOutput, align: StageOutput | None = None,
                    heldout: StageOutput | None = None) -> StageOutput:
@@ -480,7 +491,7 @@ def finetune_stage(ctx: RunContext, examples: StageOutput, llm: StageOutput | No
     from navllm.training.finetune import FinetuneConfig, finetune, finetune_budget, load_examples, training_pool
     from navllm.training.heldout import HeldOut
 
-    cfg = ctx.cfg
+    cfg = with_training_decoding(ctx.cfg)
 
     def compute(workdir: Path) -> dict:
         model = build_navllm_of(cfg, llm, obs_enc, il, align)

@@ -231,3 +231,15 @@ def test_a_steps_metrics_are_written_together_and_none_is_lost(ctx):
     partial = next((ctx.cache_dir / "train_il").glob("*.partial"))
     killed = (partial / "mlflow_run_id").read_text()
     assert sorted(m.step for m in client.get_metric_history(killed, "train/loss")) == [1, 2]
+
+
+def test_decoding_keys_the_evaluation_not_the_fine_tune():
+    """`model.decode` is how an evaluation reads the answer: each decoding evaluates the one
+    fine-tune (keyed as with the default decoding), so trying `expected` trains nothing."""
+    from navllm.config import load_config
+    from navllm.pipeline import stage_keys
+
+    keys = {decode: stage_keys(load_config(["+variant=full", "profile=tiny", f"model.decode={decode}"]))
+            for decode in ("constrained", "expected")}
+    changed = {stage for stage in keys["constrained"] if keys["constrained"][stage] != keys["expected"][stage]}
+    assert changed == {"eval"}
