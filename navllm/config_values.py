@@ -5,6 +5,7 @@ registers can use it without importing `navllm.config` back.
 """
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any, Callable, TypeVar
 
 from omegaconf import OmegaConf
@@ -31,6 +32,14 @@ def to_plain(config: Any) -> Any:
     if isinstance(config, (list, tuple)):
         return [to_plain(v) for v in config]
     return config
+
+
+def flatten(node: Any, sep: str = ".", prefix: str = "") -> dict[str, Any]:
+    """Nested mappings (config nodes too) as one level, keys joined by `sep`, in order:
+    {"a": {"b": 1}} -> {"a.b": 1}. An empty mapping gives no entry; a leaf alone is the key ""."""
+    if isinstance(node, Mapping):
+        return {k: v for key, value in node.items() for k, v in flatten(value, sep, f"{prefix}{key}{sep}").items()}
+    return {prefix[: -len(sep)] if prefix else "": node}
 
 
 def to_dataclass(schema: type[T], config: Any) -> T:

@@ -38,7 +38,8 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 from optuna.trial import TrialState
 
 from .config import NOT_IN_TRIAL_CONFIG
-from navllm.sweep.space import Dimension, flatten, parse_space, quote
+from navllm.config_values import flatten
+from navllm.sweep.space import Dimension, parse_space, quote
 from navllm.validate import ConfigError, exit_on_config_error
 from navllm.sweep.study import (
     INTERRUPTED,

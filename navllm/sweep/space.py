@@ -21,6 +21,8 @@ import re
 from dataclasses import dataclass
 from typing import Any, Mapping
 
+from navllm.config_values import flatten
+
 ACCEPTED_FORMS = (
     "float(low, high)",
     "float(low, high, step=s)",
@@ -105,25 +107,13 @@ def quote(text: str) -> str:
     return "'" + text.replace("\\", "\\\\").replace("'", "\\'") + "'"
 
 
-def flatten(params: Mapping[str, Any] | None, prefix: str = "") -> dict[str, Any]:
-    """Nested mappings as dotted keys, in order."""
-    out: dict[str, Any] = {}
-    for key, value in (params or {}).items():
-        full = f"{prefix}.{key}" if prefix else str(key)
-        if isinstance(value, Mapping):
-            out.update(flatten(value, full))
-        else:
-            out[full] = value
-    return out
-
-
 def parse_space(params: Mapping[str, Any] | None) -> list[Dimension]:
     """Parse every entry of `hydra.sweeper.params`; raises SearchSpaceError naming the key.
 
     Two entries for one parameter (a flat `a.b` key and a nested `a: {b: ...}` one, as
     when a command-line override meets a sweep file): the later one wins."""
     by_name: dict[str, Dimension] = {}
-    for key, spec in flatten(params).items():
+    for key, spec in flatten(params or {}).items():
         dim = parse_dimension(key, spec)
         by_name.pop(dim.name, None)
         by_name[dim.name] = dim

@@ -27,6 +27,7 @@ from typing import Any, Iterator, Mapping, Sequence
 
 import optuna
 
+from navllm.config_values import flatten
 from navllm.locks import file_lock
 
 log = logging.getLogger(__name__)
@@ -58,12 +59,6 @@ def trial_config(cfg: Any, searched: Sequence[str], ignored: Sequence[str]) -> d
     return plain
 
 
-def _flat(node: Any, prefix: str = "") -> dict[str, Any]:
-    if isinstance(node, dict) and node:
-        return {k: v for key, value in node.items() for k, v in _flat(value, f"{prefix}{key}.").items()}
-    return {prefix[:-1]: node}
-
-
 def config_mismatch(study: optuna.Study, config: dict) -> str | None:
     """None when `study` was made for `config` (a `trial_config`) or records none (a study of
     an older navllm: it is taken as this config's); else the differing keys, a few of them."""
@@ -72,7 +67,7 @@ def config_mismatch(study: optuna.Study, config: dict) -> str | None:
     recorded = study.user_attrs.get(TRIAL_CONFIG)
     if recorded is None:
         return None
-    old, new = _flat(json.loads(recorded)), _flat(json.loads(json.dumps(config, default=str)))
+    old, new = flatten(json.loads(recorded)), flatten(json.loads(json.dumps(config, default=str)))
     keys = sorted(k for k in old.keys() | new.keys() if old.get(k, "<absent>") != new.get(k, "<absent>"))
     if not keys:
         return None

@@ -30,6 +30,7 @@ from mlflow.tracking import MlflowClient
 from mlflow.utils.uri import resolve_uri_if_local
 from omegaconf import OmegaConf
 
+from navllm.config_values import flatten
 from navllm.sweep import TrialPruned
 from navllm.sweep.study import sqlite_path
 from navllm.tracking.types import RunContext, StageOutput
@@ -252,16 +253,6 @@ def log_reused_stage(ctx: RunContext, out: StageOutput, stage_config: Any, tags:
         return run.info.run_id
 
 
-def flatten(config: Any, prefix: str = "") -> dict[str, str]:
-    out: dict[str, str] = {}
-    if isinstance(config, dict):
-        for k, v in config.items():
-            out.update(flatten(v, f"{prefix}{k}."))
-    else:
-        out[prefix[:-1] or "value"] = str(config)[:MAX_PARAM_CHARS]
-    return out
-
-
 def log_stage_config(ctx: RunContext, stage_config: Any) -> None:
     """The full resolved config as an artifact; the stage's own config as params."""
     from navllm.config_values import to_plain
@@ -269,7 +260,8 @@ def log_stage_config(ctx: RunContext, stage_config: Any) -> None:
     run = mlflow.active_run()
     client = MlflowClient()
     existing = set(client.get_run(run.info.run_id).data.params)
-    params = [Param(k, v) for k, v in flatten(to_plain(stage_config)).items() if k not in existing]
+    params = [Param(k or "value", str(v)[:MAX_PARAM_CHARS]) for k, v in flatten(to_plain(stage_config)).items()
+              if (k or "value") not in existing]
     for i in range(0, len(params), 100):  # MLflow takes at most 100 params per batch
         client.log_batch(run.info.run_id, params=params[i : i + 100])
     with tempfile.TemporaryDirectory() as tmp:
@@ -295,17 +287,12 @@ def log_tool_run(cfg: Any, tool: str, result: dict, upstream: dict[str, str]) ->
             "navllm.seed": str(cfg.seed), **code_version(), **machine(),
             **{f"navllm.upstream.{name}": run_id for name, run_id in upstream.items()}}
 
-    def numbers(node: Any, prefix: str = "") -> dict[str, float]:
-        if isinstance(node, dict):
-            return {k: v for key, value in node.items() for k, v in numbers(value, f"{prefix}{key}/").items()}
-        if isinstance(node, (int, float)) and not isinstance(node, bool):  # MLflow's name characters
-            return {re.sub(r"[^\w\-. :/]", "_", prefix[:-1]): float(node)}
-        return {}
-
     flush_metrics()
     setup(cfg.tracking.uri, cfg.tracking.experiment)
     with mlflow.start_run(run_name=f"{ctx.variant}/{tool}", tags=tags) as run:
-        mlflow.log_metrics(numbers(result))
+        mlflow.log_metrics({re.sub(r"[^\w\-. :/]", "_", name): float(value)  # MLflow's name characters
+                            for name, value in flatten(result, sep="/").items()
+                            if isinstance(value, (int, float)) and not isinstance(value, bool)})
         with tempfile.TemporaryDirectory() as tmp:
             (Path(tmp) / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
             (Path(tmp) / "result.json").write_text(json.dumps(result, indent=1))
