@@ -260,8 +260,8 @@ def log_stage_config(ctx: RunContext, stage_config: Any) -> None:
     run = mlflow.active_run()
     client = MlflowClient()
     existing = set(client.get_run(run.info.run_id).data.params)
-    params = [Param(k or "value", str(v)[:MAX_PARAM_CHARS]) for k, v in flatten(to_plain(stage_config)).items()
-              if (k or "value") not in existing]
+    flat = {k or "value": str(v)[:MAX_PARAM_CHARS] for k, v in flatten(to_plain(stage_config)).items()}
+    params = [Param(k, v) for k, v in flat.items() if k not in existing]
     for i in range(0, len(params), 100):  # MLflow takes at most 100 params per batch
         client.log_batch(run.info.run_id, params=params[i : i + 100])
     with tempfile.TemporaryDirectory() as tmp:
