@@ -416,7 +416,7 @@ def examples_stage(ctx: RunContext, world: StageOutput, demos: StageOutput, il: 
     the first `training.finetune.episodes` train demonstrations (null: every one)."""
     from navllm.demos import load_demos
 
-    cfg = ctx.cfg
+    cfg = with_canonical_training_set(ctx.cfg)
     episodes = cfg.training.finetune.episodes
 
     def compute(workdir: Path) -> dict:
@@ -471,6 +471,19 @@ def build_navllm_of(cfg: DictConfig, llm: StageOutput | None, obs_enc: StageOutp
     return model.to(resolve_device(cfg.device))
 
 
+def with_canonical_training_set(cfg: DictConfig) -> DictConfig:
+    """cfg with `training.finetune.episodes` at null (every train demonstration) when it asks
+    for at least as many as there are: the train split has one demonstration per episode at
+    most, so a data sweep's largest point (`episodes: 400` at small) is the default's training
+    and shares its examples and fine-tune instead of recomputing them."""
+    episodes = cfg.training.finetune.episodes
+    if episodes is None or int(episodes) < int(cfg.sim.splits.train.episodes):
+        return cfg
+    canonical = cfg.copy()
+    OmegaConf.update(canonical, "training.finetune.episodes", None)
+    return canonical
+
+
 def with_training_decoding(cfg: DictConfig) -> DictConfig:
     """cfg with `model.decode` at the default. Decoding is how an evaluation reads the answer:
     fine-tuning never reads it, but the model it builds scores its held-out curve with it. So
@@ -491,7 +504,7 @@ def finetune_stage(ctx: RunContext, examples: StageOutput, llm: StageOutput | No
     from navllm.training.finetune import FinetuneConfig, finetune, finetune_budget, load_examples, training_pool
     from navllm.training.heldout import HeldOut
 
-    cfg = with_training_decoding(ctx.cfg)
+    cfg = with_training_decoding(with_canonical_training_set(ctx.cfg))
 
     def compute(workdir: Path) -> dict:
         model = build_navllm_of(cfg, llm, obs_enc, il, align)

@@ -233,6 +233,20 @@ def test_a_steps_metrics_are_written_together_and_none_is_lost(ctx):
     assert sorted(m.step for m in client.get_metric_history(killed, "train/loss")) == [1, 2]
 
 
+def test_a_training_set_of_every_demo_is_keyed_as_null():
+    """`training.finetune.episodes` at or above the train split's episodes asks for every
+    demonstration, which null says: the data sweep's largest point reuses the default's stages."""
+    from navllm.config import load_config
+    from navllm.pipeline import stage_keys
+
+    every = int(load_config(["profile=tiny"]).sim.splits.train.episodes)
+    keys = {n: stage_keys(load_config(["+variant=full", "profile=tiny", f"training.finetune.episodes={n}"]))
+            for n in ("null", every, every * 10, every // 4)}
+    assert keys[every] == keys["null"] == keys[every * 10]
+    fewer = {stage for stage in keys["null"] if keys["null"][stage] != keys[every // 4][stage]}
+    assert fewer == {"examples", "finetune", "eval"}
+
+
 def test_decoding_keys_the_evaluation_not_the_fine_tune():
     """`model.decode` is how an evaluation reads the answer: each decoding evaluates the one
     fine-tune (keyed as with the default decoding), so trying `expected` trains nothing."""
