@@ -94,3 +94,38 @@ def test_missing_soft_tokens_is_an_error():
     with pytest.raises(ValueError, match="history"):
         splice(CharTokenizer(), torch.nn.Embedding(100, 8), ["<Img><ImageHere></Img><HistoryHere>"],
                {"image": torch.zeros(1, 2, 8)})
+
+
+def test_right_padding_needs_no_mask_for_the_llm():
+    """Under a causal LM, right padding changes no real position: the loss and every gradient
+    are bitwise those with the padding mask, so `llm_mask` gives None (attention then skips the
+    blocks above the diagonal). Rows of ~120 to ~700 positions cross the CPU kernel's blocks."""
+    from transformers import LlamaConfig, LlamaForCausalLM
+
+    torch.manual_seed(0)
+    llm = LlamaForCausalLM(LlamaConfig(vocab_size=100, hidden_size=32, intermediate_size=64, num_hidden_layers=2,
+                                       num_attention_heads=4, max_position_embeddings=1024))
+    tok = CharTokenizer()
+    prompts = [f"{'ab' * n} <Img><ImageHere></Img> cd" for n in (40, 330, 170)]
+    soft = {"image": torch.randn(3, 32, 32)}
+    answers = [[5, 6, 7, 8], [8, 9], [10, 11, 12]]
+
+    def loss_and_grads(side, mask_of):
+        llm.zero_grad(set_to_none=True)
+        sp = splice(tok, llm.get_input_embeddings(), prompts, soft, answers, side)
+        loss = llm(inputs_embeds=sp.inputs_embeds, attention_mask=mask_of(sp), position_ids=sp.position_ids,
+                   labels=sp.labels).loss
+        loss.backward()
+        return loss.detach(), [p.grad.clone() for p in llm.parameters()]
+
+    right = splice(tok, llm.get_input_embeddings(), prompts, soft, answers, "right")
+    assert right.llm_mask is None and not right.attention_mask.all()
+    masked = loss_and_grads("right", lambda sp: sp.attention_mask)
+    implicit = loss_and_grads("right", lambda sp: sp.llm_mask)
+    assert torch.equal(masked[0], implicit[0])
+    assert all(torch.equal(a, b) for a, b in zip(masked[1], implicit[1]))
+    left = splice(tok, llm.get_input_embeddings(), prompts, soft, answers, "left")
+    assert left.llm_mask is left.attention_mask
+    # the comparison can fail: left padding read without its mask changes the loss
+    unmasked = loss_and_grads("left", lambda sp: None)[0]
+    assert not torch.equal(unmasked, loss_and_grads("left", lambda sp: sp.llm_mask)[0])

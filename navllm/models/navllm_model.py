@@ -310,7 +310,7 @@ class NavLLM(nn.Module):
         """The mean cross-entropy of the answer tokens (the LLM's own causal-LM loss). The output
         head runs on the answer positions only: the prompt's 2/3 of the positions need no logits."""
         sp = self.splice(batch, self.answer_ids(batch), "right", training=True)
-        hidden = self.llm.get_decoder()(inputs_embeds=sp.inputs_embeds, attention_mask=sp.attention_mask,
+        hidden = self.llm.get_decoder()(inputs_embeds=sp.inputs_embeds, attention_mask=sp.llm_mask,
                                         position_ids=sp.position_ids).last_hidden_state
         labels = sp.labels[:, 1:]                  # position t predicts token t + 1
         answer = labels != -100

@@ -157,6 +157,17 @@ class Spliced:
     text_prefixes: list            # B lists of token ids: the text before the first soft token (BOS
                                    # included), the same at every evaluation step (decoding caches it)
 
+    @property
+    def llm_mask(self) -> torch.Tensor | None:
+        """The attention mask to give the LLM: None (its own causal mask alone) when every row's
+        padding follows its real tokens (padding_side="right"), else `attention_mask`. A causal
+        LM's real positions never attend to later ones, so right padding changes none of their
+        outputs or gradients (bitwise on the CPU: tests/test_prompt.py), and without an explicit
+        mask attention skips the blocks above the diagonal (~3-10% of a fine-tuning step)."""
+        mask = self.attention_mask
+        right_padded = bool((mask.cummin(dim=1).values == mask).all())
+        return None if right_padded else mask
+
 
 def splice(tokenizer, embed: torch.nn.Module, prompts: list[str], soft: dict[str, torch.Tensor],
            answers: list[list[int]] | None = None, padding_side: str = "right",

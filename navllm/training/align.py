@@ -149,7 +149,7 @@ def align_projection(llm, tokenizer, features: torch.Tensor, captions: Sequence[
         idx = torch.randint(len(captions), (cfg.batch_size,), generator=g)
         soft = {"image": proj(features[idx].float()).to(embed.weight.dtype)}
         sp = splice(tokenizer, embed, [ALIGN_PROMPT] * len(idx), soft, [answers[i] for i in idx.tolist()])
-        loss = llm(inputs_embeds=sp.inputs_embeds, attention_mask=sp.attention_mask,
+        loss = llm(inputs_embeds=sp.inputs_embeds, attention_mask=sp.llm_mask,
                    position_ids=sp.position_ids, labels=sp.labels).loss
         for group in optimizer.param_groups:
             group["lr"] = _lr_at(step, cfg)

@@ -49,7 +49,7 @@ def answer_nll(model, batch: dict) -> np.ndarray:
     """(B,) each step's mean per-token NLL of its target answer (the fine-tuning loss, per row)."""
     with torch.no_grad(), autocast(model.device, model.llm_autocast):
         sp = model.splice(batch, model.answer_ids(batch), "right")
-        logits = model.llm(inputs_embeds=sp.inputs_embeds, attention_mask=sp.attention_mask,
+        logits = model.llm(inputs_embeds=sp.inputs_embeds, attention_mask=sp.llm_mask,
                            position_ids=sp.position_ids).logits[:, :-1].float()
     labels = sp.labels[:, 1:]
     nll = torch.nn.functional.cross_entropy(logits.transpose(1, 2), labels.clamp(min=0), reduction="none")
