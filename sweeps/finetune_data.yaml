@@ -10,6 +10,7 @@
 #   python -m navllm.run -m +sweep=finetune_data profile=tiny "hydra.sweeper.params.training.finetune.episodes='choice(8, 32, 128)'"
 #
 # small's train split holds 400 demonstrations (tiny's 128): 1/16, 1/4 and all of them.
+# The largest point is the default's training: it reuses `full`'s examples and fine-tune.
 defaults:
   - /variant: full
   - override /hydra/sweeper: navllm_optuna
