@@ -545,13 +545,18 @@ class Progress:
         untimed = {t.chain for t in self.left if t.chain not in rate}
         return f"ETA {eta} ({len(untimed)} not yet timed)" if untimed else f"ETA {eta}"
 
+    def round_label(self) -> str:
+        """"round k/R": the earliest round whose rows are running. A sweep's part, planned after
+        round k's rows, runs beside round k+1's, which are the round a person waits for."""
+        rows = [t.round for t in self.running if t.kind == "row"]
+        current = min(rows or [t.round for t in self.running], default=None)
+        return f"round {current}/{self.rounds}" if current and self.rounds > 1 else "ablation"
+
     def refresh(self) -> None:
         live = {t: min(episodes_in_log(path), t.episodes)  # a sweep's log holds its trials' bars: credited at its end
                 for t, path in list(self.running.items()) if t.kind != "sweep"}
         self.bar.n = self.finished + sum(live.values())
-        current = min((t.round for t in self.running), default=None)
-        self.bar.set_description_str(f"round {current}/{self.rounds}" if current and self.rounds > 1 else "ablation",
-                                     refresh=False)
+        self.bar.set_description_str(self.round_label(), refresh=False)
         parts = [self.eta(live)] + (["running: " + ", ".join(t.label for t in self.running)] if self.running else [])
         self.bar.set_postfix_str(", ".join(p for p in parts if p), refresh=False)
         self.bar.refresh()

@@ -248,6 +248,10 @@ def test_the_eta_prices_the_work_left_at_each_chains_own_rate(tmp_path):
         (tmp_path / "full.log").write_text("stage eval         done in 100.0 s (run x)\n")
         progress.end(full_1)  # 5 s an episode
         progress.start(sweep, tmp_path / "sweep.log")
+        assert progress.round_label() == "round 1/2"  # the sweep's part, after round 1's rows
+        progress.start(il_2, tmp_path / "il_2.log")
+        assert progress.round_label() == "round 2/2"  # ... beside round 2's rows: the round waited for
+        del progress.running[il_2], progress.started_at[il_2]  # not played here: the ETAs below count it whole
         progress.started_at[sweep] -= 60.0  # the sweep's part ran 60 s: 3 s a val episode
         progress.end(sweep)
         assert progress.eta({}) == f"ETA {tqdm.format_interval((180 * 2 + 180 * 5) / 2)}"

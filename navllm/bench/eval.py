@@ -23,10 +23,13 @@ with the IL policy (sampled, as eval.deterministic=false), and prints ONE JSON l
 
 The shares come from timers wrapped around those calls in this process; the worker's own
 rendering runs beside the caller's and shows only as the wait under `transfer`.
+`--ops N` also profiles the replay (torch.profiler) and prints its N costliest operators, by
+their own CPU time, to stderr: where a step's compute goes, below the shares.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 import time
 from collections import defaultdict
@@ -76,6 +79,7 @@ def main(argv=None) -> int:
     ap.add_argument("--episodes", type=int, default=16, help="val episodes of small to evaluate")
     ap.add_argument("--max-steps", type=int, default=60, help="step limit per episode")
     ap.add_argument("--train-scale", type=float, default=0.05, help="fraction of small's training to run")
+    ap.add_argument("--ops", type=int, default=0, help="print the replay's N costliest torch operators (stderr)")
     add_cache_dir_argument(ap)
     ap.add_argument("override", nargs="*", help="more config overrides (key=value)")
     args = ap.parse_args(argv)
@@ -87,6 +91,7 @@ def main(argv=None) -> int:
 
 def run(args) -> dict:
     import mlflow
+    import torch
 
     from navllm import agents, stages
     from navllm.config import load_config
@@ -159,13 +164,16 @@ def run(args) -> dict:
     replay = make_navllm()
     replay.reset(num_envs)
     alone_s = 0.0
-    for call in calls:
-        if call[0] == "start":
-            replay.start_episode(call[1], call[2])
-        else:
-            t = time.perf_counter()
-            replay.act(call[1], call[2])
-            alone_s += time.perf_counter() - t
+    with torch.profiler.profile() if args.ops else contextlib.nullcontext() as profile:
+        for call in calls:
+            if call[0] == "start":
+                replay.start_episode(call[1], call[2])
+            else:
+                t = time.perf_counter()
+                replay.act(call[1], call[2])
+                alone_s += time.perf_counter() - t
+    if args.ops:  # the profiler's own overhead inflates alone_s: compare rates without --ops
+        print(profile.key_averages().table(sort_by="self_cpu_time_total", row_limit=args.ops), file=sys.stderr)
 
     # --- IL, sampled as eval.deterministic=false
     make_il, _ = agents.policy_agent(cfg, il, "il")
