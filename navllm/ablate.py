@@ -490,6 +490,13 @@ def eval_seconds_in_log(log_path: Path, any_attempt: bool = False) -> float | No
     return float(found[-1]) if found else None
 
 
+def next_ready(queue: list[Task], before: dict[Task, Task], ended: set[Task]) -> Task | None:
+    """The first task of `queue` (plan order) whose chain's previous launch has ended. A launch
+    waiting for its chain holds no worker: round k+1's rows start while the sweep's part planned
+    before them is still running (a later part of the sweep would otherwise wait in a worker)."""
+    return next((t for t in queue if t not in before or before[t] in ended), None)
+
+
 class Progress:
     """The console's bar: episodes evaluated over every launch (a row's round counts its new test
     episodes, a sweep's part its trials' val episodes), running jobs' own progress included, an
@@ -639,10 +646,8 @@ def main(overrides: list[str]) -> int:
     futures: dict[Task, Future] = {}
     progress = Progress(tasks, set(cached), len(rounds), n_jobs, log_paths)
 
-    def play(task: Task) -> tuple[int, float]:
+    def play(task: Task) -> tuple[int, float]:  # started once its chain's previous launch has ended
         log_path = log_paths[task]
-        if task in before and before[task] in futures:
-            futures[before[task]].result()  # its row's previous round / the sweep's previous part: started earlier
         if interrupted.is_set():
             return 130, 0.0
         best = None
@@ -675,18 +680,22 @@ def main(overrides: list[str]) -> int:
         except Exception as error:  # noqa: BLE001 - an interim report never stops the ablation
             tqdm.write(f"round {k} of {len(rounds)}: no interim report ({type(error).__name__}: {error})")
 
+    queue = [t for t in tasks if t not in cached]  # not yet started, in plan order
+    ended = set(cached)
+    running: dict[Future, Task] = {}
     with ThreadPoolExecutor(max_workers=n_jobs) as pool:
         for task, what in cached.items():
             tqdm.write(f"{task.label}: nothing to run, {what}")
-        for task in (t for t in tasks if t not in cached):  # started in this order as workers free up
-            futures[task] = pool.submit(play, task)
-        tasks_of = {future: task for task, future in futures.items()}
-        pending = set(tasks_of)
         try:
-            while pending:
-                finished, pending = wait(pending, timeout=2.0, return_when=FIRST_COMPLETED)
+            while queue or running:
+                while len(running) < n_jobs and (task := next_ready(queue, before, ended)) is not None:
+                    queue.remove(task)
+                    futures[task] = pool.submit(play, task)
+                    running[futures[task]] = task
+                finished, _ = wait(running, timeout=2.0, return_when=FIRST_COMPLETED)
                 for future in finished:
-                    task = tasks_of[future]
+                    task = running.pop(future)
+                    ended.add(task)
                     code, minutes = future.result()
                     log_path = log_paths[task]
                     if code == 0:
@@ -702,7 +711,7 @@ def main(overrides: list[str]) -> int:
                 progress.refresh()
         except KeyboardInterrupt:  # Ctrl-C: no job starts after it; the running ones get it too (one process group)
             interrupted.set()
-            unstarted = [task.label for task, future in futures.items() if future.cancel()]
+            unstarted = [task.label for task in queue]
             tqdm.write(f"interrupted: {len(unstarted)} job(s) not started"
                        f"{' (' + ', '.join(unstarted) + ')' if unstarted else ''}; waiting for the running ones to "
                        f"stop. Run the same command again to resume: every finished stage is reused")

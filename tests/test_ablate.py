@@ -5,6 +5,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 from tqdm import tqdm
@@ -228,6 +229,28 @@ def test_rounds_put_every_rows_training_first_and_the_sweep_before_the_last_roun
         list(tiny.ablate.jobs_order)
     with pytest.raises(ablate.ConfigError, match="ablate.round_homes"):
         ablate.check_rounds(load_config(["profile=small", "ablate.round_homes=[0]"]))
+
+
+def test_a_launch_waiting_for_its_chain_holds_no_worker(tmp_path, monkeypatch):
+    """Two workers, the sweep's first part long: round 3's row starts while that part runs. The
+    sweep's second part, planned before it, waits for the first without taking the free worker."""
+    starts, ends = {}, {}
+
+    def launch(command, log_path):  # stands in for the job process: the schedule is what is tested
+        label = Path(log_path).stem
+        starts[label] = time.monotonic()
+        time.sleep(2.0 if label.endswith("trials_1-1") else 0.05)
+        ends[label] = time.monotonic()
+        return 0, 0.0
+
+    monkeypatch.setattr(ablate, "run_job", launch)
+    overrides = [*_overrides(tmp_path, ["il", "'sweep:mixing_weight'"]), "ablate.reuse_check=false",
+                 "sim.splits.test.scenes=3", "sim.splits.test.episodes=6", "ablate.round_homes=[1,2]",
+                 "ablate.sweep_trials=2", "eval.episodes=6"]
+    assert ablate.main(overrides) == 0
+    first_part, second_part = "sweep_mixing_weight_trials_1-1", "sweep_mixing_weight_trials_2-2"
+    assert set(starts) == {"il_round_1", "il_round_2", "il_round_3", first_part, second_part}
+    assert starts["il_round_3"] < ends[first_part] <= starts[second_part]
 
 
 def test_the_eta_prices_the_work_left_at_each_chains_own_rate(tmp_path):
