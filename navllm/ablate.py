@@ -490,6 +490,14 @@ def eval_seconds_in_log(log_path: Path, any_attempt: bool = False) -> float | No
     return float(found[-1]) if found else None
 
 
+def interim_reports_due(left: dict[int, int]) -> list[int]:
+    """The rounds whose interim report is to be built, given each round's rows left to launch
+    (`left[k]`; the last round's is the final report): every interim round but those a resume
+    finds superseded, their next round's rows all done already."""
+    last = max(left)
+    return [k for k in range(1, last) if left[k + 1] > 0]
+
+
 def next_ready(queue: list[Task], before: dict[Task, Task], ended: set[Task]) -> Task | None:
     """The first task of `queue` (plan order) whose chain's previous launch has ended. A launch
     waiting for its chain holds no worker: round k+1's rows start while the sweep's part planned
@@ -668,7 +676,7 @@ def main(overrides: list[str]) -> int:
 
     left = {k: sum(1 for t in tasks if t.round == k and t.kind == "row" and t not in cached)
             for k in range(1, len(rounds) + 1)}
-    reports_due = [k for k in range(1, len(rounds)) if cfg.ablate.report]
+    reports_due = interim_reports_due(left) if cfg.ablate.report else []
 
     def report_round(k: int) -> None:
         """Round k's interim report, once every row's round-k launch is done."""

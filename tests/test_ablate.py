@@ -253,6 +253,15 @@ def test_a_launch_waiting_for_its_chain_holds_no_worker(tmp_path, monkeypatch):
     assert starts["il_round_3"] < ends[first_part] <= starts[second_part]
 
 
+def test_a_resumed_ablation_builds_no_superseded_interim_report():
+    """Rounds 1 and 2 done before the resume: round 2's report is the one still to read (it is
+    rebuilt once round 2's rows are all done, at once here), round 1's is superseded."""
+    assert ablate.interim_reports_due({1: 5, 2: 5, 3: 5, 4: 5}) == [1, 2, 3]
+    assert ablate.interim_reports_due({1: 0, 2: 0, 3: 5, 4: 5}) == [2, 3]
+    assert ablate.interim_reports_due({1: 0, 2: 0, 3: 0, 4: 0}) == []
+    assert ablate.interim_reports_due({1: 5}) == []
+
+
 def test_the_eta_prices_the_work_left_at_each_chains_own_rate(tmp_path):
     """A row's rate is its finished eval's seconds per episode (read from its log), a sweep's its
     part's wall seconds per val episode; a chain not yet timed is priced at the mean of those timed."""
