@@ -163,7 +163,7 @@ class Spliced:
         padding follows its real tokens (padding_side="right"), else `attention_mask`. A causal
         LM's real positions never attend to later ones, so right padding changes none of their
         outputs or gradients (bitwise on the CPU: tests/test_prompt.py), and without an explicit
-        mask attention skips the blocks above the diagonal (~3-10% of a fine-tuning step)."""
+        mask attention skips the blocks above the diagonal (a few % of a fine-tuning step)."""
         mask = self.attention_mask
         right_padded = bool((mask.cummin(dim=1).values == mask).all())
         return None if right_padded else mask
