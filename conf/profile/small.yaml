@@ -1,6 +1,6 @@
 # @package _global_
 # The embedded default: the whole ablation on a 2-core laptop in hours, its first interim report
-# in about 1.5 h (docs/PERFORMANCE.md has the figures).
+# in 50-80 min (docs/PERFORMANCE.md has the figures).
 profile:
   name: small
 sim:
