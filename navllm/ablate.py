@@ -455,9 +455,16 @@ def interim_report(cfg: DictConfig, episodes: int, overrides: list[str]):
 def last_attempt(text: str) -> str:
     """A job's log from its last attempt on: each launch appends from a line "$ <command>", each
     reuse check from its logged "... - $ <command>  (every stage cached: ...)" line."""
+    return log_attempts(text)[-1]
+
+
+def log_attempts(text: str) -> list[str]:
+    """A job's log cut at the start of each attempt (see `last_attempt`), oldest first."""
     lines = text.splitlines(keepends=True)
     starts = [i for i, line in enumerate(lines) if line.startswith("$ ") or "] - $ " in line]
-    return "".join(lines[starts[-1]:]) if starts else text
+    if not starts:
+        return [text]
+    return ["".join(lines[a:b]) for a, b in zip(starts, starts[1:] + [len(lines)])]
 
 
 EVAL_PROGRESS = re.compile(r"eval episodes:[^|\r\n]*\|[^|\r\n]*\|\s*(\d+)/(\d+)")
@@ -490,6 +497,24 @@ def eval_seconds_in_log(log_path: Path, any_attempt: bool = False) -> float | No
     return float(found[-1]) if found else None
 
 
+STAGE_DONE = re.compile(r"stage \w+ +done in ([0-9.]+) s")
+
+
+def sweep_seconds_in_log(log_path: Path) -> float | None:
+    """Seconds a sweep's part computed: its trials' stages ("stage X done in N s") summed over the
+    latest attempt that computed any. A relaunch that finds its trials done computes nothing in a
+    few seconds, and would otherwise price the sweep's parts left at nothing."""
+    try:
+        text = log_path.read_text(errors="replace")
+    except OSError:
+        return None
+    for attempt in reversed(log_attempts(text)):
+        seconds = sum(float(s) for s in STAGE_DONE.findall(attempt))
+        if seconds > 0:
+            return seconds
+    return None
+
+
 def interim_reports_due(left: dict[int, int]) -> list[int]:
     """The rounds whose interim report is to be built, given each round's rows left to launch
     (`left[k]`; the last round's is the final report): every interim round but those a resume
@@ -512,11 +537,11 @@ class Progress:
 
     The ETA is the work left, priced at each chain's own rate so far, over the jobs at once: a
     row's seconds per episode of its last finished eval (a later round only evaluates: its
-    training is cached), a sweep's wall seconds per val episode of its last finished part (its
-    trials fine-tune too). A chain with no finished launch yet (its training still ahead) is
+    training is cached), a sweep's computed seconds per val episode of its last finished part
+    (its trials fine-tune too). A chain with no finished launch yet (its training still ahead) is
     priced at the mean rate of those timed, and the ETA says how many such chains there are.
-    On a resume, a row already done is timed from its log (`log_paths`): the eval of the launch
-    that computed it."""
+    On a resume, a row or sweep part already done is timed from its log (`log_paths`): the
+    launch that computed it."""
 
     def __init__(self, tasks: list[Task], done: set[Task], rounds: int, jobs: int = 1,
                  log_paths: dict[Task, Path] | None = None):
@@ -524,28 +549,33 @@ class Progress:
         self.left = set(tasks) - done  # launches not yet ended
         self.finished = sum(t.episodes for t in done)
         self.running: dict[Task, Path] = {}
-        self.started_at: dict[Task, float] = {}
         self.seconds_per_episode: dict[str, float] = {}  # by chain
         for task in tasks:  # in plan order: a chain's latest round done prices it
-            if task in done and task.kind == "row" and task.episodes > 0 and log_paths and task in log_paths:
-                seconds = eval_seconds_in_log(log_paths[task], any_attempt=True)
-                if seconds is not None:
-                    self.seconds_per_episode[task.chain] = seconds / task.episodes
+            if task in done and task.episodes > 0 and log_paths and task in log_paths:
+                self.time(task, log_paths[task], any_attempt=True)
         self.bar = tqdm(total=sum(t.episodes for t in tasks), initial=self.finished, unit="ep",
                         desc="ablation", dynamic_ncols=True, smoothing=0.0,
                         bar_format="{desc}: {n_fmt}/{total_fmt} episodes |{bar}| {elapsed}{postfix}")
 
     def start(self, task: Task, log_path: Path) -> None:
         self.running[task] = log_path
-        self.started_at[task] = time.time()
 
     def end(self, task: Task) -> None:
         log_path = self.running.pop(task, None)
         self.finished += task.episodes
         self.left.discard(task)
-        wall = time.time() - self.started_at.pop(task, time.time())
-        seconds = eval_seconds_in_log(log_path) if task.kind == "row" and log_path is not None else wall
-        if seconds is not None and task.episodes > 0:
+        if log_path is not None and task.episodes > 0:
+            self.time(task, log_path)
+
+    def time(self, task: Task, log_path: Path, any_attempt: bool = False) -> None:
+        """Price the task's chain from its log, if the log shows what it computed."""
+        if task.kind == "row":
+            seconds = eval_seconds_in_log(log_path, any_attempt)
+        elif task.kind == "sweep":
+            seconds = sweep_seconds_in_log(log_path)
+        else:
+            return
+        if seconds is not None:
             self.seconds_per_episode[task.chain] = seconds / task.episodes
 
     def eta(self, live: dict[Task, int]) -> str:

@@ -264,7 +264,7 @@ def test_a_resumed_ablation_builds_no_superseded_interim_report():
 
 def test_the_eta_prices_the_work_left_at_each_chains_own_rate(tmp_path):
     """A row's rate is its finished eval's seconds per episode (read from its log), a sweep's its
-    part's wall seconds per val episode; a chain not yet timed is priced at the mean of those timed."""
+    part's computed seconds per val episode; a chain not yet timed is priced at the mean of those timed."""
     tasks = ablate.plan_rounds(["il", "full", "sweep:mixing_weight"], [20, 200], 2, 10)
     progress = ablate.Progress(tasks, set(), rounds=2, jobs=2)
     try:
@@ -283,9 +283,11 @@ def test_the_eta_prices_the_work_left_at_each_chains_own_rate(tmp_path):
         assert progress.round_label() == "round 1/2"  # the sweep's part, after round 1's rows
         progress.start(il_2, tmp_path / "il_2.log")
         assert progress.round_label() == "round 2/2"  # ... beside round 2's rows: the round waited for
-        del progress.running[il_2], progress.started_at[il_2]  # not played here: the ETAs below count it whole
-        progress.started_at[sweep] -= 60.0  # the sweep's part ran 60 s: 3 s a val episode
-        progress.end(sweep)
+        del progress.running[il_2]  # not played here: the ETAs below count it whole
+        (tmp_path / "sweep.log").write_text("$ -m navllm.run -m +sweep=mixing_weight\n"
+                                            "stage finetune     done in 45.0 s (run y)\n"
+                                            "stage eval         done in 15.0 s (run z)\n")
+        progress.end(sweep)  # its trials computed 60 s: 3 s a val episode
         assert progress.eta({}) == f"ETA {tqdm.format_interval((180 * 2 + 180 * 5) / 2)}"
         # a running launch's episodes already evaluated are not left
         assert progress.eta({il_2: 90}) == f"ETA {tqdm.format_interval((90 * 2 + 180 * 5) / 2)}"
@@ -305,6 +307,31 @@ def test_a_resumed_ablation_prices_its_eta_from_the_rows_already_done(tmp_path):
                                | {il_1: log})
     try:  # il at 2 s an episode; full, not yet timed, at il's rate
         assert progress.eta({}) == f"ETA {tqdm.format_interval((180 + 20 + 180) * 2)} (1 not yet timed)"
+    finally:
+        progress.close()
+
+
+def test_a_sweep_part_relaunched_with_its_trials_done_keeps_the_sweeps_price(tmp_path):
+    """A resume relaunches a sweep's part whose trials are done: it computes nothing in seconds.
+    Its price stays that of the launch that fine-tuned and evaluated, at the resume and after."""
+    tasks = ablate.plan_rounds(["full", "sweep:mixing_weight"], [20, 60, 200], 4, 10)
+    full_1, sweep_1, full_2, sweep_2, full_3 = tasks
+    log = tmp_path / "sweep_1.log"
+    log.write_text("$ -m navllm.run -m +sweep=mixing_weight hydra.sweeper.n_trials=2\n"
+                   "stage finetune     done in 50.0 s (run a)\nstage eval         done in 10.0 s (run b)\n"
+                   "stage finetune     done in 40.0 s (run c)\nstage eval         done in 20.0 s (run d)\n"
+                   "$ -m navllm.run -m +sweep=mixing_weight hydra.sweeper.n_trials=2\n"
+                   "stage finetune     reused  (run a)\n")
+    assert ablate.sweep_seconds_in_log(log) == 120.0
+    assert ablate.sweep_seconds_in_log(tmp_path / "missing.log") is None
+    progress = ablate.Progress(tasks, {sweep_1}, rounds=3, jobs=1, log_paths={sweep_1: log})
+    try:  # 120 s over its 2 trials' 20 val episodes: 6 s an episode, for every chain left
+        assert progress.eta({}) == f"ETA {tqdm.format_interval((20 + 40 + 20 + 140) * 6)} (1 not yet timed)"
+        progress.start(sweep_1, log)
+        with open(log, "a") as out:
+            out.write("[2026-01-01 00:00:00,000][HYDRA] study mixing_weight-small: 2 of 2 trials exist\n")
+        progress.end(sweep_1)
+        assert progress.eta({}) == f"ETA {tqdm.format_interval((20 + 40 + 20 + 140) * 6)} (1 not yet timed)"
     finally:
         progress.close()
 
