@@ -4,6 +4,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -235,11 +236,15 @@ def test_a_launch_waiting_for_its_chain_holds_no_worker(tmp_path, monkeypatch):
     """Two workers, the sweep's first part long: round 3's row starts while that part runs. The
     sweep's second part, planned before it, waits for the first without taking the free worker."""
     starts, ends = {}, {}
+    third_round_started = threading.Event()
 
     def launch(command, log_path):  # stands in for the job process: the schedule is what is tested
         label = Path(log_path).stem
         starts[label] = time.monotonic()
-        time.sleep(2.0 if label.endswith("trials_1-1") else 0.05)
+        if label == "il_round_3":
+            third_round_started.set()
+        if label.endswith("trials_1-1"):  # runs until round 3's row starts beside it (or 30 s pass)
+            third_round_started.wait(timeout=30.0)
         ends[label] = time.monotonic()
         return 0, 0.0
 
