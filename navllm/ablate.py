@@ -22,7 +22,10 @@ homes"; the last round evaluates every episode and gives the final report. A row
 each other's episodes (navllm.stages.evaluated_prefix), so the final numbers are those of one
 unsplit evaluation, and an interrupted ablation resumes at the next round. The rows' training
 comes with their first round, before any second one; the sweep's trials are spread over the
-rounds but the last.
+rounds but the last. A sweep's parts run one after the other, except where its sampler gives
+trial n the same point whatever ran before (a seeded grid or random sampler, `parallel_sweeps`):
+then a part starts beside the one before it when no row is ready, so the last parts do not
+keep a worker idle at the end.
 
 Each launch's output is appended to `<ablate.log_dir>/<job>[_round_k].log` (a resumed job's
 earlier attempts stay above, each from its "$ <command>" line); the console shows a line
@@ -122,6 +125,22 @@ def sweep_config(sweep: str, overrides: list[str]) -> DictConfig:
     register_schemas()
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
         return compose(config_name="config", overrides=[f"+sweep={sweep}", *overrides], return_hydra_config=True)
+
+
+ORDER_FREE_SAMPLERS = ("grid", "random")  # trial n's point depends on n (and the seed) alone
+
+
+def parallel_sweeps(jobs_order: list[str], overrides: list[str]) -> frozenset[str]:
+    """The sweeps of `jobs_order` whose parts may run at once: a seeded grid or random sampler
+    gives trial n the same point whatever ran before it, so the study ends with the same trials
+    (TPE's points depend on the results before: its parts run one after the other)."""
+    found = set()
+    for job in (j for j in jobs_order if job_kind(j) == "sweep"):
+        name, job_overrides = split_job(job)
+        sampler = sweep_config(name[len(SWEEP_PREFIX):], [*overrides, *job_overrides]).hydra.sweeper.sampler
+        if str(sampler.name).lower() in ORDER_FREE_SAMPLERS and sampler.get("seed") is not None:
+            found.add(name)
+    return frozenset(found)
 
 
 def sweep_variant(sweep: str, overrides: list[str]) -> str:
@@ -367,6 +386,7 @@ class Task:
     extra: tuple[str, ...]
     episodes: int
     label: str
+    study_trials: int = 0  # a sweep's part: the trials its study holds once it and the parts before it are done
 
     @property
     def kind(self) -> str:
@@ -393,7 +413,8 @@ def round_episodes(cfg: DictConfig) -> list[int]:
     return [n for n in ends if 0 < n < total] + [total]
 
 
-def plan_rounds(jobs_order: list[str], rounds: list[int], sweep_trials: int, val_episodes: int) -> list[Task]:
+def plan_rounds(jobs_order: list[str], rounds: list[int], sweep_trials: int, val_episodes: int,
+                parallel_sweeps: frozenset[str] = frozenset()) -> list[Task]:
     """Every launch, in the order they start. Round k launches every row on the first
     `rounds[k]` test episodes (`eval.episodes=N`; the last round: all of them), each reusing its
     earlier rounds' records (navllm.stages.evaluated_prefix). A row's first launch trains it,
@@ -401,7 +422,9 @@ def plan_rounds(jobs_order: list[str], rounds: list[int], sweep_trials: int, val
     trials are spread over the rounds but the last, a part after that round's rows (each part
     relaunches the sweep with a larger `n_trials`; the study keeps the earlier trials), so the
     sweep is done before the last round, whose `best:` jobs evaluate its best point on every
-    test episode. One round: the jobs in `jobs_order`'s own order."""
+    test episode. A sweep of `parallel_sweeps` (its points do not depend on earlier trials'
+    results) launches each part with the study's whole `n_trials` and `launch_trials` (the part's
+    own), so that its parts can run at once. One round: the jobs in `jobs_order`'s own order."""
     last = len(rounds)
     parts = max(last - 1, 1)
     trials = sorted({math.ceil(sweep_trials * (p + 1) / parts) for p in range(parts)})
@@ -414,7 +437,10 @@ def plan_rounds(jobs_order: list[str], rounds: list[int], sweep_trials: int, val
     def sweep_part(job: str, p: int) -> Task:
         done = trials[p - 2] if p > 1 else 0
         label = f"{job} trials {done + 1}-{trials[p - 1]}" if len(trials) > 1 else job
-        return Task(job, p, (f"hydra.sweeper.n_trials={trials[p - 1]}",), (trials[p - 1] - done) * val_episodes, label)
+        extra = (f"hydra.sweeper.n_trials={trials[p - 1]}",)
+        if split_job(job)[0] in parallel_sweeps and len(trials) > 1:
+            extra = (f"hydra.sweeper.n_trials={trials[-1]}", f"hydra.sweeper.launch_trials={trials[p - 1] - done}")
+        return Task(job, p, extra, (trials[p - 1] - done) * val_episodes, label, trials[p - 1])
 
     def best(job: str) -> Task:
         return Task(job, last, (), rounds[-1], job)
@@ -523,11 +549,16 @@ def interim_reports_due(left: dict[int, int]) -> list[int]:
     return [k for k in range(1, last) if left[k + 1] > 0]
 
 
-def next_ready(queue: list[Task], before: dict[Task, Task], ended: set[Task]) -> Task | None:
-    """The first task of `queue` (plan order) whose chain's previous launch has ended. A launch
-    waiting for its chain holds no worker: round k+1's rows start while the sweep's part planned
-    before them is still running (a later part of the sweep would otherwise wait in a worker)."""
-    return next((t for t in queue if t not in before or before[t] in ended), None)
+def next_ready(queue: list[Task], before: dict[Task, tuple[Task, ...]], ended: set[Task],
+               ahead: frozenset[Task] = frozenset()) -> Task | None:
+    """The first task of `queue` (plan order) whose chain's previous launches have ended; when
+    none is, the first of `ahead` (a parallel sweep's parts) in the queue. A launch waiting for
+    its chain holds no worker: round k+1's rows start while the sweep's part planned before them
+    is still running (a later part of the sweep would otherwise wait in a worker). A parallel
+    sweep's part runs beside the part before it only when no row is ready: a worker that would
+    otherwise idle at the end of the ablation."""
+    ready = next((t for t in queue if all(b in ended for b in before.get(t, ()))), None)
+    return ready if ready is not None else next((t for t in queue if t in ahead), None)
 
 
 class Progress:
@@ -620,7 +651,8 @@ def main(overrides: list[str]) -> int:
     jobs_order = exit_on_config_error(lambda: expand_jobs(cfg))
     exit_on_config_error(lambda: check_jobs(cfg, jobs_order, overrides))
     rounds = exit_on_config_error(lambda: check_rounds(cfg))
-    tasks = plan_rounds(jobs_order, rounds, int(cfg.ablate.sweep_trials), int(cfg.sim.splits.val.episodes))
+    parallel = exit_on_config_error(lambda: parallel_sweeps(jobs_order, overrides))
+    tasks = plan_rounds(jobs_order, rounds, int(cfg.ablate.sweep_trials), int(cfg.sim.splits.val.episodes), parallel)
     n_jobs = int(cfg.ablate.jobs)
     if cfg.ablate.dry_run:  # the jobs' commands, each config checked; nothing runs
         job_overrides = [o for o in overrides if not o.startswith("ablate.dry_run")]
@@ -642,13 +674,17 @@ def main(overrides: list[str]) -> int:
 
     failed, started = [], time.time()
     log_paths = {t: log_dir / f"{t.label.replace(':', '_').replace(' ', '_')}.log" for t in tasks}
-    before: dict[Task, Task] = {}  # a task -> the one it waits for: its row's previous round, the sweep's part
+    # a task -> what it waits for: its row's previous round, the sweep's part before; a best point every part
+    before: dict[Task, tuple[Task, ...]] = {}
     latest: dict[str, Task] = {}
     for task in tasks:
+        if task.kind == "best":  # a second seed's best point waits for the sweep, not for the first's
+            before[task] = tuple(t for t in tasks if t.kind == "sweep" and t.chain == task.chain)
+            continue
         if task.chain in latest:
-            before[task] = latest[task.chain]
-        if task.kind != "best":  # a second seed's best point waits for the sweep, not for the first's
-            latest[task.chain] = task
+            before[task] = (latest[task.chain],)
+        latest[task.chain] = task
+    ahead = frozenset(t for t in tasks if t.kind == "sweep" and split_job(t.job)[0] in parallel)
 
     def best_overrides(job: str) -> list[str]:
         name, job_overrides = split_job(job)
@@ -658,7 +694,7 @@ def main(overrides: list[str]) -> int:
         return task.chain[len(SWEEP_PREFIX):]
 
     def trials_of(task: Task) -> int:
-        return int(task.extra[0].split("=")[1])
+        return task.study_trials
 
     # Launches with nothing to compute: done here, without a process each.
     cached: dict[Task, str] = {}  # task -> what the console says of it
@@ -670,7 +706,7 @@ def main(overrides: list[str]) -> int:
                 continue
             best = None
             if task.kind == "best":
-                if before.get(task) not in cached:  # its sweep has trials to run first
+                if not all(b in cached for b in before.get(task, ())):  # its sweep has trials to run first
                     continue
                 try:
                     best = best_point(sweep_of(task), best_overrides(task.job), Path.cwd())
@@ -690,7 +726,7 @@ def main(overrides: list[str]) -> int:
             return 130, 0.0
         best = None
         if task.kind == "best":
-            code = futures[before[task]].result()[0] if before[task] in futures else 0
+            code = next((c for c in (futures[b].result()[0] for b in before[task] if b in futures) if c), 0)
             try:
                 best = best_point(sweep_of(task), best_overrides(task.job), Path.cwd())
             except Exception as error:  # noqa: BLE001 - reported as this job's failure, the rest go on
@@ -726,7 +762,7 @@ def main(overrides: list[str]) -> int:
             tqdm.write(f"{task.label}: nothing to run, {what}")
         try:
             while queue or running:
-                while len(running) < n_jobs and (task := next_ready(queue, before, ended)) is not None:
+                while len(running) < n_jobs and (task := next_ready(queue, before, ended, ahead)) is not None:
                     queue.remove(task)
                     futures[task] = pool.submit(play, task)
                     running[futures[task]] = task

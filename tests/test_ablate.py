@@ -232,31 +232,51 @@ def test_rounds_put_every_rows_training_first_and_the_sweep_before_the_last_roun
         ablate.check_rounds(load_config(["profile=small", "ablate.round_homes=[0]"]))
 
 
-def test_a_launch_waiting_for_its_chain_holds_no_worker(tmp_path, monkeypatch):
-    """Two workers, the sweep's first part long: round 3's row starts while that part runs. The
-    sweep's second part, planned before it, waits for the first without taking the free worker."""
-    starts, ends = {}, {}
-    third_round_started = threading.Event()
+def _schedule(tmp_path, monkeypatch, sweep: str, first_part_runs_until: str):
+    """Play an ablation of il and `sweep` in three rounds (two sweep parts) on two workers, with
+    a stand-in for each job's process: the sweep's first part runs until the launch
+    `first_part_runs_until` starts (30 s at most). The launches' start and end times and commands."""
+    starts, ends, commands = {}, {}, {}
+    awaited = threading.Event()
 
     def launch(command, log_path):  # stands in for the job process: the schedule is what is tested
         label = Path(log_path).stem
-        starts[label] = time.monotonic()
-        if label == "il_round_3":
-            third_round_started.set()
-        if label.endswith("trials_1-1"):  # runs until round 3's row starts beside it (or 30 s pass)
-            third_round_started.wait(timeout=30.0)
+        starts[label], commands[label] = time.monotonic(), command
+        if label == first_part_runs_until:
+            awaited.set()
+        if label.endswith("trials_1-1"):
+            awaited.wait(timeout=30.0)
         ends[label] = time.monotonic()
         return 0, 0.0
 
     monkeypatch.setattr(ablate, "run_job", launch)
-    overrides = [*_overrides(tmp_path, ["il", "'sweep:mixing_weight'"]), "ablate.reuse_check=false",
+    overrides = [*_overrides(tmp_path, ["il", f"'{sweep}'"]), "ablate.reuse_check=false",
                  "sim.splits.test.scenes=3", "sim.splits.test.episodes=6", "ablate.round_homes=[1,2]",
                  "ablate.sweep_trials=2", "eval.episodes=6"]
     assert ablate.main(overrides) == 0
-    first_part, second_part = "sweep_mixing_weight_trials_1-1", "sweep_mixing_weight_trials_2-2"
+    return starts, ends, commands
+
+
+def test_a_launch_waiting_for_its_chain_holds_no_worker(tmp_path, monkeypatch):
+    """Two workers, a TPE sweep's first part long: round 3's row starts while that part runs. The
+    sweep's second part, planned before it, waits for the first without taking the free worker."""
+    sweep = "sweep:mixing_weight hydra.sweeper.sampler.name=tpe"  # its points depend on the trials before
+    prefix = "sweep_mixing_weight_hydra.sweeper.sampler.name=tpe_trials"
+    first_part, second_part = f"{prefix}_1-1", f"{prefix}_2-2"
+    starts, ends, commands = _schedule(tmp_path, monkeypatch, sweep, "il_round_3")
     assert set(starts) == {"il_round_1", "il_round_2", "il_round_3", first_part, second_part}
     assert starts["il_round_3"] < ends[first_part] <= starts[second_part]
+    assert commands[second_part][-1] == "hydra.sweeper.n_trials=2"  # the study's trials once it is done
 
+
+def test_a_grid_sweeps_parts_run_at_once_when_no_row_is_ready(tmp_path, monkeypatch):
+    """The mixing sweep's seeded grid gives trial n its point whatever ran before: its second part
+    starts beside the first once round 3's row has started, each part adding its own trial."""
+    first_part, second_part = "sweep_mixing_weight_trials_1-1", "sweep_mixing_weight_trials_2-2"
+    starts, ends, commands = _schedule(tmp_path, monkeypatch, "sweep:mixing_weight", second_part)
+    assert starts["il_round_3"] < starts[second_part] < ends[first_part]
+    for part in (first_part, second_part):
+        assert commands[part][-2:] == ["hydra.sweeper.n_trials=2", "hydra.sweeper.launch_trials=1"]
 
 def test_a_resumed_ablation_builds_no_superseded_interim_report():
     """Rounds 1 and 2 done before the resume: round 2's report is the one still to read (it is

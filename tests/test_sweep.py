@@ -552,6 +552,34 @@ def test_grid_sampler_covers_the_range_and_the_study_names_its_metric(work):
     assert study.metric_names == ["success"]
 
 
+def test_two_launches_with_launch_trials_share_a_grid_and_end_with_its_trials(work):
+    """navllm.ablate's parallel sweep parts: two launches at once, each adding at most 3 of the
+    study's 6 trials (hydra.sweeper.launch_trials), end with the trials one launch of 6 gives:
+    a seeded grid gives trial n its point whatever ran beside it."""
+    grid = ["hydra.sweeper.sampler.name=grid", "hydra.sweeper.sampler.seed=0", "hydra.sweeper.sampler.points=6"]
+    alone = work / "alone"
+    alone.mkdir()
+    run_sweep(alone, "hydra.sweeper.n_trials=6", *grid)
+    expected = [(t.number, t.params["x"]) for t in load(f"sqlite:///{alone / 'quad.optuna.db'}").trials]
+
+    args = sweep_cmd("hydra.sweeper.n_trials=6", "hydra.sweeper.launch_trials=3", "sleep=0.3", *grid)
+    parts = [subprocess.Popen([*args, f"hydra.sweep.dir=multirun{i}"], cwd=work, env=env(),
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for i in range(2)]
+    outs = [part.communicate(timeout=TIMEOUT)[0] for part in parts]
+    assert [part.returncode for part in parts] == [0, 0], "\n\n".join(outs)
+    trials = load(f"sqlite:///{work / 'quad.optuna.db'}").trials
+    assert [(t.number, t.params["x"]) for t in trials] == expected
+    assert all(t.state == TrialState.COMPLETE for t in trials)
+    by_worker = {}
+    for t in trials:
+        by_worker[t.user_attrs["navllm.worker"]] = by_worker.get(t.user_attrs["navllm.worker"], 0) + 1
+    assert sorted(by_worker.values()) == [3, 3], by_worker
+    # a third launch adds nothing: the study holds its n_trials
+    proc = run_sweep(work, "hydra.sweeper.n_trials=6", "hydra.sweeper.launch_trials=3", *grid,
+                     "hydra.sweep.dir=multirun2")
+    assert "6 of 6 trials exist" in proc.stdout + proc.stderr and len(load(f"sqlite:///{work / 'quad.optuna.db'}").trials) == 6
+
+
 def test_grid_space_spreads_each_kind():
     from navllm.sweep.space import parse_space
     from navllm.sweep.study import grid_space

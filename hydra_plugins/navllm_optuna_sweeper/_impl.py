@@ -5,7 +5,8 @@
     repeat:
         admit up to n_jobs trials: under the lock, while the study holds fewer than
             n_trials trials (RUNNING + COMPLETE + PRUNED + FAIL, interrupted ones
-            excepted), study.ask() one
+            excepted) and this launch has admitted fewer than launch_trials,
+            study.ask() one
         sample each trial's params, build its overrides, launch the batch
         tell each trial: COMPLETE (value), PRUNED (job raised optuna.TrialPruned) or
             FAIL (job raised anything else / returned no usable number)
@@ -79,6 +80,7 @@ class OptunaSweeperImpl(Sweeper):
         mlflow: bool = True,
         config_check: Optional[str] = "navllm.validate.check_config",
         not_in_trial_config: Sequence[str] = NOT_IN_TRIAL_CONFIG,
+        launch_trials: Optional[int] = None,
     ) -> None:
         def plain(node: Any) -> Dict[str, Any]:
             if isinstance(node, DictConfig):
@@ -96,6 +98,8 @@ class OptunaSweeperImpl(Sweeper):
             )
         if int(n_trials) < 1:
             raise ValueError(f"hydra.sweeper.n_trials={n_trials}: must be >= 1")
+        if launch_trials is not None and int(launch_trials) < 1:
+            raise ValueError(f"hydra.sweeper.launch_trials={launch_trials}: must be >= 1 (or null)")
         if n_jobs is not None and int(n_jobs) < 1:
             raise ValueError(f"hydra.sweeper.n_jobs={n_jobs}: must be >= 1 (or null)")
         self.study_name = str(study_name)
@@ -103,6 +107,7 @@ class OptunaSweeperImpl(Sweeper):
         self.direction = direction
         self.objective = str(objective)
         self.n_trials = int(n_trials)
+        self.launch_trials = None if launch_trials is None else int(launch_trials)
         self.n_jobs_setting = None if n_jobs is None else int(n_jobs)
         self.sampler_spec = plain(sampler)
         self.pruner_spec = plain(pruner)
@@ -170,21 +175,24 @@ class OptunaSweeperImpl(Sweeper):
 
         parent = self._open_parent_run()
         log.info(
-            "study %s in %s: %d of %d trials exist; %s %s over %s; %d trial(s) per batch",
+            "study %s in %s: %d of %d trials exist; %s %s over %s; %d trial(s) per batch%s",
             self.study_name, redact(self.storage_url), self._count(study), self.n_trials,
             self.direction, self.objective,
             ", ".join(f"{d.name}={d.describe()}" for d in self.dims), self.n_jobs,
+            "" if self.launch_trials is None else f", at most {self.launch_trials} in this launch",
         )
         in_flight: List[optuna.trial.Trial] = []
-        ran = 0
+        ran = admitted = 0
         status = "FAILED"
         sigterm = _SigtermUnwinds()
         try:
             while True:
+                room = self.n_jobs if self.launch_trials is None else min(self.n_jobs, self.launch_trials - admitted)
                 with sigterm.deferred():
-                    batch = self._admit(study, self.n_jobs, in_flight)
+                    batch = self._admit(study, room, in_flight) if room > 0 else []
                 if not batch:
                     break
+                admitted += len(batch)
                 overrides = [
                     self._job_overrides(trial.number, params, parent.run_id if parent else None)
                     for trial, params in batch
@@ -216,7 +224,8 @@ class OptunaSweeperImpl(Sweeper):
 
         summary = self._summary(study, ran)
         OmegaConf.save(OmegaConf.create(summary), sweep_dir / "optimization_results.yaml")
-        if summary["best_trial"] is None:  # a sweep that learnt nothing is no success
+        # a sweep that learnt nothing is no success, unless its trials still run in other launches
+        if summary["best_trial"] is None and not summary["trial_states"].get("RUNNING"):
             raise SystemExit(f"navllm: study {self.study_name} has no COMPLETE trial "
                              f"({summary['trial_states']}); each trial's log is in "
                              f"{sweep_dir}/<trial number>/")

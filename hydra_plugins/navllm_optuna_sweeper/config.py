@@ -56,6 +56,9 @@ class NavllmOptunaSweeperConf:
     # trials interrupted by their sweeper stopping), across all workers and launches:
     # relaunching resumes, raising it adds trials.
     n_trials: int = 10
+    # The most trials this launch adds (null: until the study holds n_trials). Several
+    # launches with it share a study's trials between them, e.g. navllm.ablate's sweep parts.
+    launch_trials: Optional[int] = None
     # Trials handed to the launcher per batch; null = the launcher's n_jobs (joblib) or
     # array_parallelism (submitit), else 1.
     n_jobs: Optional[int] = None
