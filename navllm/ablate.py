@@ -570,7 +570,8 @@ class Progress:
     row's seconds per episode of its last finished eval (a later round only evaluates: its
     training is cached), a sweep's computed seconds per val episode of its last finished part
     (its trials fine-tune too). A chain with no finished launch yet (its training still ahead) is
-    priced at the mean rate of those timed, and the ETA says how many such chains there are.
+    priced at the mean rate of those timed, and the ETA says how many such chains there are. A
+    running sweep's part, whose trials' progress its log does not count, is credited its time so far.
     On a resume, a row or sweep part already done is timed from its log (`log_paths`): the
     launch that computed it."""
 
@@ -580,6 +581,7 @@ class Progress:
         self.left = set(tasks) - done  # launches not yet ended
         self.finished = sum(t.episodes for t in done)
         self.running: dict[Task, Path] = {}
+        self.started_at: dict[Task, float] = {}  # a running sweep's part is credited its time so far
         self.seconds_per_episode: dict[str, float] = {}  # by chain
         for task in tasks:  # in plan order: a chain's latest round done prices it
             if task in done and task.episodes > 0 and log_paths and task in log_paths:
@@ -590,9 +592,11 @@ class Progress:
 
     def start(self, task: Task, log_path: Path) -> None:
         self.running[task] = log_path
+        self.started_at[task] = time.time()
 
     def end(self, task: Task) -> None:
         log_path = self.running.pop(task, None)
+        self.started_at.pop(task, None)
         self.finished += task.episodes
         self.left.discard(task)
         if log_path is not None and task.episodes > 0:
@@ -609,14 +613,23 @@ class Progress:
         if seconds is not None:
             self.seconds_per_episode[task.chain] = seconds / task.episodes
 
-    def eta(self, live: dict[Task, int]) -> str:
+    def eta(self, live: dict[Task, int], now: float | None = None) -> str:
+        """live: the episodes running rows have evaluated; a running sweep's part (its log shows
+        no episode count) is credited the seconds it has run."""
         if not self.left:
             return ""
         if not self.seconds_per_episode:
             return "ETA: once a first job is done"
         rate = self.seconds_per_episode
         guess = sum(rate.values()) / len(rate)  # a chain not yet timed: the mean rate of those timed
-        seconds = sum(max(0, t.episodes - live.get(t, 0)) * rate.get(t.chain, guess) for t in self.left)
+        now = time.time() if now is None else now
+
+        def left(t: Task) -> float:
+            price = max(0, t.episodes - live.get(t, 0)) * rate.get(t.chain, guess)
+            spent = now - self.started_at[t] if t.kind == "sweep" and t in self.started_at else 0.0
+            return max(0.0, price - spent)
+
+        seconds = sum(left(t) for t in self.left)
         eta = tqdm.format_interval(seconds / self.jobs)
         untimed = {t.chain for t in self.left if t.chain not in rate}
         return f"ETA {eta} ({len(untimed)} not yet timed)" if untimed else f"ETA {eta}"

@@ -357,6 +357,10 @@ def test_a_sweep_part_relaunched_with_its_trials_done_keeps_the_sweeps_price(tmp
             out.write("[2026-01-01 00:00:00,000][HYDRA] study mixing_weight-small: 2 of 2 trials exist\n")
         progress.end(sweep_1)
         assert progress.eta({}) == f"ETA {tqdm.format_interval((20 + 40 + 20 + 140) * 6)} (1 not yet timed)"
+        progress.start(sweep_2, tmp_path / "sweep_2.log")  # 20 val episodes, 120 s, of which 50 have run
+        now = progress.started_at[sweep_2] + 50.0
+        assert progress.eta({}, now) == f"ETA {tqdm.format_interval((20 + 40 + 140) * 6 + 70)} (1 not yet timed)"
+        assert progress.eta({}, now + 100.0) == f"ETA {tqdm.format_interval((20 + 40 + 140) * 6)} (1 not yet timed)"
     finally:
         progress.close()
 
