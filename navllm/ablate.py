@@ -24,8 +24,8 @@ unsplit evaluation, and an interrupted ablation resumes at the next round. The r
 comes with their first round, before any second one; the sweep's trials are spread over the
 rounds but the last. A sweep's parts run one after the other, except where its sampler gives
 trial n the same point whatever ran before (a seeded grid or random sampler, `parallel_sweeps`):
-then a part starts beside the one before it when no row is ready, so the last parts do not
-keep a worker idle at the end.
+then each trial is a launch of its own, which starts beside the one before it when no row is
+ready, so the last trials do not keep a worker idle at the end.
 
 Each launch's output is appended to `<ablate.log_dir>/<job>[_round_k].log` (a resumed job's
 earlier attempts stay above, each from its "$ <command>" line); the console shows a line
@@ -423,8 +423,8 @@ def plan_rounds(jobs_order: list[str], rounds: list[int], sweep_trials: int, val
     relaunches the sweep with a larger `n_trials`; the study keeps the earlier trials), so the
     sweep is done before the last round, whose `best:` jobs evaluate its best point on every
     test episode. A sweep of `parallel_sweeps` (its points do not depend on earlier trials'
-    results) launches each part with the study's whole `n_trials` and `launch_trials` (the part's
-    own), so that its parts can run at once. One round: the jobs in `jobs_order`'s own order."""
+    results) has a launch per trial (the study's whole `n_trials`, `launch_trials=1`), so that
+    its trials can run at once. One round: the jobs in `jobs_order`'s own order."""
     last = len(rounds)
     parts = max(last - 1, 1)
     trials = sorted({math.ceil(sweep_trials * (p + 1) / parts) for p in range(parts)})
@@ -434,20 +434,21 @@ def plan_rounds(jobs_order: list[str], rounds: list[int], sweep_trials: int, val
         label = f"{job} round {k}" if last > 1 else job
         return Task(job, k, extra, rounds[k - 1] - (rounds[k - 2] if k > 1 else 0), label)
 
-    def sweep_part(job: str, p: int) -> Task:
+    def sweep_part(job: str, p: int) -> list[Task]:
         done = trials[p - 2] if p > 1 else 0
+        if split_job(job)[0] in parallel_sweeps and len(trials) > 1:  # a launch per trial, any of them at once
+            extra = (f"hydra.sweeper.n_trials={trials[-1]}", "hydra.sweeper.launch_trials=1")
+            return [Task(job, p, extra, val_episodes, f"{job} trial {n}", n) for n in range(done + 1, trials[p - 1] + 1)]
         label = f"{job} trials {done + 1}-{trials[p - 1]}" if len(trials) > 1 else job
-        extra = (f"hydra.sweeper.n_trials={trials[p - 1]}",)
-        if split_job(job)[0] in parallel_sweeps and len(trials) > 1:
-            extra = (f"hydra.sweeper.n_trials={trials[-1]}", f"hydra.sweeper.launch_trials={trials[p - 1] - done}")
-        return Task(job, p, extra, (trials[p - 1] - done) * val_episodes, label, trials[p - 1])
+        return [Task(job, p, (f"hydra.sweeper.n_trials={trials[p - 1]}",), (trials[p - 1] - done) * val_episodes,
+                     label, trials[p - 1])]
 
     def best(job: str) -> Task:
         return Task(job, last, (), rounds[-1], job)
 
     if last == 1:
-        make = {"row": lambda job: row(job, 1), "sweep": lambda job: sweep_part(job, 1), "best": best}
-        return [make[job_kind(job)](job) for job in jobs_order]
+        make = {"row": lambda job: [row(job, 1)], "sweep": lambda job: sweep_part(job, 1), "best": lambda job: [best(job)]}
+        return [task for job in jobs_order for task in make[job_kind(job)](job)]
     def in_round(job: str, k: int) -> bool:  # a row that sets its own eval.episodes is evaluated whole
         own = any(o.startswith("eval.episodes=") for o in split_job(job)[1])
         return job_kind(job) == "row" and (k == last or not own)
@@ -456,7 +457,7 @@ def plan_rounds(jobs_order: list[str], rounds: list[int], sweep_trials: int, val
     for k in range(1, last + 1):
         tasks += [row(job, k) for job in jobs_order if in_round(job, k)]
         if k <= len(trials):
-            tasks += [sweep_part(job, k) for job in jobs_order if job_kind(job) == "sweep"]
+            tasks += [task for job in jobs_order if job_kind(job) == "sweep" for task in sweep_part(job, k)]
     return tasks + [best(job) for job in jobs_order if job_kind(job) == "best"]
 
 

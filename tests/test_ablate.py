@@ -224,6 +224,14 @@ def test_rounds_put_every_rows_training_first_and_the_sweep_before_the_last_roun
     assert tasks[-1].label == "best:mixing_weight" and tasks[-1].extra == ()
     # the work the progress bar counts: every row's 200 test episodes once, 6 trials' val episodes, best's
     assert sum(t.episodes for t in tasks) == 200 * len(rows) + 6 * 60 + 200
+    # the mixing sweep's seeded grid (its default): a launch per trial, at the same places
+    assert ablate.parallel_sweeps(ablate.expand_jobs(cfg), ["profile=small"]) == {"sweep:mixing_weight"}
+    grid = ablate.plan_rounds(ablate.expand_jobs(cfg), rounds, 6, 60, frozenset({"sweep:mixing_weight"}))
+    trials = [(i, t.label, t.extra, t.study_trials) for i, t in enumerate(grid) if t.kind == "sweep"]
+    launch = ("hydra.sweeper.n_trials=6", "hydra.sweeper.launch_trials=1")
+    assert trials == [(len(rows) + n - 1, f"sweep:mixing_weight trial {n}", launch, n) for n in (1, 2, 3)] + \
+                     [(2 * len(rows) + n - 1, f"sweep:mixing_weight trial {n}", launch, n) for n in (4, 5, 6)]
+    assert sum(t.episodes for t in grid) == sum(t.episodes for t in tasks)
     # one round (tiny's default): the jobs as jobs_order has them, unsplit
     tiny = load_config(["profile=tiny"])
     assert [t.label for t in ablate.plan_rounds(ablate.expand_jobs(tiny), ablate.check_rounds(tiny), 3, 8)] == \
@@ -232,9 +240,9 @@ def test_rounds_put_every_rows_training_first_and_the_sweep_before_the_last_roun
         ablate.check_rounds(load_config(["profile=small", "ablate.round_homes=[0]"]))
 
 
-def _schedule(tmp_path, monkeypatch, sweep: str, first_part_runs_until: str):
-    """Play an ablation of il and `sweep` in three rounds (two sweep parts) on two workers, with
-    a stand-in for each job's process: the sweep's first part runs until the launch
+def _schedule(tmp_path, monkeypatch, sweep: str, first_part: str, first_part_runs_until: str):
+    """Play an ablation of il and `sweep` (two trials) in three rounds on two workers, with a
+    stand-in for each job's process: the sweep's launch `first_part` runs until the launch
     `first_part_runs_until` starts (30 s at most). The launches' start and end times and commands."""
     starts, ends, commands = {}, {}, {}
     awaited = threading.Event()
@@ -244,7 +252,7 @@ def _schedule(tmp_path, monkeypatch, sweep: str, first_part_runs_until: str):
         starts[label], commands[label] = time.monotonic(), command
         if label == first_part_runs_until:
             awaited.set()
-        if label.endswith("trials_1-1"):
+        if label == first_part:
             awaited.wait(timeout=30.0)
         ends[label] = time.monotonic()
         return 0, 0.0
@@ -263,19 +271,20 @@ def test_a_launch_waiting_for_its_chain_holds_no_worker(tmp_path, monkeypatch):
     sweep = "sweep:mixing_weight hydra.sweeper.sampler.name=tpe"  # its points depend on the trials before
     prefix = "sweep_mixing_weight_hydra.sweeper.sampler.name=tpe_trials"
     first_part, second_part = f"{prefix}_1-1", f"{prefix}_2-2"
-    starts, ends, commands = _schedule(tmp_path, monkeypatch, sweep, "il_round_3")
+    starts, ends, commands = _schedule(tmp_path, monkeypatch, sweep, first_part, "il_round_3")
     assert set(starts) == {"il_round_1", "il_round_2", "il_round_3", first_part, second_part}
     assert starts["il_round_3"] < ends[first_part] <= starts[second_part]
     assert commands[second_part][-1] == "hydra.sweeper.n_trials=2"  # the study's trials once it is done
 
 
-def test_a_grid_sweeps_parts_run_at_once_when_no_row_is_ready(tmp_path, monkeypatch):
-    """The mixing sweep's seeded grid gives trial n its point whatever ran before: its second part
-    starts beside the first once round 3's row has started, each part adding its own trial."""
-    first_part, second_part = "sweep_mixing_weight_trials_1-1", "sweep_mixing_weight_trials_2-2"
-    starts, ends, commands = _schedule(tmp_path, monkeypatch, "sweep:mixing_weight", second_part)
-    assert starts["il_round_3"] < starts[second_part] < ends[first_part]
-    for part in (first_part, second_part):
+def test_a_grid_sweeps_trials_run_at_once_when_no_row_is_ready(tmp_path, monkeypatch):
+    """The mixing sweep's seeded grid gives trial n its point whatever ran before: each trial is a
+    launch, and the second starts beside the first once round 3's row has started."""
+    first, second = "sweep_mixing_weight_trial_1", "sweep_mixing_weight_trial_2"
+    starts, ends, commands = _schedule(tmp_path, monkeypatch, "sweep:mixing_weight", first, second)
+    assert set(starts) == {"il_round_1", "il_round_2", "il_round_3", first, second}
+    assert starts["il_round_3"] < starts[second] < ends[first]
+    for part in (first, second):
         assert commands[part][-2:] == ["hydra.sweeper.n_trials=2", "hydra.sweeper.launch_trials=1"]
 
 def test_a_resumed_ablation_builds_no_superseded_interim_report():
