@@ -707,16 +707,13 @@ def main(overrides: list[str]) -> int:
     def sweep_of(task: Task) -> str:
         return task.chain[len(SWEEP_PREFIX):]
 
-    def trials_of(task: Task) -> int:
-        return task.study_trials
-
     # Launches with nothing to compute: done here, without a process each.
     cached: dict[Task, str] = {}  # task -> what the console says of it
     if cfg.ablate.reuse_check:
         for task in tasks:
             if task.kind == "sweep":
-                if sweep_is_complete(sweep_of(task), best_overrides(task.job), Path.cwd(), trials_of(task)):
-                    cached[task] = f"its study already holds its {trials_of(task)} trials"
+                if sweep_is_complete(sweep_of(task), best_overrides(task.job), Path.cwd(), task.study_trials):
+                    cached[task] = f"its study already holds its {task.study_trials} trials"
                 continue
             best = None
             if task.kind == "best":
