@@ -308,8 +308,9 @@ def llm_stage(ctx: RunContext, world: StageOutput) -> StageOutput | None:
         mlflow.log_artifact(str(out / CORPUS_FILE))
         return {"corpus_homes": len(homes)}
 
-    # version 2: the corpus is text about the train homes (no answers), so it reads the world
-    return run_stage(ctx, "llm", build_cfg, {"world": world}, compute, version=2)
+    # version 2: the corpus is text about the train homes (no answers), so it reads the world;
+    # 3: linear layers by oneDNN (navllm.models.onednn_linear), so every NavLLM stage after it differs
+    return run_stage(ctx, "llm", build_cfg, {"world": world}, compute, version=3)
 
 
 def llm_config(cfg: DictConfig, llm: StageOutput | None) -> dict:
@@ -345,7 +346,8 @@ def obs_encoder_stage(ctx: RunContext, world: StageOutput, demos: StageOutput) -
         return {"frames": sum(len(a["actions"]) for a in arrays)}
 
     config = {"obs_encoder": cfg.obs_encoder, "sim_image_size": cfg.sim.image_size}
-    return run_stage(ctx, "obs_encoder", config, {"world": world, "demos": demos}, compute)
+    # version 2: linear layers by oneDNN (navllm.models.onednn_linear)
+    return run_stage(ctx, "obs_encoder", config, {"world": world, "demos": demos}, compute, version=2)
 
 
 def load_obs_encoder_of(cfg: DictConfig, obs_enc: StageOutput | None):

@@ -35,6 +35,8 @@ import torch
 from omegaconf import MISSING
 from torch import nn
 
+from navllm.models.onednn_linear import route_linears
+
 TRAINABLE = ("projections", "lora", "all")
 SPECIAL_TOKENS = ["<pad>", "<s>", "</s>", "<unk>"]
 
@@ -249,7 +251,7 @@ def build_tiny_llm(out_dir, cfg, homes: list | None = None, log=print) -> Path:
         max_position_embeddings=int(_get(cfg, "max_position_embeddings", 512)),
         bos_token_id=tokenizer.bos_token_id, eos_token_id=tokenizer.eos_token_id,
         pad_token_id=tokenizer.pad_token_id, tie_word_embeddings=True, attention_dropout=0.0)
-    model = LlamaForCausalLM(config)
+    model = route_linears(LlamaForCausalLM(config))
     pre = _get(cfg, "pretrain", {}) or {}
     steps = int(_get(pre, "steps", 0))
     if steps > 0:
@@ -344,7 +346,7 @@ def load_llm(cfg, cache_dir=".navllm_cache", log=print):
         tokenizer.pad_token = tokenizer.unk_token if tokenizer.unk_token is not None else tokenizer.eos_token
     if tokenizer.eos_token_id is None:
         raise ValueError(f"the tokenizer in llm.path={str(path)!r} has no eos token; answers need one to end")
-    model.eval()
+    route_linears(model).eval()
     set_trainable(model, _get(cfg, "trainable", "projections"), _get(cfg, "lora", {}))
     return model, tokenizer
 

@@ -60,6 +60,7 @@ from navllm.models.decoding import (AnswerTemplate, FixedBatch, PrefixCache, ans
                                     digit_distributions, expected_hundredths, fixed_batches, generate_answers,
                                     score_actions)
 from navllm.models.llm import compute_kept_positions_only
+from navllm.models.onednn_linear import route_linears
 from navllm.models.prompt import HISTORY_BLOCKS, Prompter, splice
 from navllm.models.targets import DIRECT_TARGETS, check_mix_weight
 from navllm.sim.actions import NUM_ACTIONS
@@ -217,6 +218,7 @@ class NavLLM(nn.Module):
         self.template = AnswerTemplate(tokenizer)
         self.prefix_cache = PrefixCache(llm)  # the prompts' leading text, computed once (act, constrained)
         self.rng = np.random.default_rng(int(_get(cfg, "seed", 0)))
+        route_linears(self)  # the LLM, projections and encoder: ~2x faster fp32 products on AMD CPUs
 
     # ------------------------------------------------------------------ building blocks
     @property

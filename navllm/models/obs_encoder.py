@@ -31,6 +31,7 @@ from omegaconf import MISSING
 from torch import nn
 
 from navllm import checkpoints
+from navllm.models.onednn_linear import route_linears
 
 OBS_ENCODER_DIR = "obs_encoder"  # what pretrain_obs_encoder writes into its workdir
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)  # BLIP-2's image normalisation
@@ -120,6 +121,7 @@ class ObsEncoder(nn.Module):
         self.image_size = int(image_size)
         self.register_buffer("mean", torch.tensor(mean, dtype=torch.float32).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(std, dtype=torch.float32).view(1, 3, 1, 1), persistent=False)
+        route_linears(self)
 
     @property
     def num_queries(self) -> int:
@@ -267,6 +269,7 @@ class PretrainHeads(nn.Module):
         self.presence = nn.Linear(num_queries * dim, N_SEM)
         self.cells = nn.Linear(num_queries * dim, grid * grid * N_SEM)
         self.depth = nn.Linear(num_queries * dim, grid * grid)
+        route_linears(self)
 
     def forward(self, feats):
         h = self.norm(feats.flatten(1))
