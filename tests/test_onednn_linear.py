@@ -66,3 +66,14 @@ def test_a_linear_subclass_keeps_its_own_forward():
 
     layer = route_linears(nn.Sequential(Doubled(128, 128)))[0]
     assert type(layer) is Doubled
+
+
+def test_bench_linear_prints_both_rates_per_shape(capsys):
+    import json
+
+    from navllm.bench.linear import SHAPES, main
+
+    assert main(["--seconds", "0.02"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert [(s["rows"], s["in"], s["out"]) for s in out["shapes"]] == list(SHAPES)
+    assert all(s["mkl_gflops"] > 0 and s["onednn_gflops"] > 0 and s["max_abs_diff"] < 1e-3 for s in out["shapes"])
