@@ -32,6 +32,8 @@ def test_a_routed_layer_computes_what_f_linear_does_forward_and_backward(shape):
     torch.testing.assert_close(x2.grad, x.grad, rtol=1e-5, atol=1e-4)
     torch.testing.assert_close(routed.weight.grad, plain.weight.grad, rtol=1e-5, atol=1e-3)
     torch.testing.assert_close(routed.bias.grad, plain.bias.grad, rtol=1e-5, atol=1e-4)
+    with torch.no_grad():  # evaluation's path, without an autograd node: the same product
+        assert torch.equal(routed(x2), y2)
 
 
 def test_a_few_rows_a_narrow_input_or_autocast_take_f_linear_bit_for_bit():

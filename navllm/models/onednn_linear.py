@@ -60,7 +60,10 @@ def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = No
     if (x.device.type == "cpu" and x.dtype == weight.dtype == torch.float32 and x.dim() >= 2
             and x.shape[-1] >= MIN_WIDTH and x.numel() >= MIN_ROWS * x.shape[-1]
             and not torch.is_autocast_enabled("cpu")):
-        return _OneDNNLinear.apply(x, weight, bias)
+        if torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad
+                                        or (bias is not None and bias.requires_grad)):
+            return _OneDNNLinear.apply(x, weight, bias)
+        return _onednn(x, weight, bias)  # nothing to differentiate: no autograd node's overhead
     return F.linear(x, weight, bias)
 
 
