@@ -24,8 +24,9 @@ unsplit evaluation, and an interrupted ablation resumes at the next round. The r
 comes with their first round, before any second one; the sweep's trials are spread over the
 rounds but the last. A sweep's parts run one after the other, except where its sampler gives
 trial n the same point whatever ran before (a seeded grid or random sampler, `parallel_sweeps`):
-then each trial is a launch of its own, which starts beside the one before it when no row is
-ready, so the last trials do not keep a worker idle at the end.
+then each trial is a launch of its own that waits for no other, so the sweep (the longest
+chain: a fine-tune and a val evaluation a trial) is not played one trial at a time while the
+rows run out, with a worker idle at the end.
 
 Each launch's output is appended to `<ablate.log_dir>/<job>[_round_k].log` (a resumed job's
 earlier attempts stay above, each from its "$ <command>" line); the console shows a line
@@ -423,8 +424,9 @@ def plan_rounds(jobs_order: list[str], rounds: list[int], sweep_trials: int, val
     relaunches the sweep with a larger `n_trials`; the study keeps the earlier trials), so the
     sweep is done before the last round, whose `best:` jobs evaluate its best point on every
     test episode. A sweep of `parallel_sweeps` (its points do not depend on earlier trials'
-    results) has a launch per trial (the study's whole `n_trials`, `launch_trials=1`), so that
-    its trials can run at once. One round: the jobs in `jobs_order`'s own order."""
+    results) has a launch per trial (the study's whole `n_trials`, `launch_trials=1`) that waits
+    for no other launch, so that its trials run at once and the sweep, the longest chain, does not
+    run one trial at a time into the last round. One round: the jobs in `jobs_order`'s own order."""
     last = len(rounds)
     parts = max(last - 1, 1)
     trials = sorted({math.ceil(sweep_trials * (p + 1) / parts) for p in range(parts)})
@@ -550,16 +552,12 @@ def interim_reports_due(left: dict[int, int]) -> list[int]:
     return [k for k in range(1, last) if left[k + 1] > 0]
 
 
-def next_ready(queue: list[Task], before: dict[Task, tuple[Task, ...]], ended: set[Task],
-               ahead: frozenset[Task] = frozenset()) -> Task | None:
-    """The first task of `queue` (plan order) whose chain's previous launches have ended; when
-    none is, the first of `ahead` (a parallel sweep's parts) in the queue. A launch waiting for
-    its chain holds no worker: round k+1's rows start while the sweep's part planned before them
-    is still running (a later part of the sweep would otherwise wait in a worker). A parallel
-    sweep's part runs beside the part before it only when no row is ready: a worker that would
-    otherwise idle at the end of the ablation."""
-    ready = next((t for t in queue if all(b in ended for b in before.get(t, ()))), None)
-    return ready if ready is not None else next((t for t in queue if t in ahead), None)
+def next_ready(queue: list[Task], before: dict[Task, tuple[Task, ...]], ended: set[Task]) -> Task | None:
+    """The first task of `queue` (plan order) whose chain's previous launches have ended. A
+    launch waiting for its chain holds no worker: round k+1's rows start while the sweep's part
+    planned before them is still running (a later part of the sweep would otherwise wait in a
+    worker)."""
+    return next((t for t in queue if all(b in ended for b in before.get(t, ()))), None)
 
 
 class Progress:
@@ -688,17 +686,19 @@ def main(overrides: list[str]) -> int:
 
     failed, started = [], time.time()
     log_paths = {t: log_dir / f"{t.label.replace(':', '_').replace(' ', '_')}.log" for t in tasks}
-    # a task -> what it waits for: its row's previous round, the sweep's part before; a best point every part
+    # a task -> what it waits for: its row's previous round, the sweep's part before (a parallel
+    # sweep's trial: nothing, its point is its trial number's); a best point every part
     before: dict[Task, tuple[Task, ...]] = {}
     latest: dict[str, Task] = {}
     for task in tasks:
         if task.kind == "best":  # a second seed's best point waits for the sweep, not for the first's
             before[task] = tuple(t for t in tasks if t.kind == "sweep" and t.chain == task.chain)
             continue
+        if task.kind == "sweep" and split_job(task.job)[0] in parallel:
+            continue
         if task.chain in latest:
             before[task] = (latest[task.chain],)
         latest[task.chain] = task
-    ahead = frozenset(t for t in tasks if t.kind == "sweep" and split_job(t.job)[0] in parallel)
 
     def best_overrides(job: str) -> list[str]:
         name, job_overrides = split_job(job)
@@ -773,7 +773,7 @@ def main(overrides: list[str]) -> int:
             tqdm.write(f"{task.label}: nothing to run, {what}")
         try:
             while queue or running:
-                while len(running) < n_jobs and (task := next_ready(queue, before, ended, ahead)) is not None:
+                while len(running) < n_jobs and (task := next_ready(queue, before, ended)) is not None:
                     queue.remove(task)
                     futures[task] = pool.submit(play, task)
                     running[futures[task]] = task

@@ -277,13 +277,15 @@ def test_a_launch_waiting_for_its_chain_holds_no_worker(tmp_path, monkeypatch):
     assert commands[second_part][-1] == "hydra.sweeper.n_trials=2"  # the study's trials once it is done
 
 
-def test_a_grid_sweeps_trials_run_at_once_when_no_row_is_ready(tmp_path, monkeypatch):
+def test_a_grid_sweeps_trials_wait_for_no_other_launch(tmp_path, monkeypatch):
     """The mixing sweep's seeded grid gives trial n its point whatever ran before: each trial is a
-    launch, and the second starts beside the first once round 3's row has started."""
+    launch that waits for nothing, so the second (planned after round 2's row) starts beside the
+    first, before round 3's row."""
     first, second = "sweep_mixing_weight_trial_1", "sweep_mixing_weight_trial_2"
     starts, ends, commands = _schedule(tmp_path, monkeypatch, "sweep:mixing_weight", first, second)
     assert set(starts) == {"il_round_1", "il_round_2", "il_round_3", first, second}
-    assert starts["il_round_3"] < starts[second] < ends[first]
+    assert starts["il_round_2"] < starts[second] < ends[first]
+    assert starts[second] < starts["il_round_3"]
     for part in (first, second):
         assert commands[part][-2:] == ["hydra.sweeper.n_trials=2", "hydra.sweeper.launch_trials=1"]
 
