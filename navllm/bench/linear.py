@@ -14,7 +14,7 @@ import sys
 import time
 
 # (rows, in, out): the fine-tuning batch (6 prompts of ~281 positions) through the LLM's
-# attention and MLP, the Q-Former's 6 x 32 queries, and an evaluation batch of 8 frames' patches
+# attention and MLP, the Q-Former's 6 x 32 queries, and a few hundred rows into a wider layer
 SHAPES = ((1686, 128, 128), (1686, 128, 256), (1686, 256, 128), (192, 128, 128), (512, 128, 384))
 
 

@@ -218,7 +218,7 @@ class NavLLM(nn.Module):
         self.template = AnswerTemplate(tokenizer)
         self.prefix_cache = PrefixCache(llm)  # the prompts' leading text, computed once (act, constrained)
         self.rng = np.random.default_rng(int(_get(cfg, "seed", 0)))
-        route_linears(self)  # the LLM, projections and encoder: ~2x faster fp32 products on AMD CPUs
+        route_linears(self)  # its projections (the LLM and encoder route themselves): navllm.models.onednn_linear
 
     # ------------------------------------------------------------------ building blocks
     @property
