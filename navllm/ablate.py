@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import json
 import logging
 import math
 import re
@@ -653,6 +654,48 @@ class Progress:
         self.bar.close()
 
 
+class WallClock:
+    """The ablation's wall time over its pieces: each invocation (piece) appends its start to
+    `<log_dir>/wall_clock.json` and rewrites its last-seen time every `every` seconds, so a piece
+    cut off without a word (a closed laptop, a killed session) still counts up to its last beat.
+    An ablation that completes with no failed job marks the file done; the next invocation then
+    starts a new one.
+    `minutes()` is the sum over pieces: the ablation's wall time, the gaps between pieces left out."""
+
+    def __init__(self, path: Path, every: float = 30.0):
+        self.path, self.every = path, every
+        self.pieces: list[dict] = []
+        with contextlib.suppress(FileNotFoundError, ValueError, KeyError, TypeError):
+            record = json.loads(path.read_text())
+            if not record["done"]:
+                self.pieces = [{"start": float(p["start"]), "end": float(p["end"])} for p in record["pieces"]]
+        now = time.time()
+        self.pieces.append({"start": now, "end": now})
+        self.written = 0.0
+        self.beat(force=True)
+
+    def beat(self, force: bool = False, done: bool = False) -> None:
+        now = time.time()
+        self.pieces[-1]["end"] = now
+        if force or done or now - self.written >= self.every:
+            tmp = self.path.with_name(self.path.name + ".tmp")
+            tmp.write_text(json.dumps({"done": done, "pieces": self.pieces}, indent=1))
+            tmp.replace(self.path)
+            self.written = now
+
+    def minutes(self) -> float:
+        self.pieces[-1]["end"] = time.time()
+        return sum(p["end"] - p["start"] for p in self.pieces) / 60
+
+    def describe(self) -> str:
+        """"12.3 min" for one piece, else "75.0 min over 2 pieces (60.0 + 15.0)"."""
+        total = self.minutes()
+        if len(self.pieces) == 1:
+            return f"{total:.1f} min"
+        each = " + ".join(f"{(p['end'] - p['start']) / 60:.1f}" for p in self.pieces)
+        return f"{total:.1f} min over {len(self.pieces)} pieces ({each})"
+
+
 def main(overrides: list[str]) -> int:
     logging.basicConfig(level=logging.INFO, format="[%(asctime)s][%(name)s] %(message)s")
     composed.cache_clear()  # conf/ may have changed since an earlier call in this process
@@ -684,7 +727,7 @@ def main(overrides: list[str]) -> int:
         exit_on_config_error(lambda: submitit_executor(cluster, launcher, log_dir / ".submitit", "check"))
         runner = submitit_runner(cluster, launcher, log_dir / ".submitit", tqdm.write)
 
-    failed, started = [], time.time()
+    failed, clock = [], WallClock(log_dir / "wall_clock.json")
     log_paths = {t: log_dir / f"{t.label.replace(':', '_').replace(' ', '_')}.log" for t in tasks}
     # a task -> what it waits for: its row's previous round, the sweep's part before (a parallel
     # sweep's trial: nothing, its point is its trial number's); a best point every part
@@ -760,7 +803,7 @@ def main(overrides: list[str]) -> int:
         try:
             report = interim_report(cfg, rounds[k - 1], overrides)
             first = report.markdown.read_text().splitlines()[0]
-            tqdm.write(f"round {k} of {len(rounds)} done after {(time.time() - started) / 60:.1f} min: "
+            tqdm.write(f"round {k} of {len(rounds)} done after {clock.describe()}: "
                        f"{report.markdown} ({first})")
         except Exception as error:  # noqa: BLE001 - an interim report never stops the ablation
             tqdm.write(f"round {k} of {len(rounds)}: no interim report ({type(error).__name__}: {error})")
@@ -794,6 +837,7 @@ def main(overrides: list[str]) -> int:
                 while reports_due and all(left[k] == 0 for k in range(1, reports_due[0] + 1)):
                     report_round(reports_due.pop(0))
                 progress.refresh()
+                clock.beat()
         except KeyboardInterrupt:  # Ctrl-C: no job starts after it; the running ones get it too (one process group)
             interrupted.set()
             unstarted = [task.label for task in queue]
@@ -803,7 +847,8 @@ def main(overrides: list[str]) -> int:
         finally:
             progress.close()
     if interrupted.is_set():
-        log.info("ablation interrupted after %.1f min; no report", (time.time() - started) / 60)
+        clock.beat(force=True)
+        log.info("ablation interrupted after %s; no report", clock.describe())
         return 130
 
     report = None
@@ -811,7 +856,8 @@ def main(overrides: list[str]) -> int:
         from navllm.report import build_report
 
         report = build_report(cfg, overrides=overrides)
-    log.info("ablation done in %.1f min%s", (time.time() - started) / 60,
+    clock.beat(done=not failed)  # a rerun after a failure goes on counting
+    log.info("ablation done in %s%s", clock.describe(),
              f"; failed: {', '.join(failed)}" if failed else "")
     if report is not None:
         log.info("report: %s (MLflow run %s)", report.markdown, report.run_id)

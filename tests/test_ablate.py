@@ -1,5 +1,6 @@
 """The ablation runner: jobs as parallel `navllm.run` processes sharing stages through the
 cache, a failing job reported with its log and the others finished, a rerun computing nothing."""
+import json
 import os
 import signal
 import subprocess
@@ -47,6 +48,8 @@ def test_parallel_jobs_share_stages_and_a_failing_job_does_not_stop_the_rest(tmp
     assert sum(log.count("stage world_train  computing") for log in logs) == 1
     assert sum(log.count("stage world_train  reused") for log in logs) == 1
     assert [r.data.tags["navllm.variant"] for r in _eval_runs(tmp_path)] == ["semexp"]
+    clock = json.loads((tmp_path / "logs" / "wall_clock.json").read_text())
+    assert clock["done"] is False and len(clock["pieces"]) == 1  # a failed job: its rerun goes on counting
 
     # an unknown job fails the ablation before any job starts, in one line
     with pytest.raises(SystemExit) as stopped:
@@ -61,6 +64,8 @@ def test_parallel_jobs_share_stages_and_a_failing_job_does_not_stop_the_rest(tmp
     assert ablate.main(_overrides(tmp_path, ["semexp", "rl"], jobs=1)) == 0
     out = capsys.readouterr().out
     assert "semexp: nothing to run, every stage cached" in out and "rl: done" in out
+    clock = json.loads((tmp_path / "logs" / "wall_clock.json").read_text())
+    assert clock["done"] is True and len(clock["pieces"]) == 2
     assert ablate.main(_overrides(tmp_path, ["semexp", "rl"], jobs=1)) == 0
     out = capsys.readouterr().out
     for job in ("semexp", "rl"):
@@ -70,9 +75,25 @@ def test_parallel_jobs_share_stages_and_a_failing_job_does_not_stop_the_rest(tmp
         log = ablate.last_attempt(log)
         assert "computing" not in log and "stage eval         reused" in log
     assert len(_eval_runs(tmp_path)) == 2
+    assert len(json.loads((tmp_path / "logs" / "wall_clock.json").read_text())["pieces"]) == 1  # a new ablation
     # ablate.reuse_check=false launches every job all the same
     assert ablate.main([*_overrides(tmp_path, ["semexp"], jobs=1), "ablate.reuse_check=false"]) == 0
     assert "semexp: done" in capsys.readouterr().out
+
+
+def test_the_wall_clock_adds_up_an_ablations_pieces_and_leaves_out_the_gaps(tmp_path):
+    path = tmp_path / "wall_clock.json"
+    t0 = time.time() - 3 * 3600  # two earlier pieces, 60 and 15 min, with a 20-min gap between them
+    pieces = [{"start": t0, "end": t0 + 3600}, {"start": t0 + 4800, "end": t0 + 5700}]
+    path.write_text(json.dumps({"done": False, "pieces": pieces}))
+    clock = ablate.WallClock(path)
+    assert clock.minutes() == pytest.approx(75.0, abs=0.1)
+    assert clock.describe().startswith("75.0 min over 3 pieces (60.0 + 15.0 + 0.0)")
+    clock.beat(done=True)
+    assert json.loads(path.read_text())["done"] is True
+    assert ablate.WallClock(path).describe() == "0.0 min"  # done: the next invocation starts anew
+    path.write_text("{not json")  # an unreadable record is started anew, not an error
+    assert len(ablate.WallClock(path).pieces) == 1
 
 
 def _sigint_as_at_a_terminal() -> None:

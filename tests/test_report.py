@@ -670,8 +670,10 @@ def test_stage_times_sum_each_stages_computed_runs(tmp_path):
     assert table.loc["eval", "longest_variant"] == "full"
     assert table["share"].sum() == pytest.approx(1.0)
     assert times.span_min == pytest.approx(41.0) and times.runs == 4
+    assert times.busy_min == pytest.approx(36.0)  # 0-35 and 40-41: the gap 35-40 left out
     md = markdown_stage_times(times)
     assert "| train_il | 1 | 30.0 | 81% | 30.0 (il) |" in md
+    assert "41.0 min, of which 36.0 with some stage computing" in md
 
 
 def test_report_says_where_the_time_goes(store):

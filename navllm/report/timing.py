@@ -3,7 +3,7 @@
 Each computed stage is one FINISHED MLflow run (tag `navllm.stage`); a stage reused from the
 cache logs no run, so the table sums what was really computed. Runs of parallel jobs overlap, so
 the stage times add up to more than the wall time; `span` (first start to last end) is the
-store's wall time when one ablation filled it.
+store's wall time when one ablation filled it in one piece, `busy` the time some stage computed.
 """
 from __future__ import annotations
 
@@ -22,6 +22,7 @@ STAGE_TAG = "navllm.stage"
 class StageTimes:
     table: pd.DataFrame  # one row per stage: runs, minutes (sum), share, longest (min), variant of the longest
     span_min: float      # first start to last end, minutes
+    busy_min: float      # minutes in which some stage was computing (the span less its gaps)
     runs: int
 
 
@@ -57,14 +58,27 @@ def stage_times(client: MlflowClient, experiment_id: str, profile: str | None = 
     }).sort_values("minutes", ascending=False)
     table["share"] = table["minutes"] / table["minutes"].sum()
     span = (runs["end"].max() - runs["start"].min()) / 60000.0
-    return StageTimes(table.reset_index(), float(span), len(runs))
+    return StageTimes(table.reset_index(), float(span), busy_minutes(runs[["start", "end"]].to_numpy()), len(runs))
+
+
+def busy_minutes(intervals) -> float:
+    """The length of the union of (start, end) intervals in ms, in minutes: a store filled in
+    pieces, or by ablations days apart, reads its working time without the gaps."""
+    total, reach = 0.0, None
+    for start, end in sorted(map(tuple, intervals)):
+        if reach is None or start > reach:
+            total, reach = total + (end - start), end
+        elif end > reach:
+            total, reach = total + (end - reach), end
+    return total / 60000.0
 
 
 def markdown_stage_times(times: StageTimes | None) -> str:
     if times is None:
         return "No stage runs in this experiment."
-    lines = [f"{times.runs} computed stage runs; first start to last end: {times.span_min:.1f} min "
-             "(stages of parallel jobs overlap, so their minutes add up to more). Stages reused "
+    lines = [f"{times.runs} computed stage runs; first start to last end: {times.span_min:.1f} min, of which "
+             f"{times.busy_min:.1f} with some stage computing (the rest: gaps between pieces or runs, job "
+             "start-up). Stages of parallel jobs overlap, so their minutes add up to more. Stages reused "
              "from the cache log no run and cost nothing here.", "",
              "| stage | runs | minutes | share | longest run (min, variant) |",
              "|---|---:|---:|---:|---|"]
