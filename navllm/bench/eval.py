@@ -20,6 +20,8 @@ with the IL policy (sampled, as eval.deterministic=false), and prints ONE JSON l
                            vector env's step and reset: pipes, shared-memory copies and waiting
                            for the worker's share), `other` (the evaluation loop's bookkeeping)
   decode_forwards_per_step LLM forwards per decoded batch
+  episodes_sha256          a digest of every NavLLM and IL episode record (actions, path, metrics):
+                           two code versions that act alike agree, to the last bit of the path
 
 The shares come from timers wrapped around those calls in this process; the worker's own
 rendering runs beside the caller's and shows only as the wait under `transfer`.
@@ -30,6 +32,8 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import hashlib
+import json
 import sys
 import time
 from collections import defaultdict
@@ -189,7 +193,9 @@ def run(args) -> dict:
             "il_eval_steps_per_s": round(il_steps / il_s, 2), "eval_over_llm_alone": round(eval_rate / alone_rate, 3),
             "shares": shares, "navllm_env_steps": steps, "il_env_steps": il_steps,
             "decode_forwards_per_step": round(float(np.mean(forwards)), 2) if forwards else None,
-            "navllm_success": round(float(np.mean([r["success"] for r in records])), 3)}
+            "navllm_success": round(float(np.mean([r["success"] for r in records])), 3),
+            "episodes_sha256": hashlib.sha256(json.dumps([records, il_records], sort_keys=True,
+                                                         default=str).encode()).hexdigest()[:16]}
 
 
 if __name__ == "__main__":
