@@ -180,6 +180,31 @@ def test_fixed_forward_batch_makes_a_row_independent_of_its_company(policy):
     assert np.array_equal(features[tuple(range(10))][2], features[(9, 7, 2)][2])
 
 
+@pytest.mark.parametrize("profile", ["tiny", "small"])
+def test_ilagents_channels_last_weights_give_the_policys_own_bits(profile):
+    """ILAgent keeps the ResNet's weights channels-last (the frames' own layout): its logits and
+    features are those of the channels-first policy it was given, bit for bit, at 4 and 8 rows."""
+    cfg = load_config(["+variant=il", f"profile={profile}"])
+    policy_cfg = OmegaConf.to_container(cfg.policy, resolve=True)
+    policy_cfg["image_size"] = list(cfg.sim.image_size)
+    torch.manual_seed(0)
+    policy = ILPolicy(policy_cfg, Segmenter(OmegaConf.to_container(cfg.segmenter, resolve=True))).eval()
+    g = np.random.default_rng(0)
+    h, w = cfg.sim.image_size
+    for rows in (4, 8):
+        obs = {"rgb": torch.as_tensor(g.integers(0, 256, (rows, h, w, 3), dtype=np.uint8)),
+               "gps": torch.randn(rows, 2), "compass": torch.randn(rows, 1),
+               "objectgoal": torch.as_tensor(g.integers(0, 6, (rows, 1))), "depth": torch.rand(rows, h, w, 1)}
+        args = (obs, torch.zeros(rows, dtype=torch.long), policy.initial_hidden(rows), torch.ones(rows, dtype=torch.bool))
+        policy.visual_encoder.to(memory_format=torch.contiguous_format)
+        with torch.inference_mode():
+            before = policy(*args)
+            ILAgent(policy)
+            assert policy.visual_encoder.backbone.stem[0].weight.is_contiguous(memory_format=torch.channels_last)
+            after = policy(*args)
+        assert torch.equal(before.logits, after.logits) and torch.equal(before.features, after.features), rows
+
+
 def random_obs(g: np.random.Generator, n: int) -> dict:
     """A batch of `n` random 32x32 observations, every sensor."""
     return {"rgb": g.integers(0, 256, (n, 32, 32, 3), dtype=np.uint8),

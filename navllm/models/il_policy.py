@@ -380,6 +380,11 @@ class ILAgent:
         if device is not None:
             self.policy.to(device)
         self.device = self.policy.actor.weight.device
+        if self.device.type == "cpu":
+            # The frames come in channels-last (a permuted NHWC array), so oneDNN convolves them
+            # channels-last, and with channels-first weights it reorders every weight every call.
+            # Channels-last weights skip that: the same kernel, the same bits (test_eval checks it).
+            self.policy.visual_encoder.to(memory_format=torch.channels_last)
         self.deterministic = deterministic
         self.seed = seed
         self.num_envs = 0
