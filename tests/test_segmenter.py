@@ -8,7 +8,8 @@ import torch
 
 from navllm.checkpoints import latest_checkpoint, load_weights
 from navllm.config import base_values, load_config
-from navllm.models.segmenter import CLASS_NAMES, Segmenter, load_segmenter, save_segmenter, segment
+from navllm.models.segmenter import (CLASS_NAMES, Segmenter, _max_pool2, _upsample2, load_segmenter, save_segmenter,
+                                     segment)
 from navllm.training.segmenter import render_views, segmentation_scores, train_segmenter
 
 SMALL = base_values("segmenter", channels=[4, 8], groups=2)
@@ -44,6 +45,21 @@ def test_predictions_are_sensor_ids_at_the_frame_size_and_survive_a_checkpoint(f
         load_segmenter(tmp_path / "missing.safetensors")
     with pytest.raises(ValueError, match="groups"):
         Segmenter(base_values("segmenter", channels=[6, 8], groups=4))
+
+
+@pytest.mark.parametrize("size", [(64, 64), (30, 27)])
+def test_the_forward_without_gradients_gives_the_logits_of_the_one_with(size):
+    """Pooling and upsampling by strided views (no gradients) give max_pool2d's and
+    interpolate's logits bit for bit; odd sides take those ops themselves."""
+    torch.manual_seed(0)
+    net = Segmenter(base_values("segmenter", channels=[8, 16, 32], groups=4)).eval()
+    x = torch.rand(4, 4, *size)
+    with_grad = net(x)
+    with torch.inference_mode():
+        assert torch.equal(net(x), with_grad)
+    small = torch.randn(2, 3, 8, 6)
+    assert torch.equal(_max_pool2(small), torch.nn.functional.max_pool2d(small, 2))
+    assert torch.equal(_upsample2(small), torch.nn.functional.interpolate(small, scale_factor=2, mode="nearest"))
 
 
 def test_scores_are_iou_precision_recall_per_class():

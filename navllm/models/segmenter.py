@@ -82,6 +82,18 @@ def _block(c_in: int, c_out: int, groups: int) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(c_in, c_out, 3, padding=1), nn.GroupNorm(groups, c_out), nn.ReLU(inplace=True))
 
 
+def _max_pool2(x: torch.Tensor) -> torch.Tensor:
+    """F.max_pool2d(x, 2) for even sides: the larger of each 2x2 block's four values."""
+    top = torch.maximum(x[..., 0::2, 0::2], x[..., 0::2, 1::2])
+    return torch.maximum(top, torch.maximum(x[..., 1::2, 0::2], x[..., 1::2, 1::2]))
+
+
+def _upsample2(x: torch.Tensor) -> torch.Tensor:
+    """Nearest-neighbour upsampling by 2: each value copied into its 2x2 block."""
+    n, c, h, w = x.shape
+    return x[:, :, :, None, :, None].expand(n, c, h, 2, w, 2).reshape(n, c, 2 * h, 2 * w)
+
+
 class Segmenter(nn.Module):
     def __init__(self, cfg: SegmenterConfig | Mapping[str, Any]):
         super().__init__()
@@ -111,14 +123,20 @@ class Segmenter(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(N, C, H, W) input -> (N, NUM_CLASSES, H, W) logits. H and W need not be powers of 2:
         each upsampling goes back to its skip's exact size."""
+        # Without gradients, even sides pool and upsample by strided views: the same values as
+        # F.max_pool2d and F.interpolate, at a fraction of their cost at a few frames. (With
+        # gradients they would differ: maximum splits a tie's gradient, max_pool2d does not.)
+        by_views = not torch.is_grad_enabled()
         skips = []
         for i, level in enumerate(self.down):
             if i > 0:
-                x = F.max_pool2d(x, 2, ceil_mode=True)
+                even = x.shape[-2] % 2 == 0 and x.shape[-1] % 2 == 0
+                x = _max_pool2(x) if by_views and even else F.max_pool2d(x, 2, ceil_mode=True)
             x = level(x)
             skips.append(x)
         for level, skip in zip(self.up, reversed(skips[:-1])):
-            x = F.interpolate(x, size=skip.shape[-2:], mode="nearest")
+            double = tuple(skip.shape[-2:]) == (2 * x.shape[-2], 2 * x.shape[-1])
+            x = _upsample2(x) if by_views and double else F.interpolate(x, size=skip.shape[-2:], mode="nearest")
             x = level(torch.cat([x, skip], dim=1))
         return self.head(x)
 
