@@ -23,6 +23,7 @@ answer ids]; labels are -100 everywhere except the answer; rows are padded on th
 """
 from __future__ import annotations
 
+import functools
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -143,7 +144,19 @@ def split_prompt(text: str) -> list[str]:
 
 
 def encode_text(tokenizer, text: str) -> list[int]:
-    return tokenizer(text, add_special_tokens=False)["input_ids"] if text else []
+    """The text's token ids, no special tokens. Memoised (a fast tokenizer's call costs ~0.1-0.4
+    ms): a prompt's fixed parts are tokenised once, not at every step and every row."""
+    if not text:
+        return []
+    try:
+        return list(_token_ids(tokenizer, len(tokenizer), text))
+    except TypeError:  # a tokenizer without len() or a hash (a test's stand-in): not memoised
+        return tokenizer(text, add_special_tokens=False)["input_ids"]
+
+
+@functools.lru_cache(maxsize=4096)
+def _token_ids(tokenizer, vocab_size: int, text: str) -> tuple[int, ...]:  # vocab_size: a token added, a new key
+    return tuple(tokenizer(text, add_special_tokens=False)["input_ids"])
 
 
 @dataclass
