@@ -155,7 +155,7 @@ def encode_text(tokenizer, text: str) -> list[int]:
 
 
 @functools.lru_cache(maxsize=4096)
-def _token_ids(tokenizer, vocab_size: int, text: str) -> tuple[int, ...]:  # vocab_size: a token added, a new key
+def _token_ids(tokenizer, n_tokens: int, text: str) -> tuple[int, ...]:  # n_tokens: a token added, a new key
     return tuple(tokenizer(text, add_special_tokens=False)["input_ids"])
 
 
