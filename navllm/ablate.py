@@ -35,6 +35,8 @@ progress read from its log), with an ETA from each chain's rate so far (Progress
 the jobs running.
 Ctrl-C stops the ablation (exit 130): no job starts after it, the running ones stop on the same
 signal (they share its process group), and the same command resumes, every finished stage reused.
+The wall time over the pieces, the gaps between them left out, is kept in
+`<ablate.log_dir>/wall_clock.json` (WallClock) and given after each round and at the end.
 With `jobs` > 1 each job gets `threads // jobs` torch threads (at least 1; the default `threads`
 is 1 already), so the jobs share the cores instead of fighting over them.
 
