@@ -296,10 +296,11 @@ def test_pruner_prunes_across_processes(work):
             assert t.intermediate_values[first] < max(done)
 
 
-def _running_trials(db: Path) -> list[int]:
-    """Numbers of the RUNNING trials whose point is drawn (Optuna creates a trial RUNNING and
-    writes its parameters a moment later, as the objective suggests them), read with one short
-    sqlite query (no Optuna storage left open beside the sweeper's)."""
+def _running_trials(db: Path, n_params: int = 2) -> list[int]:
+    """Numbers of the RUNNING trials whose whole point is drawn, all `n_params` of the quad
+    sweep's parameters (Optuna creates a trial RUNNING and writes its parameters one by one,
+    as the sweeper suggests them: a signal between two would stop a half-drawn point), read
+    with one short sqlite query (no Optuna storage left open beside the sweeper's)."""
     import sqlite3
 
     if not db.exists():
@@ -307,9 +308,9 @@ def _running_trials(db: Path) -> list[int]:
     conn = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=5)
     try:
         return [n for (n,) in conn.execute(
-            "SELECT number FROM trials WHERE state = 'RUNNING' AND EXISTS "
-            "(SELECT 1 FROM trial_params WHERE trial_params.trial_id = trials.trial_id) "
-            "ORDER BY number")]
+            "SELECT number FROM trials WHERE state = 'RUNNING' AND "
+            "(SELECT COUNT(*) FROM trial_params WHERE trial_params.trial_id = trials.trial_id) = ? "
+            "ORDER BY number", (n_params,))]
     except sqlite3.OperationalError:  # schema not created yet
         return []
     finally:
