@@ -575,23 +575,34 @@ def eval_stage(
 
     def compute(workdir: Path) -> dict:
         episodes = load_episodes_of(world, split)[: int(cfg.eval.episodes)]
-        records = evaluated_prefix(ctx, config, upstream, episodes)  # an earlier round's episodes
+        prefix = evaluated_prefix(ctx, config, upstream, episodes)  # an earlier round's episodes
+        finished = FinishedEpisodes(workdir)  # those an interrupted attempt of this eval finished
+        rest = episodes[len(prefix):]
+        known = prefix + [finished.records[e.episode_id] for e in rest if e.episode_id in finished.records]
+        todo = [e for e in rest if e.episode_id not in finished.records]
         trial = reporter(cfg)
-        first_successes = sum(r["success"] for r in records)
+        known_successes = sum(r["success"] for r in known)
 
-        def on_block(done: int, mean_success: float) -> None:  # `done` of the episodes after the prefix
-            total = len(records) + done
-            running = (first_successes + mean_success * done) / total
+        def on_block(done: int, mean_success: float) -> None:  # `done` of the episodes in `todo`
+            total = len(known) + done
+            running = (known_successes + mean_success * done) / total
             mlflow.log_metric("success_running", running, step=total)
             trial.report(total, running)
 
-        if len(records) < len(episodes):
-            records += evaluate(
-                make_agent(), episodes[len(records):], env_factory(cfg, split),
+        if todo:
+            if len(known) > len(prefix):
+                log.info("stage %-12s %d episodes finished before the interruption: evaluating the other %d",
+                         "eval", len(known) - len(prefix), len(todo))
+            for record in evaluate(
+                make_agent(), todo, env_factory(cfg, split),
                 num_envs=int(cfg.eval.num_envs), on_block=on_block,
-                block_size=int(cfg.eval.block_size), progress=True,
-            )
+                block_size=int(cfg.eval.block_size), progress=True, on_record=finished.add,
+                finished_before=len(known) - len(prefix),
+            ):
+                finished.records[record["episode_id"]] = record
+        records = prefix + [finished.records[e.episode_id] for e in rest]
         _save_eval_artifacts(records, workdir)  # first: a failing summary keeps the records
+        finished.remove()  # the entry holds what an uninterrupted eval's holds
         return summarize(records)
 
     # num_envs and block_size change no record (tests/test_eval.py), so they key nothing
@@ -638,6 +649,32 @@ def _load_eval_records(out: StageOutput) -> list[dict]:
             record["followed_suggestion"] = None
         record.update(trajectories[record["episode_id"]])
     return records
+
+
+class FinishedEpisodes:
+    """The records of an eval's finished episodes, one JSON line each in its partial entry,
+    appended as the episodes end: a killed eval resumes at the episodes it had not finished.
+    An episode's record depends on that episode alone (navllm.eval.evaluate), and JSON gives
+    floats back exactly, so the resumed eval's records are an uninterrupted one's."""
+
+    FILE = "finished_episodes.jsonl"
+
+    def __init__(self, workdir: Path):
+        self.path = workdir / self.FILE
+        self.records: dict[str, dict] = {}
+        if self.path.exists():
+            lines = self.path.read_text().split("\n")
+            for line in lines[:-1]:  # the text after the last newline is a line a kill cut short
+                record = json.loads(line)
+                self.records[record["episode_id"]] = record
+            self.path.write_text("".join(line + "\n" for line in lines[:-1]))
+
+    def add(self, record: dict) -> None:
+        with open(self.path, "a") as f:
+            f.write(json.dumps(record) + "\n")
+
+    def remove(self) -> None:
+        self.path.unlink(missing_ok=True)
 
 
 TRAJECTORY_KEYS = ("path", "collision_points", "actions")

@@ -72,3 +72,23 @@ def test_an_ablation_in_rounds_gives_the_unsplit_records_and_report(tmp_path, mo
             (_eval_entry(cache, 8) / name).read_bytes()
     assert evals[-1].data.metrics["success"] == unsplit["success"] and unsplit["episodes"] == 8
     assert _numbers(final_md) == _numbers(unsplit_md)
+
+
+def test_finished_episodes_keep_whole_lines_and_drop_the_one_a_kill_cut(tmp_path):
+    """An eval killed while it appended a record leaves a line without its newline: the next
+    attempt drops that line (its episode is played again) and appends after the whole ones."""
+    from navllm.stages import FinishedEpisodes
+
+    first = FinishedEpisodes(tmp_path)
+    first.add({"episode_id": "a", "success": 1.0, "path": [[0.1, 0.2]], "followed_suggestion": None})
+    first.add({"episode_id": "b", "success": 0.0, "path": [[1 / 3, 2.0]], "followed_suggestion": 7})
+    with open(first.path, "a") as f:
+        f.write('{"episode_id": "c", "succ')  # the kill landed here
+    again = FinishedEpisodes(tmp_path)
+    assert list(again.records) == ["a", "b"]
+    assert again.records["b"] == {"episode_id": "b", "success": 0.0, "path": [[1 / 3, 2.0]],
+                                  "followed_suggestion": 7}  # floats back exactly
+    again.add({"episode_id": "c", "success": 1.0, "path": [], "followed_suggestion": None})
+    assert list(FinishedEpisodes(tmp_path).records) == ["a", "b", "c"]
+    again.remove()
+    assert not again.path.exists()

@@ -1,6 +1,7 @@
-"""Kill -9 in the middle of every trainer of a NavLLM run (and of the last of its other stages),
-then the same command again: each run resumes (trainers from their last checkpoint in the `.partial` entry, the others from the
-start of the stage) and the finished entries are byte-identical to an uninterrupted run's.
+"""Kill -9 in the middle of every trainer of a NavLLM run, of its eval and of one of its other
+stages, then the same command again: each run resumes (trainers from their last checkpoint in
+the `.partial` entry, the eval from its finished episodes, the others from the start of the
+stage) and the finished entries are byte-identical to an uninterrupted run's.
 
 The stage record lists every file's size and BLAKE2b digest (`stage.json`), so "identical" is
 a comparison of those lists. A sweep trial's kill is tests/test_sweep.py's."""
@@ -32,11 +33,14 @@ FAST = [
     "training.finetune.checkpoint_every=2", "training.finetune.warmup=2", *FEW_VAL_AND_SEGMENTER,
     "training.align.episodes=2", "training.align.steps=4", "training.align.checkpoint_every=2",
     "training.align.warmup=1",
+    # one env: the 3 episodes end one by one (untrained, all at max_steps together on 3 envs),
+    # so the kill lands between two of them; the resumed eval runs the other 2 on 8 envs
+    "eval.num_envs=1",
 ]
-# run_navllm's stage order; trainers are killed once their first checkpoint is written. Each
-# trainer resumes by its own code; every other stage restarts through run_stage's one path, so
-# the last of those (eval) stands for demos, llm and examples (a launch each saved)
-STAGES = ["obs_encoder", "align", "segmenter", "train_il", "finetune", "eval"]
+# run_navllm's stage order. Trainers are killed once their first checkpoint is written, the eval
+# once its first episode is finished: each resumes by its own code. Every other stage restarts
+# through run_stage's one path, so `examples` stands for demos, llm and world (a launch each saved)
+STAGES = ["obs_encoder", "align", "segmenter", "train_il", "examples", "finetune", "eval"]
 TRAINERS = {"obs_encoder", "align", "segmenter", "train_il", "finetune", "train_rl"}
 
 
@@ -59,18 +63,27 @@ def partial_of(root: Path, stage: str) -> Path | None:
     return found[0] if found else None
 
 
+def resumable(stage: str, partial: Path) -> bool:
+    """A trainer has written its first checkpoint, the eval its first finished episode; any
+    other stage has started (its `.partial` entry exists)."""
+    if stage in TRAINERS:
+        return any(partial.glob("checkpoint_*.safetensors"))
+    if stage == "eval":
+        finished = partial / "finished_episodes.jsonl"
+        return finished.exists() and finished.read_text().count("\n") >= 1
+    return True
+
+
 def run(root: Path, kill_in: str | None = None, overrides: list[str] = FAST) -> int:
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     with open(root / "log.txt", "a") as log:
         proc = subprocess.Popen(command(root, overrides), cwd=root, env=env, stdout=log,
                                 stderr=subprocess.STDOUT)
         if kill_in is not None:
-            # a trainer dies once its first checkpoint is written, any other stage as soon as it
-            # has started (its `.partial` entry exists): the kill lands inside the stage
+            # the kill lands inside the stage, once it has something to resume from
             while proc.poll() is None:
                 partial = partial_of(root, kill_in)
-                if partial is not None and (kill_in not in TRAINERS
-                                            or any(partial.glob("checkpoint_*.safetensors"))):
+                if partial is not None and resumable(kill_in, partial):
                     proc.send_signal(signal.SIGKILL)
                     break
                 time.sleep(0.01)
@@ -97,8 +110,9 @@ def test_kill_9_in_every_long_stage_resumes_to_identical_entries(tmp_path):
         log = (killed / "log.txt").read_text()[-3000:]
         assert code == -signal.SIGKILL, f"the run was to be killed in {stage}:\n{log}"
         assert partial_of(killed, stage) is not None, f"{stage} finished before the kill landed"
-    assert run(killed) == 0, (killed / "log.txt").read_text()[-3000:]
-    assert "resuming" in (killed / "log.txt").read_text()
+    assert run(killed, overrides=[*FAST, "eval.num_envs=8"]) == 0, (killed / "log.txt").read_text()[-3000:]
+    log = (killed / "log.txt").read_text()
+    assert "resuming" in log and "episodes finished before the interruption" in log
 
     want, got = entries(straight), entries(killed)
     assert set(want) >= set(STAGES) and want == got

@@ -44,11 +44,15 @@ def evaluate(
     on_block: Callable[[int, float], None] | None = None,
     block_size: int = 10,
     progress: bool = True,
+    on_record: Callable[[dict], None] | None = None,
+    finished_before: int = 0,
 ) -> list[dict]:
     """Play every episode once; returns records in the order of `episodes`.
 
     `env_factory(episodes=[...])` builds one env (an ObjectNavEnv playing those episodes in
-    order); it must pickle, as the vector env's workers are spawned."""
+    order); it must pickle, as the vector env's workers are spawned. `on_record(record)` is
+    called as each episode ends (in the order they end, not the order of `episodes`). The
+    progress bar counts `finished_before` episodes (an interrupted attempt's) as done."""
     if not episodes:
         raise ValueError("evaluate() got no episodes: check eval.episodes and sim.splits")
     num_envs = max(1, min(num_envs, len(episodes)))
@@ -86,7 +90,8 @@ def evaluate(
         for i in range(num_envs):
             begin(i, _info_of(infos, i))
         active = np.ones(num_envs, dtype=bool)  # envs still playing an episode
-        bar = tqdm(total=len(episodes), desc="eval episodes", disable=not progress, unit="ep")
+        bar = tqdm(total=finished_before + len(episodes), initial=finished_before, desc="eval episodes",
+                   disable=not progress, unit="ep")
         pending: dict[int, tuple] = {}  # worker -> (envs acting, their actions, parse failures, followed, step mask)
 
         def act_and_step(w: int, group: np.ndarray) -> None:
@@ -127,6 +132,8 @@ def evaluate(
                         trace["followed_suggestion"] = (trace["followed_suggestion"] or 0) + int(followed[j])
                     if ended[i]:
                         records[trace["index"]] = _record(trace, _info_of(infos, i))
+                        if on_record is not None:
+                            on_record(records[trace["index"]])
                         finished += 1
                         bar.update(1)
                         if on_block is not None and finished % block_size == 0:
