@@ -188,14 +188,12 @@ def study_mismatch(study, cfg: DictConfig) -> str | None:
     return config_mismatch(study, trial_config(cfg, searched, list(sweeper.not_in_trial_config)))
 
 
-def sweep_is_complete(sweep: str, overrides: list[str], launch_dir: Path, n_trials: int) -> bool:
-    """Whether relaunching the sweep would add no trial: its study holds n_trials counted trials
-    of this config and none of them is still RUNNING (its sweeper may be alive elsewhere, or
-    dead and due to be replaced by the next launch). A study made under another config is not
-    complete: relaunched, its sweep stops with what to do about it."""
+def sweep_trials(sweep: str, overrides: list[str], launch_dir: Path) -> list | None:
+    """The trials of the sweep's study, or None when there is no study of this config yet (a
+    study made under another config: relaunched, its sweep stops with what to do about it)."""
     import optuna
 
-    from navllm.sweep.study import counted_trials, resolve_storage
+    from navllm.sweep.study import resolve_storage
 
     cfg = sweep_config(sweep, overrides)
     sweeper = cfg.hydra.sweeper
@@ -203,10 +201,23 @@ def sweep_is_complete(sweep: str, overrides: list[str], launch_dir: Path, n_tria
     try:
         study = optuna.load_study(study_name=str(sweeper.study_name), storage=storage)
     except KeyError:  # no study of that name yet
-        return False
+        return None
     if study_mismatch(study, cfg) is not None:
+        return None
+    return study.get_trials(deepcopy=False)
+
+
+def sweep_is_complete(sweep: str, overrides: list[str], launch_dir: Path, n_trials: int) -> bool:
+    """Whether relaunching the sweep would add no trial: its study holds n_trials counted trials
+    of this config and none of them is still RUNNING (its sweeper may be alive elsewhere, or
+    dead and due to be replaced by the next launch)."""
+    import optuna
+
+    from navllm.sweep.study import counted_trials
+
+    trials = sweep_trials(sweep, overrides, launch_dir)
+    if trials is None:
         return False
-    trials = study.get_trials(deepcopy=False)
     running = any(t.state == optuna.trial.TrialState.RUNNING for t in trials)
     return not running and counted_trials(trials) >= n_trials
 
@@ -572,8 +583,11 @@ class Progress:
     row's seconds per episode of its last finished eval (a later round only evaluates: its
     training is cached), a sweep's computed seconds per val episode of its last finished part
     (its trials fine-tune too). A chain with no finished launch yet (its training still ahead) is
-    priced at the mean rate of those timed, and the ETA says how many such chains there are. A
-    running sweep's part, whose trials' progress its log does not count, is credited its time so far.
+    priced at the mean rate of those timed (a row at the rows' mean, once a row is timed), and the
+    ETA says how many such chains there are. A best point is an evaluation (its fine-tune is the
+    sweep trial's): priced at the rows' mean. A running sweep's part, whose trials' progress its
+    log does not count, is credited its time so far; one not yet started whose trials its study
+    holds already (a parallel sweep's launch runs the study's next trial) is priced at nothing.
     On a resume, a row or sweep part already done is timed from its log (`log_paths`): the
     launch that computed it."""
 
@@ -585,6 +599,7 @@ class Progress:
         self.running: dict[Task, Path] = {}
         self.started_at: dict[Task, float] = {}  # a running sweep's part is credited its time so far
         self.seconds_per_episode: dict[str, float] = {}  # by chain
+        self.trials_held: dict[str, int] = {}  # by sweep chain: its study's counted trials at a launch's end
         for task in tasks:  # in plan order: a chain's latest round done prices it
             if task in done and task.episodes > 0 and log_paths and task in log_paths:
                 self.time(task, log_paths[task], any_attempt=True)
@@ -624,10 +639,19 @@ class Progress:
             return "ETA: once a first job is done"
         rate = self.seconds_per_episode
         guess = sum(rate.values()) / len(rate)  # a chain not yet timed: the mean rate of those timed
+        rows = [r for chain, r in rate.items() if not chain.startswith(SWEEP_PREFIX)]
+        eval_guess = sum(rows) / len(rows) if rows else guess  # a row's rate is its evaluation's alone
         now = time.time() if now is None else now
 
+        def rate_of(t: Task) -> float:
+            if t.kind == "best":  # a test evaluation: its fine-tune is the sweep trial's
+                return eval_guess
+            return rate.get(t.chain, eval_guess if t.kind == "row" else guess)
+
         def left(t: Task) -> float:
-            price = max(0, t.episodes - live.get(t, 0)) * rate.get(t.chain, guess)
+            if t.kind == "sweep" and t not in self.started_at and self.trials_held.get(t.chain, 0) >= t.study_trials:
+                return 0.0  # its study holds its trials already (an earlier launch ran them): it adds none
+            price = max(0, t.episodes - live.get(t, 0)) * rate_of(t)
             spent = now - self.started_at[t] if t.kind == "sweep" and t in self.started_at else 0.0
             return max(0.0, price - spent)
 
@@ -752,6 +776,15 @@ def main(overrides: list[str]) -> int:
     def sweep_of(task: Task) -> str:
         return task.chain[len(SWEEP_PREFIX):]
 
+    def trials_held(sweep: str, sweep_overrides: list[str]) -> int:
+        """The study's counted trials (RUNNING ones too: their sweepers run beside), for the ETA."""
+        from navllm.sweep.study import counted_trials
+
+        try:
+            return counted_trials(sweep_trials(sweep, sweep_overrides, Path.cwd()) or [])
+        except Exception:  # noqa: BLE001 - the ETA only: a launch meets a bad study itself and reports it
+            return 0
+
     # Launches with nothing to compute: done here, without a process each.
     cached: dict[Task, str] = {}  # task -> what the console says of it
     if cfg.ablate.reuse_check:
@@ -836,6 +869,9 @@ def main(overrides: list[str]) -> int:
                                    f"{log_path}:\n{_tail(log_path)}")
                     if task.kind == "row":
                         left[task.round] -= 1
+                    if task.kind == "sweep":  # a parallel sweep's launch runs the study's next trial,
+                        # so the ones not yet started may find their trials run already
+                        progress.trials_held[task.chain] = trials_held(sweep_of(task), best_overrides(task.job))
                 while reports_due and all(left[k] == 0 for k in range(1, reports_due[0] + 1)):
                     report_round(reports_due.pop(0))
                 progress.refresh()

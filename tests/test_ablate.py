@@ -411,3 +411,33 @@ def test_a_jobs_log_keeps_its_attempts_and_progress_reads_the_last(tmp_path):
         out.write("$ -m navllm.run +variant=full eval.episodes=60\n"
                   "eval episodes:  25%|##5       | 10/40 [00:20<01:00,  2.0s/ep]\n")
     assert ablate.episodes_in_log(log) == 10 and "30/40" in log.read_text()
+
+
+def test_the_eta_prices_a_best_point_as_an_evaluation_and_a_covered_sweep_launch_at_nothing(tmp_path):
+    """A best point only evaluates (the sweep's trial fine-tuned it): priced at the rows' rate,
+    not at the sweep's (fine-tune and val evaluation per val episode). A parallel sweep's launch
+    not yet started whose trial the study holds already adds nothing."""
+    tasks = ablate.plan_rounds(["full", "sweep:mixing_weight", "best:mixing_weight"], [20, 60, 200], 2, 10,
+                               parallel_sweeps=frozenset({"sweep:mixing_weight"}))
+    full_1, trial_1, full_2, trial_2, full_3, best = tasks
+    assert [t.study_trials for t in (trial_1, trial_2)] == [1, 2] and best.kind == "best"
+    progress = ablate.Progress(tasks, set(), rounds=2, jobs=1)
+    try:
+        (tmp_path / "full.log").write_text("stage eval         done in 40.0 s (run a)\n")
+        progress.start(full_1, tmp_path / "full.log")
+        progress.end(full_1)  # 2 s a test episode
+        (tmp_path / "trial_1.log").write_text("$ -m navllm.run -m +sweep=mixing_weight\n"
+                                              "stage finetune     done in 90.0 s (run b)\n"
+                                              "stage eval         done in 10.0 s (run c)\n")
+        progress.start(trial_1, tmp_path / "trial_1.log")
+        progress.end(trial_1)  # 10 s a val episode
+        left = (40 + 140) * 2 + 200 * 2  # full's rounds 2 and 3, the best point: at full's rate
+        assert progress.eta({}) == f"ETA {tqdm.format_interval(10 * 10 + left)}"
+        progress.trials_held["sweep:mixing_weight"] = 2  # trial 1's launch ran the study's 2nd trial too
+        assert progress.eta({}) == f"ETA {tqdm.format_interval(left)}"
+        progress.trials_held["sweep:mixing_weight"] = 1
+        progress.start(trial_2, tmp_path / "trial_2.log")  # running: priced by its time so far
+        now = progress.started_at[trial_2] + 30.0
+        assert progress.eta({}, now) == f"ETA {tqdm.format_interval(70 + left)}"
+    finally:
+        progress.close()
