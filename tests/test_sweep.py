@@ -360,7 +360,9 @@ def test_interrupted_trials_are_marked_and_replaced(work):
     assert all(t.user_attrs["navllm.interrupted"] for t in trials[:2])
     assert trials[1].params == trials[2].params == trials[0].params  # the same point, retried
     _, parents, _ = mlflow_runs(f"sqlite:///{work / 'mlflow.db'}")
-    assert sorted(p.info.status for p in parents) == ["FINISHED", "KILLED", "RUNNING"]
+    statuses = sorted(p.info.status for p in parents)
+    assert statuses == ["FINISHED", "KILLED", "RUNNING"], \
+        f"{statuses}; the SIGTERM launch's log:\n" + (work / "stopped-1.log").read_text()[-5000:]
 
 
 def test_an_interrupted_point_is_retried_once_and_not_while_it_waits_or_runs():

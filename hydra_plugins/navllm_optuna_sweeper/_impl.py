@@ -211,6 +211,13 @@ class OptunaSweeperImpl(Sweeper):
         except (KeyboardInterrupt, SystemExit):
             status = "KILLED"
             raise
+        except BaseException as error:
+            # The SystemExit a SIGTERM raises can come out as another exception, when it lands
+            # in library code that replaces it while cleaning up: the sweep was still stopped.
+            if sigterm.received:
+                log.warning("stopped by SIGTERM; the unwinding raised %s: %s", type(error).__name__, error)
+                status = "KILLED"
+            raise
         finally:
             sigterm.hold()  # no second SIGTERM in the middle of the bookkeeping
             for trial in in_flight:  # interrupted, or the launcher itself failed
@@ -532,6 +539,7 @@ class _SigtermUnwinds:
 
     def __init__(self) -> None:
         self.timer: Optional[threading.Timer] = None
+        self.received = False
         self.deferring = False
         self.pending: Optional[int] = None
         try:
@@ -540,6 +548,7 @@ class _SigtermUnwinds:
             self.previous = None
 
     def _handler(self, signum, frame) -> None:
+        self.received = True
         if self.deferring:
             self.pending = signum
             return
