@@ -436,8 +436,8 @@ def plan_rounds(jobs_order: list[str], rounds: list[int], sweep_trials: int, val
     so every row's training comes before any second round. With several rounds the sweep's
     trials are spread over the rounds but the last, a part after that round's rows (each part
     relaunches the sweep with a larger `n_trials`; the study keeps the earlier trials), so the
-    sweep is done before the last round, whose `best:` jobs evaluate its best point on every
-    test episode. A sweep of `parallel_sweeps` (its points do not depend on earlier trials'
+    sweep is done before the last round; its `best:` jobs, planned after its last part, evaluate
+    its best point on every test episode, the first launch to start once the sweep is done. A sweep of `parallel_sweeps` (its points do not depend on earlier trials'
     results) has a launch per trial (the study's whole `n_trials`, `launch_trials=1`) that waits
     for no other launch, so that its trials run at once and the sweep, the longest chain, does not
     run one trial at a time into the last round. One round: the jobs in `jobs_order`'s own order."""
@@ -474,7 +474,9 @@ def plan_rounds(jobs_order: list[str], rounds: list[int], sweep_trials: int, val
         tasks += [row(job, k) for job in jobs_order if in_round(job, k)]
         if k <= len(trials):
             tasks += [task for job in jobs_order if job_kind(job) == "sweep" for task in sweep_part(job, k)]
-    return tasks + [best(job) for job in jobs_order if job_kind(job) == "best"]
+        if k == len(trials):  # ahead of the later rounds' rows: planned last, it ran alone at the end
+            tasks += [best(job) for job in jobs_order if job_kind(job) == "best"]
+    return tasks
 
 
 def check_rounds(cfg: DictConfig) -> list[int]:

@@ -228,7 +228,8 @@ def test_launcher_configs_map_to_submitit_parameters_it_accepts(tmp_path, capsys
 
 def test_rounds_put_every_rows_training_first_and_the_sweep_before_the_last_round():
     """small's plan: round 1 (every row on the first 2 test homes, 20 episodes, so every row trains
-    first), a part of the sweep after each round but the last, then best: on all test episodes."""
+    first), a part of the sweep after each round but the last, best: on all test episodes after its
+    last part (ahead of round 3's rows, so that it starts once the sweep is done), then round 3."""
     from navllm.config import load_config
 
     cfg = load_config(["profile=small", "ablate.round_homes=[2,6]"])
@@ -241,8 +242,9 @@ def test_rounds_put_every_rows_training_first_and_the_sweep_before_the_last_roun
     sweeps = [(i, t.label, t.extra) for i, t in enumerate(tasks) if t.kind == "sweep"]
     assert sweeps == [(len(rows), "sweep:mixing_weight trials 1-3", ("hydra.sweeper.n_trials=3",)),
                       (2 * len(rows) + 1, "sweep:mixing_weight trials 4-6", ("hydra.sweeper.n_trials=6",))]
-    assert [(t.label, t.extra) for t in tasks[-len(rows) - 1:-1]] == [(f"{j} round 3", ()) for j in rows]
-    assert tasks[-1].label == "best:mixing_weight" and tasks[-1].extra == ()
+    best = tasks[2 * len(rows) + 2]
+    assert best.label == "best:mixing_weight" and best.extra == ()
+    assert [(t.label, t.extra) for t in tasks[-len(rows):]] == [(f"{j} round 3", ()) for j in rows]
     # the work the progress bar counts: every row's 200 test episodes once, 6 trials' val episodes, best's
     assert sum(t.episodes for t in tasks) == 200 * len(rows) + 6 * 60 + 200
     # the mixing sweep's seeded grid (its default): a launch per trial, at the same places
@@ -419,7 +421,7 @@ def test_the_eta_prices_a_best_point_as_an_evaluation_and_a_covered_sweep_launch
     not yet started whose trial the study holds already adds nothing."""
     tasks = ablate.plan_rounds(["full", "sweep:mixing_weight", "best:mixing_weight"], [20, 60, 200], 2, 10,
                                parallel_sweeps=frozenset({"sweep:mixing_weight"}))
-    full_1, trial_1, full_2, trial_2, full_3, best = tasks
+    full_1, trial_1, full_2, trial_2, best, full_3 = tasks
     assert [t.study_trials for t in (trial_1, trial_2)] == [1, 2] and best.kind == "best"
     progress = ablate.Progress(tasks, set(), rounds=2, jobs=1)
     try:
