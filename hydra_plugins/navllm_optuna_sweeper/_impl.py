@@ -211,15 +211,12 @@ class OptunaSweeperImpl(Sweeper):
         except (KeyboardInterrupt, SystemExit):
             status = "KILLED"
             raise
-        except BaseException as error:
-            # The SystemExit a SIGTERM raises can come out as another exception, when it lands
-            # in library code that replaces it while cleaning up: the sweep was still stopped.
-            if sigterm.received:
-                log.warning("stopped by SIGTERM; the unwinding raised %s: %s", type(error).__name__, error)
-                status = "KILLED"
-            raise
         finally:
             sigterm.hold()  # no second SIGTERM in the middle of the bookkeeping
+            if status != "FINISHED" and sigterm.received:
+                # stopped by SIGTERM however it unwound: the handler's re-sent signal can cut the
+                # except clause short, and library code can replace its SystemExit with another error
+                status = "KILLED"
             for trial in in_flight:  # interrupted, or the launcher itself failed
                 try:
                     self._interrupt(study, trial.number, "the sweeper stopped before the job returned")
