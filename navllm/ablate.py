@@ -26,7 +26,8 @@ rounds but the last. A sweep's parts run one after the other, except where its s
 trial n the same point whatever ran before (a seeded grid or random sampler, `parallel_sweeps`):
 then each trial is a launch of its own that waits for no other, so the sweep (the longest
 chain: a fine-tune and a val evaluation a trial) is not played one trial at a time while the
-rows run out, with a worker idle at the end.
+rows run out, with a worker idle at the end. Of a round's ready rows the longest (at its own
+rate so far) starts first, so that the short ones fill in at the round's end.
 
 Each launch's output is appended to `<ablate.log_dir>/<job>[_round_k].log` (a resumed job's
 earlier attempts stay above, each from its "$ <command>" line); the console shows a line
@@ -568,12 +569,18 @@ def interim_reports_due(left: dict[int, int]) -> list[int]:
     return [k for k in range(1, last) if left[k + 1] > 0]
 
 
-def next_ready(queue: list[Task], before: dict[Task, tuple[Task, ...]], ended: set[Task]) -> Task | None:
-    """The first task of `queue` (plan order) whose chain's previous launches have ended. A
-    launch waiting for its chain holds no worker: round k+1's rows start while the sweep's part
-    planned before them is still running (a later part of the sweep would otherwise wait in a
-    worker)."""
-    return next((t for t in queue if all(b in ended for b in before.get(t, ()))), None)
+def next_ready(queue: list[Task], before: dict[Task, tuple[Task, ...]], ended: set[Task],
+               seconds: Callable[[Task], float] = lambda task: 0.0) -> Task | None:
+    """The first task of `queue` (plan order) whose chain's previous launches have ended; if it
+    is a row, the ready row of its round that `seconds` prices highest (the first of equals), so
+    that a round's long evaluations start first and short ones fill in at its end (a long one
+    started last ran with the other worker idle). A launch waiting for its chain holds no worker:
+    round k+1's rows start while the sweep's part planned before them is still running (a later
+    part of the sweep would otherwise wait in a worker)."""
+    ready = [t for t in queue if all(b in ended for b in before.get(t, ()))]
+    if not ready or ready[0].kind != "row":
+        return ready[0] if ready else None
+    return max((t for t in ready if t.kind == "row" and t.round == ready[0].round), key=seconds)
 
 
 class Progress:
@@ -631,6 +638,10 @@ class Progress:
             return
         if seconds is not None:
             self.seconds_per_episode[task.chain] = seconds / task.episodes
+
+    def seconds_left(self, task: Task) -> float:
+        """A launch not yet started, priced at its chain's own rate so far (0 while untimed)."""
+        return task.episodes * self.seconds_per_episode.get(task.chain, 0.0)
 
     def eta(self, live: dict[Task, int], now: float | None = None) -> str:
         """live: the episodes running rows have evaluated; a running sweep's part (its log shows
@@ -853,7 +864,7 @@ def main(overrides: list[str]) -> int:
             tqdm.write(f"{task.label}: nothing to run, {what}")
         try:
             while queue or running:
-                while len(running) < n_jobs and (task := next_ready(queue, before, ended)) is not None:
+                while len(running) < n_jobs and (task := next_ready(queue, before, ended, progress.seconds_left)) is not None:
                     queue.remove(task)
                     futures[task] = pool.submit(play, task)
                     running[futures[task]] = task

@@ -312,6 +312,25 @@ def test_a_grid_sweeps_trials_wait_for_no_other_launch(tmp_path, monkeypatch):
     for part in (first, second):
         assert commands[part][-2:] == ["hydra.sweeper.n_trials=2", "hydra.sweeper.launch_trials=1"]
 
+def test_a_rounds_longest_ready_row_starts_first():
+    """Within a round the ready row priced highest starts first (a long evaluation started last
+    ran with the other worker idle); untimed rows, a sweep's part and a best point keep plan order."""
+    tasks = ablate.plan_rounds(["il", "full", "sweep:mixing_weight"], [20, 200], 2, 10)
+    il_1, full_1, sweep, il_2, full_2 = tasks
+    before = {il_2: (il_1,), full_2: (full_1,)}
+    progress = ablate.Progress(tasks, set(), rounds=2, jobs=2)
+    try:
+        price = progress.seconds_left
+        assert ablate.next_ready(tasks, before, set(), price) is il_1  # untimed: plan order
+        progress.seconds_per_episode.update({"il": 1.0, "full": 5.0})
+        assert price(full_2) == 180 * 5.0
+        assert ablate.next_ready([il_2, full_2], before, {il_1, full_1}, price) is full_2
+        assert ablate.next_ready([il_2, full_2], before, {il_1}, price) is il_2  # full's round 1 runs
+        assert ablate.next_ready([sweep, il_2, full_2], before, {il_1, full_1}, price) is sweep
+    finally:
+        progress.close()
+
+
 def test_a_resumed_ablation_builds_no_superseded_interim_report():
     """Rounds 1 and 2 done before the resume: round 2's report is the one still to read (it is
     rebuilt once round 2's rows are all done, at once here), round 1's is superseded."""
