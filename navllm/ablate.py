@@ -438,10 +438,11 @@ def plan_rounds(jobs_order: list[str], rounds: list[int], sweep_trials: int, val
     trials are spread over the rounds but the last, a part after that round's rows (each part
     relaunches the sweep with a larger `n_trials`; the study keeps the earlier trials), so the
     sweep is done before the last round; its `best:` jobs, planned after its last part, evaluate
-    its best point on every test episode, the first launch to start once the sweep is done. A sweep of `parallel_sweeps` (its points do not depend on earlier trials'
-    results) has a launch per trial (the study's whole `n_trials`, `launch_trials=1`) that waits
-    for no other launch, so that its trials run at once and the sweep, the longest chain, does not
-    run one trial at a time into the last round. One round: the jobs in `jobs_order`'s own order."""
+    its best point on every test episode, the first launch to start once the sweep is done. A
+    sweep of `parallel_sweeps` (its points do not depend on earlier trials' results) has a
+    launch per trial (the study's whole `n_trials`, `launch_trials=1`) that waits for no other
+    launch, so that its trials run at once and the sweep, the longest chain, does not run one
+    trial at a time into the last round. One round: the jobs in `jobs_order`'s own order."""
     last = len(rounds)
     parts = max(last - 1, 1)
     trials = sorted({math.ceil(sweep_trials * (p + 1) / parts) for p in range(parts)})
@@ -475,7 +476,7 @@ def plan_rounds(jobs_order: list[str], rounds: list[int], sweep_trials: int, val
         tasks += [row(job, k) for job in jobs_order if in_round(job, k)]
         if k <= len(trials):
             tasks += [task for job in jobs_order if job_kind(job) == "sweep" for task in sweep_part(job, k)]
-        if k == len(trials):  # ahead of the later rounds' rows: planned last, it ran alone at the end
+        if k == len(trials):  # ahead of the later rounds' rows: it starts once the sweep is done
             tasks += [best(job) for job in jobs_order if job_kind(job) == "best"]
     return tasks
 
@@ -574,7 +575,7 @@ def next_ready(queue: list[Task], before: dict[Task, tuple[Task, ...]], ended: s
     """The first task of `queue` (plan order) whose chain's previous launches have ended; if it
     is a row, the ready row of its round that `seconds` prices highest (the first of equals), so
     that a round's long evaluations start first and short ones fill in at its end (a long one
-    started last ran with the other worker idle). A launch waiting for its chain holds no worker:
+    started last would leave the other worker idle). A launch waiting for its chain holds no worker:
     round k+1's rows start while the sweep's part planned before them is still running (a later
     part of the sweep would otherwise wait in a worker)."""
     ready = [t for t in queue if all(b in ended for b in before.get(t, ()))]
@@ -864,7 +865,8 @@ def main(overrides: list[str]) -> int:
             tqdm.write(f"{task.label}: nothing to run, {what}")
         try:
             while queue or running:
-                while len(running) < n_jobs and (task := next_ready(queue, before, ended, progress.seconds_left)) is not None:
+                while len(running) < n_jobs and \
+                        (task := next_ready(queue, before, ended, progress.seconds_left)) is not None:
                     queue.remove(task)
                     futures[task] = pool.submit(play, task)
                     running[futures[task]] = task

@@ -312,9 +312,10 @@ def test_a_grid_sweeps_trials_wait_for_no_other_launch(tmp_path, monkeypatch):
     for part in (first, second):
         assert commands[part][-2:] == ["hydra.sweeper.n_trials=2", "hydra.sweeper.launch_trials=1"]
 
+
 def test_a_rounds_longest_ready_row_starts_first():
     """Within a round the ready row priced highest starts first (a long evaluation started last
-    ran with the other worker idle); untimed rows, a sweep's part and a best point keep plan order."""
+    would leave the other worker idle); untimed rows, a sweep's part and a best point keep plan order."""
     tasks = ablate.plan_rounds(["il", "full", "sweep:mixing_weight"], [20, 200], 2, 10)
     il_1, full_1, sweep, il_2, full_2 = tasks
     before = {il_2: (il_1,), full_2: (full_1,)}
