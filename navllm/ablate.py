@@ -575,9 +575,9 @@ def next_ready(queue: list[Task], before: dict[Task, tuple[Task, ...]], ended: s
     """The first task of `queue` (plan order) whose chain's previous launches have ended; if it
     is a row, the ready row of its round that `seconds` prices highest (the first of equals), so
     that a round's long evaluations start first and short ones fill in at its end (a long one
-    started last would leave the other worker idle). A launch waiting for its chain holds no worker:
-    round k+1's rows start while the sweep's part planned before them is still running (a later
-    part of the sweep would otherwise wait in a worker)."""
+    started last would leave the other worker idle). A launch waiting for its chain holds no
+    worker: round k+1's rows start while the sweep's part planned before them is still running
+    (a later part of the sweep would otherwise wait in a worker)."""
     ready = [t for t in queue if all(b in ended for b in before.get(t, ()))]
     if not ready or ready[0].kind != "row":
         return ready[0] if ready else None
